@@ -1,0 +1,38 @@
+# The two commands: `make demo` and `make test`. Both create .venv if missing,
+# install torch==2.13.0 first (a CPU wheel of that exact version is on disk; any
+# other version pulls a multi-GB CUDA build), then the package with its extras.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.prefopt-installed
+OUT    ?= prefopt-out
+
+export OMP_NUM_THREADS ?= 1
+
+.PHONY: setup demo test lint typecheck pytest clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+	$(BIN)/python -m pip install torch==2.13.0
+	$(BIN)/python -m pip install -e ".[all]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(BIN)/prefopt demo --out $(OUT)/demo
+
+lint: setup
+	$(BIN)/ruff check prefopt tests benchmarks notebooks
+
+typecheck: setup
+	$(BIN)/mypy
+
+pytest: setup
+	PREFOPT_SMOKE_TEST=1 $(BIN)/python -m pytest
+
+test: lint typecheck pytest
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,237 @@
+r"""The one container for preference feedback.
+
+:class:`PreferenceData` holds every action shown or suggested (``datapoints``,
+``n x d``), the comparisons between them (``comparisons``, ``m x 2`` long, row
+``[w, l]`` meaning item ``w`` was preferred to item ``l``: BoTorch's
+convention), a weight per comparison (0 marks padding in batched runs) and a
+kind per comparison (:class:`ComparisonKind`: an answered preference or a
+coactive suggestion, so that the two can carry different noise).
+
+Appending re-indexes in exactly one place (:meth:`PreferenceData.append`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import torch
+from torch import Tensor
+
+from prefopt.exceptions import InputDataError, InputDataWarning
+
+__all__ = ["ComparisonKind", "PreferenceData", "validate_comparisons", "validate_points"]
+
+
+class ComparisonKind(IntEnum):
+    """What a comparison record came from."""
+
+    PREFERENCE = 0
+    """The person was asked which of two actions they preferred."""
+    COACTIVE = 1
+    """The person suggested an action, recorded as ``suggested ≻ executed``."""
+
+
+NUM_KINDS = len(ComparisonKind)
+
+
+def validate_points(X: Tensor, name: str = "datapoints", *, min_points: int = 1) -> Tensor:
+    """Check that ``X`` is a finite floating ``batch_shape x n x d`` tensor.
+
+    Args:
+        X: The points.
+        name: Name used in error messages.
+        min_points: Smallest accepted ``n``.
+
+    Returns:
+        ``X`` itself (float32 input is kept but warned about).
+
+    Raises:
+        InputDataError: On a non-tensor, a non-floating dtype, fewer than two
+            dimensions, fewer than ``min_points`` rows, or non-finite values.
+    """
+    if not isinstance(X, Tensor):
+        raise InputDataError(f"{name} must be a torch.Tensor, got {type(X).__name__}")
+    if not X.is_floating_point():
+        raise InputDataError(f"{name} must be a floating tensor (float64), got {X.dtype}")
+    if X.dim() < 2:
+        raise InputDataError(
+            f"{name} must be `batch_shape x n x d`, got shape {tuple(X.shape)}"
+        )
+    if X.shape[-2] < min_points or X.shape[-1] < 1:
+        raise InputDataError(
+            f"{name} must have at least {min_points} point(s) of dimension >= 1, "
+            f"got shape {tuple(X.shape)}"
+        )
+    if not torch.isfinite(X).all():
+        raise InputDataError(f"{name} contains NaN or inf values")
+    if X.dtype != torch.float64:
+        warnings.warn(
+            f"{name} has dtype {X.dtype}; prefopt computes in float64 and results in "
+            "lower precision may be inaccurate.",
+            InputDataWarning,
+            stacklevel=3,
+        )
+    return X
+
+
+def validate_comparisons(
+    comparisons: Tensor,
+    num_points: int,
+    weights: Tensor | None = None,
+    name: str = "comparisons",
+) -> Tensor:
+    """Check that ``comparisons`` is a ``batch_shape x m x 2`` long index tensor.
+
+    Rows with a positive weight must index two different points in
+    ``[0, num_points)``; rows of weight 0 (padding) only need valid indices.
+
+    Raises:
+        InputDataError: On the wrong dtype or shape, indices out of range, or an
+            item compared with itself.
+    """
+    if not isinstance(comparisons, Tensor):
+        raise InputDataError(
+            f"{name} must be a torch.Tensor, got {type(comparisons).__name__}"
+        )
+    if comparisons.dtype not in (torch.int64, torch.int32):
+        raise InputDataError(
+            f"{name} must be `batch_shape x m x 2` long (int64) indices, got "
+            f"{comparisons.dtype} of shape {tuple(comparisons.shape)}"
+        )
+    if comparisons.dim() < 2 or comparisons.shape[-1] != 2:
+        raise InputDataError(
+            f"{name} must be `batch_shape x m x 2`, got shape {tuple(comparisons.shape)}"
+        )
+    if comparisons.numel() > 0:
+        lo, hi = int(comparisons.min()), int(comparisons.max())
+        if lo < 0 or hi >= num_points:
+            raise InputDataError(
+                f"{name} must index points in [0, {num_points}), got indices in "
+                f"[{lo}, {hi}]"
+            )
+        same = comparisons[..., 0] == comparisons[..., 1]
+        if weights is not None:
+            same = same & (weights > 0)
+        if same.any():
+            raise InputDataError(
+                f"{name} compares an item with itself ({int(same.sum())} row(s)); "
+                "drop such rows or give them weight 0"
+            )
+    return comparisons.long()
+
+
+@dataclass
+class PreferenceData:
+    r"""Datapoints, comparisons, their weights and kinds.
+
+    Attributes:
+        datapoints: `n x d` float64 actions (shown or suggested).
+        comparisons: `m x 2` long, row ``[w, l]`` means ``w ≻ l``.
+        weights: `m` float64, the weight of each comparison's log-likelihood
+            (0 marks padding).
+        kinds: `m` long, a :class:`ComparisonKind` per comparison.
+    """
+
+    datapoints: Tensor
+    comparisons: Tensor = field(default_factory=lambda: torch.zeros(0, 2, dtype=torch.long))
+    weights: Tensor | None = None
+    kinds: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        X = validate_points(self.datapoints)
+        if X.dim() != 2:
+            raise InputDataError(
+                f"PreferenceData holds one run: datapoints must be `n x d`, got "
+                f"{tuple(X.shape)}"
+            )
+        m = self.comparisons.shape[0] if self.comparisons.dim() >= 1 else 0
+        if self.weights is None:
+            self.weights = torch.ones(m, dtype=X.dtype, device=X.device)
+        if self.kinds is None:
+            self.kinds = torch.zeros(m, dtype=torch.long, device=X.device)
+        self.comparisons = validate_comparisons(self.comparisons, X.shape[0], self.weights)
+        if self.comparisons.dim() != 2:
+            raise InputDataError(
+                f"comparisons must be `m x 2`, got {tuple(self.comparisons.shape)}"
+            )
+        check_weights_and_kinds(self.weights, self.kinds, self.comparisons.shape[:-1])
+
+    @property
+    def num_points(self) -> int:
+        """Number of datapoints ``n``."""
+        return self.datapoints.shape[0]
+
+    @property
+    def num_comparisons(self) -> int:
+        """Number of comparison rows ``m`` (padding included)."""
+        return self.comparisons.shape[0]
+
+    def append(
+        self,
+        new_points: Tensor,
+        new_comparisons: Tensor,
+        *,
+        weights: Tensor | None = None,
+        kinds: Tensor | ComparisonKind | None = None,
+    ) -> PreferenceData:
+        r"""Return new data with ``new_points`` appended and comparisons re-indexed.
+
+        Args:
+            new_points: `k x d` points; they get indices ``n .. n + k - 1``.
+            new_comparisons: `p x 2` long indices into ``cat(datapoints, new_points)``
+                (so existing points keep their indices).
+            weights: `p` weights (default 1).
+            kinds: `p` kinds or one :class:`ComparisonKind` for all (default
+                preference).
+
+        Returns:
+            A new :class:`PreferenceData`; ``self`` is unchanged.
+        """
+        new_points = validate_points(new_points, "new_points", min_points=0)
+        if new_points.shape[-1] != self.datapoints.shape[-1]:
+            raise InputDataError(
+                f"new_points must be `k x {self.datapoints.shape[-1]}`, got "
+                f"{tuple(new_points.shape)}"
+            )
+        p = new_comparisons.shape[0]
+        if isinstance(kinds, ComparisonKind | int):
+            kinds = torch.full((p,), int(kinds), dtype=torch.long)
+        X = torch.cat([self.datapoints, new_points.to(self.datapoints)], dim=0)
+        return PreferenceData(
+            datapoints=X,
+            comparisons=torch.cat([self.comparisons, new_comparisons.long()], dim=0),
+            weights=torch.cat(
+                [self.weights, torch.ones(p).to(self.weights) if weights is None else weights]
+            ),
+            kinds=torch.cat(
+                [self.kinds, torch.zeros(p, dtype=torch.long) if kinds is None else kinds]
+            ),
+        )
+
+    def index_of(self, x: Tensor, atol: float = 0.0) -> int | None:
+        """Index of the first datapoint equal to ``x`` (within ``atol``), or None."""
+        hit = ((self.datapoints - x).abs() <= atol).all(dim=-1).nonzero()
+        return int(hit[0]) if hit.numel() else None
+
+
+def check_weights_and_kinds(weights: Tensor, kinds: Tensor, shape: torch.Size) -> None:
+    """Validate per-comparison weights (finite, >= 0) and kinds (known values)."""
+    if weights.shape != shape:
+        raise InputDataError(
+            f"weights must have shape {tuple(shape)} (one per comparison), got "
+            f"{tuple(weights.shape)}"
+        )
+    if not torch.isfinite(weights).all() or (weights < 0).any():
+        raise InputDataError("weights must be finite and non-negative")
+    if kinds.shape != shape:
+        raise InputDataError(
+            f"kinds must have shape {tuple(shape)} (one per comparison), got "
+            f"{tuple(kinds.shape)}"
+        )
+    if kinds.numel() and (int(kinds.min()) < 0 or int(kinds.max()) >= NUM_KINDS):
+        raise InputDataError(
+            f"kinds must be ComparisonKind values in [0, {NUM_KINDS}), got "
+            f"[{int(kinds.min())}, {int(kinds.max())}]"
+        )
