@@ -1,0 +1,332 @@
+r"""Batched Laplace approximation on a general observation matrix (pure tensor kernels).
+
+Model: latent values :math:`f \sim N(0, K)` at :math:`n` points; observation
+:math:`k` is a row :math:`a_k` with likelihood :math:`g(a_k^\top f / s_k)`.
+Write :math:`\tilde A = \mathrm{diag}(1/s) A` (``m x n``) and
+:math:`M = \tilde A K \tilde A^\top` (``m x m``).
+
+The mode satisfies :math:`\hat f = K \nabla \log p(y | \hat f) = K \tilde A^\top \beta`
+with :math:`\beta = w \odot (\log g)'(\hat z)`, so Newton runs in the
+:math:`m`-dimensional dual variable :math:`\beta` (:math:`z = M \beta`). With
+:math:`\Lambda = \mathrm{diag}(w \odot -(\log g)''(z))` and
+:math:`B = I + \Lambda^{1/2} M \Lambda^{1/2}` (eigenvalues :math:`\ge 1`), the
+Newton step from :math:`\beta` is
+
+.. math::
+    c = \Lambda z + w \odot (\log g)'(z), \qquad
+    \beta_{\text{new}} = c - \Lambda^{1/2} B^{-1} \Lambda^{1/2} M c,
+
+which is exactly Newton on :math:`f` (GPML Algorithm 3.1 in the pairwise
+form). The objective :math:`\Psi(\beta) = -\tfrac12 \beta^\top M \beta +
+\sum_k w_k \log g(z_k)` is concave; a step-halving line search keeps it
+increasing. Nothing is ever inverted and :math:`K` need not be invertible.
+
+Predictions at test points with :math:`C = \tilde A K(X, X_*)`:
+mean :math:`C^\top \beta`, covariance :math:`K_{**} - (\Lambda^{1/2} C)^\top B^{-1}
+(\Lambda^{1/2} C)`. Laplace evidence:
+:math:`\Psi(\hat\beta) - \sum \log \mathrm{diag}(\mathrm{chol}\, B)`
+(Sylvester: :math:`|I + K W| = |B|`).
+
+.. [Rasmussen2006gpml] C. E. Rasmussen and C. K. I. Williams. Gaussian Processes
+   for Machine Learning, ch. 3. MIT Press, 2006.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from prefopt.exceptions import ConvergenceWarning, ModelFittingError
+from prefopt.models.likelihoods import ComparisonLikelihood
+
+__all__ = [
+    "DenseObservations",
+    "LaplaceState",
+    "PairObservations",
+    "find_mode",
+    "log_evidence",
+    "newton_step",
+    "posterior_moments",
+]
+
+
+def _bcast(*tensors: Tensor, core: tuple[int, ...]) -> list[Tensor]:
+    """Broadcast the batch dims of tensors whose last ``core[i]`` dims are kept."""
+    batch = torch.broadcast_shapes(*(t.shape[: t.dim() - c] for t, c in zip(tensors, core)))
+    return [t.expand(*batch, *t.shape[t.dim() - c :]) for t, c in zip(tensors, core)]
+
+
+class PairObservations:
+    r"""Pair observations :math:`a_k = (e_{w_k} - e_{l_k}) / s_k`, stored by index."""
+
+    def __init__(self, comparisons: Tensor, scale: Tensor) -> None:
+        r"""Create the operator.
+
+        Args:
+            comparisons: `batch_shape x m x 2` long ``[winner, loser]`` indices.
+            scale: `batch_shape x m` positive scales :math:`s_k`.
+        """
+        self.winners = comparisons[..., 0]  # batch_shape x m
+        self.losers = comparisons[..., 1]  # batch_shape x m
+        self.inv_scale = 1.0 / scale  # batch_shape x m
+
+    def cross(self, K_nq: Tensor) -> Tensor:
+        r"""Rows of :math:`\tilde A K(X, X_*)`: `batch x n x q` -> `batch x m x q`."""
+        w, K_b = _bcast(self.winners, K_nq, core=(1, 2))
+        l, _ = _bcast(self.losers, K_nq, core=(1, 2))
+        q = K_b.shape[-1]
+        idx_w = w.unsqueeze(-1).expand(*w.shape, q)  # batch x m x q
+        idx_l = l.unsqueeze(-1).expand(*l.shape, q)  # batch x m x q
+        diff = K_b.gather(-2, idx_w) - K_b.gather(-2, idx_l)  # batch x m x q
+        return diff * self.inv_scale.unsqueeze(-1)
+
+    def gram(self, K: Tensor) -> Tensor:
+        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`."""
+        C = self.cross(K)  # batch x m x n
+        return self.cross(C.transpose(-1, -2))  # batch x m x m
+
+    def apply(self, f: Tensor) -> Tensor:
+        r""":math:`\tilde A f`: `batch x n` -> `batch x m`."""
+        return self.cross(f.unsqueeze(-1)).squeeze(-1)
+
+
+class DenseObservations:
+    r"""Dense observation rows :math:`a_k / s_k` (e.g. visit-count differences)."""
+
+    def __init__(self, A: Tensor, scale: Tensor) -> None:
+        r"""Create the operator.
+
+        Args:
+            A: `batch_shape x m x n` observation rows.
+            scale: `batch_shape x m` positive scales :math:`s_k`.
+        """
+        self.A = A / scale.unsqueeze(-1)  # batch_shape x m x n
+
+    def cross(self, K_nq: Tensor) -> Tensor:
+        r"""Rows of :math:`\tilde A K(X, X_*)`: `batch x n x q` -> `batch x m x q`."""
+        return self.A @ K_nq
+
+    def gram(self, K: Tensor) -> Tensor:
+        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`."""
+        return self.A @ K @ self.A.transpose(-1, -2)
+
+    def apply(self, f: Tensor) -> Tensor:
+        r""":math:`\tilde A f`: `batch x n` -> `batch x m`."""
+        return (self.A @ f.unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class LaplaceState:
+    r"""The Laplace approximation at the mode, in the dual variable.
+
+    Attributes:
+        beta: `batch x m` dual mode, :math:`\hat f = K \tilde A^\top \beta`.
+        z: `batch x m` standardized differences :math:`M \beta` at the mode.
+        sqrt_lam: `batch x m` :math:`\sqrt{w \odot -(\log g)''(z)}`.
+        chol: `batch x m x m` lower Cholesky factor of :math:`B`.
+        num_iter: Newton iterations taken.
+        converged: Whether the tolerance was met for every batch element.
+    """
+
+    beta: Tensor
+    z: Tensor
+    sqrt_lam: Tensor
+    chol: Tensor
+    num_iter: int = 0
+    converged: bool = True
+
+    def detach(self) -> LaplaceState:
+        """A copy with every tensor detached from the autograd graph."""
+        return LaplaceState(
+            self.beta.detach(),
+            self.z.detach(),
+            self.sqrt_lam.detach(),
+            self.chol.detach(),
+            self.num_iter,
+            self.converged,
+        )
+
+
+def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
+    """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
+    B = sqrt_lam.unsqueeze(-1) * M * sqrt_lam.unsqueeze(-2)  # batch x m x m
+    B = B + torch.eye(B.shape[-1], dtype=B.dtype, device=B.device)
+    L, info = torch.linalg.cholesky_ex(B)
+    jitter = 1e-10
+    while bool((info > 0).any()):
+        if jitter > 1e-4 or not torch.isfinite(B).all():
+            raise ModelFittingError(
+                "Cholesky of I + Lam^1/2 M Lam^1/2 failed (M is not positive "
+                "semi-definite or not finite); check the kernel and the data"
+            )
+        eye = torch.eye(B.shape[-1], dtype=B.dtype, device=B.device)
+        L, info = torch.linalg.cholesky_ex(B + jitter * eye)
+        jitter *= 10.0
+    return L
+
+
+def _objective(
+    M: Tensor, beta: Tensor, likelihood: ComparisonLikelihood, weights: Tensor
+) -> tuple[Tensor, Tensor]:
+    """``(Psi(beta), z)`` with ``z = M beta``; both batched."""
+    z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
+    log_g = likelihood.link_terms(z)[0]
+    psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
+    return psi, z
+
+
+def newton_step(
+    M: Tensor, beta: Tensor, likelihood: ComparisonLikelihood, weights: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""One full Newton step in the dual variable (differentiable).
+
+    Args:
+        M: `batch x m x m` Gram matrix :math:`\tilde A K \tilde A^\top`.
+        beta: `batch x m` current dual variable.
+        likelihood: Supplies :meth:`~ComparisonLikelihood.link_terms`.
+        weights: `batch x m` observation weights.
+
+    Returns:
+        ``(beta_new, residual, L)``: the Newton iterate, the stationarity residual
+        :math:`w \odot (\log g)'(z) - \beta` at the *input* ``beta``, and the
+        Cholesky factor of :math:`B` at the input.
+    """
+    z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
+    _, g1, g2 = likelihood.link_terms(z)
+    lam = weights * g2
+    sqrt_lam = lam.sqrt()
+    L = _cholesky_B(M, sqrt_lam)
+    c = lam * z + weights * g1  # batch x m
+    Mc = M @ c.unsqueeze(-1)  # batch x m x 1
+    corr = torch.cholesky_solve(sqrt_lam.unsqueeze(-1) * Mc, L)  # batch x m x 1
+    beta_new = c - sqrt_lam * corr.squeeze(-1)
+    return beta_new, weights * g1 - beta, L
+
+
+def find_mode(
+    M: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    *,
+    init: Tensor | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 100,
+) -> LaplaceState:
+    r"""Find the Laplace mode by damped Newton in the dual variable (no autograd).
+
+    Args:
+        M: `batch x m x m` Gram matrix ``obs.gram(K)``.
+        likelihood: The link (scales must already be folded into ``M``).
+        weights: `batch x m` non-negative observation weights (0 = padding).
+        init: `batch x m` warm start (default zeros, i.e. :math:`f = 0`).
+        tol: Stop when :math:`\max |w (\log g)'(z) - \beta| \le tol (1 + \max|\beta|)`.
+        max_iter: Newton iteration limit (a :class:`ConvergenceWarning` is issued
+            if it is reached).
+
+    Returns:
+        The :class:`LaplaceState` at the mode (detached).
+    """
+    M = M.detach()
+    weights = weights.detach().to(M)
+    batch = torch.broadcast_shapes(M.shape[:-2], weights.shape[:-1])
+    M = M.expand(*batch, *M.shape[-2:])
+    weights = weights.expand(*batch, weights.shape[-1])
+    m = M.shape[-1]
+    beta = torch.zeros(*batch, m, dtype=M.dtype, device=M.device)
+    if init is not None:
+        beta = beta + init.detach().to(M)
+    converged = m == 0
+    num_iter = 0
+    with torch.no_grad():
+        psi, _ = _objective(M, beta, likelihood, weights)
+        for num_iter in range(1, max_iter + 1):  # noqa: B007
+            beta_new, resid, _ = newton_step(M, beta, likelihood, weights)
+            scale = 1.0 + beta.abs().amax(-1)
+            done = resid.abs().amax(-1) <= tol * scale  # batch
+            if bool(done.all()):
+                converged = True
+                break
+            step = beta_new - beta
+            t = torch.ones_like(psi)
+            accepted = done.clone()
+            cand, psi_cand = beta, psi
+            for _ in range(40):
+                trial = beta + t.unsqueeze(-1) * step
+                psi_trial, _ = _objective(M, trial, likelihood, weights)
+                ok = ~accepted & torch.isfinite(psi_trial) & (psi_trial >= psi - 1e-12 * psi.abs())
+                cand = torch.where(ok.unsqueeze(-1), trial, cand)
+                psi_cand = torch.where(ok, psi_trial, psi_cand)
+                accepted = accepted | ok
+                if bool(accepted.all()):
+                    break
+                t = torch.where(accepted, t, 0.5 * t)
+            stalled = not bool((cand != beta).any())
+            beta, psi = cand, psi_cand
+            if stalled:
+                # No step improves Psi in floating point: we are at the mode.
+                converged = True
+                break
+        if not converged:
+            warnings.warn(
+                f"Laplace Newton iterations reached max_iter={max_iter} before the "
+                f"tolerance {tol:g}",
+                ConvergenceWarning,
+                stacklevel=2,
+            )
+        z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+        sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
+        L = _cholesky_B(M, sqrt_lam)
+    return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged)
+
+
+def differentiable_state(
+    M: Tensor, state: LaplaceState, likelihood: ComparisonLikelihood, weights: Tensor
+) -> LaplaceState:
+    r"""Re-attach the mode to the graph of ``M`` with one Newton step.
+
+    By the implicit function theorem one Newton step from the exact (detached)
+    mode has the derivative of the mode with respect to the hyperparameters.
+    """
+    beta, _, _ = newton_step(M, state.beta.detach(), likelihood, weights)
+    z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+    sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
+    L = _cholesky_B(M, sqrt_lam)
+    return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged)
+
+
+def posterior_moments(
+    state: LaplaceState, cross: Tensor, prior_cov: Tensor, prior_mean: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    r"""Laplace predictive mean and covariance at test points.
+
+    Args:
+        state: The mode (from :func:`find_mode` or :func:`differentiable_state`).
+        cross: `batch x m x q` ``obs.cross(K(X, X*))``.
+        prior_cov: `batch x q x q` prior covariance :math:`K(X_*, X_*)`.
+        prior_mean: `batch x q` prior mean at the test points (default 0).
+
+    Returns:
+        ``(mean, cov)`` of shapes `batch x q` and `batch x q x q`.
+    """
+    mean = (cross.transpose(-1, -2) @ state.beta.unsqueeze(-1)).squeeze(-1)  # batch x q
+    if prior_mean is not None:
+        mean = mean + prior_mean
+    V = torch.linalg.solve_triangular(
+        state.chol, state.sqrt_lam.unsqueeze(-1) * cross, upper=False
+    )  # batch x m x q
+    cov = prior_cov - V.transpose(-1, -2) @ V  # batch x q x q
+    return mean, cov
+
+
+def log_evidence(
+    M: Tensor, state: LaplaceState, likelihood: ComparisonLikelihood, weights: Tensor
+) -> Tensor:
+    r"""Laplace approximation of :math:`\log p(y \mid \theta)` (`batch`).
+
+    Pass the state from :func:`differentiable_state` for hyperparameter gradients.
+    """
+    psi, _ = _objective(M, state.beta, likelihood, weights)
+    return psi - state.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)

@@ -1,0 +1,408 @@
+r"""PreferenceGP: a Laplace preference Gaussian process as a BoTorch model.
+
+The latent utility :math:`f \sim GP(0, k)` with
+:math:`k(x, x') = k_\theta(x, x') + \sigma_n^2 \mathbb{1}[x = x']` (a kernel such
+as ``ScaleKernel(RBFKernel)`` plus a constant nugget, as in the reference
+CoSpar prior) is observed through comparisons ``[w, l]`` with likelihood
+:math:`g((f_w - f_l) / s)` (:mod:`prefopt.models.likelihoods`). The posterior
+is the Laplace approximation computed by :mod:`prefopt.models.laplace`, whose
+Newton iterations run on the ``m x m`` comparison space and are batched over
+``batch_shape``.
+
+Differences from BoTorch's ``PairwiseGP`` (same conventions otherwise):
+torch Newton on any device instead of scipy on CPU, comparisons stored by
+index instead of a dense ``m x n`` matrix, a batched solve instead of a loop,
+per-comparison weights (0 = padding) and kinds (preference / coactive, with
+their own noise), no consolidation of near-duplicate points, warm starts in
+``condition_on_observations`` and during hyperparameter fitting.
+
+.. [Chu2005preference] W. Chu and Z. Ghahramani. Preference learning with
+   Gaussian processes. ICML 2005.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from botorch.acquisition.objective import PosteriorTransform
+from botorch.exceptions.errors import UnsupportedError as BotorchUnsupportedError
+from botorch.models.model import FantasizeMixin, Model
+from botorch.models.transforms.input import InputTransform
+from botorch.posteriors.gpytorch import GPyTorchPosterior
+from gpytorch.distributions import MultivariateNormal
+from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
+from gpytorch.models import GP
+from gpytorch.priors import GammaPrior
+from torch import Tensor
+
+from prefopt.data import check_weights_and_kinds, validate_comparisons, validate_points
+from prefopt.exceptions import InputDataError, UnsupportedError
+from prefopt.models import laplace
+from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
+
+__all__ = ["PreferenceGP", "default_covar_module"]
+
+
+def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:
+    r"""The default kernel: ``ScaleKernel(RBFKernel(ard))`` with robust priors.
+
+    Inputs are expected on (roughly) the unit cube (use a ``Normalize`` input
+    transform otherwise). Lengthscale prior Gamma(2.4, 2.7) (as BoTorch's
+    ``PairwiseGP``), outputscale prior Gamma(2, 0.2) (mean 10): with probit
+    noise :math:`s = 1` this keeps nearly noise-free data from driving the
+    latent scale to infinity, where it is identified only by the prior.
+    """
+    base = RBFKernel(
+        ard_num_dims=dim,
+        batch_shape=batch_shape,
+        lengthscale_prior=GammaPrior(2.4, 2.7),
+    )
+    kernel = ScaleKernel(base, batch_shape=batch_shape, outputscale_prior=GammaPrior(2.0, 0.2))
+    kernel.base_kernel.lengthscale = 0.5
+    kernel.outputscale = 4.0
+    return kernel.to(torch.float64)
+
+
+class PreferenceGP(Model, GP, FantasizeMixin):
+    r"""Laplace preference GP over ``batch_shape`` independent problems.
+
+    Example:
+        >>> X = torch.rand(10, 2, dtype=torch.float64)
+        >>> comps = torch.tensor([[0, 1], [2, 3]])
+        >>> model = PreferenceGP(X, comps)
+        >>> post = model.posterior(torch.rand(5, 2, dtype=torch.float64))
+        >>> post.mean.shape
+        torch.Size([5, 1])
+    """
+
+    # GP is a base only because gpytorch's MarginalLogLikelihood asserts
+    # isinstance(model, GP); fitting goes through LaplaceMarginalLogLikelihood.
+
+    def __init__(
+        self,
+        datapoints: Tensor,
+        comparisons: Tensor,
+        *,
+        weights: Tensor | None = None,
+        kinds: Tensor | None = None,
+        likelihood: ComparisonLikelihood | None = None,
+        covar_module: Kernel | None = None,
+        nugget: float = 1e-6,
+        input_transform: InputTransform | None = None,
+        newton_tol: float = 1e-10,
+        max_newton_iter: int = 100,
+    ) -> None:
+        r"""Create the model.
+
+        Args:
+            datapoints: `batch_shape x n x d` float64 points.
+            comparisons: `batch_shape x m x 2` long, row ``[w, l]`` means ``w ≻ l``.
+            weights: `batch_shape x m` log-likelihood weights (default 1; 0 = padding).
+            kinds: `batch_shape x m` :class:`~prefopt.data.ComparisonKind` values
+                (default all preferences).
+            likelihood: Comparison likelihood (default probit with
+                :math:`s = \sqrt 2 c = 1`, i.e. BoTorch's ``PairwiseGP`` link).
+            covar_module: Kernel of the latent utility (default
+                :func:`default_covar_module`).
+            nugget: Constant variance :math:`\sigma_n^2 \ge 0` added where two
+                inputs are equal (the reference prior's jitter term).
+            input_transform: A BoTorch input transform (e.g. ``Normalize``), applied
+                to the datapoints and to every ``X`` given to :meth:`posterior`.
+            newton_tol: Tolerance of the Newton solver (see
+                :func:`~prefopt.models.laplace.find_mode`).
+            max_newton_iter: Newton iteration limit.
+        """
+        super().__init__()
+        datapoints = validate_points(datapoints)
+        if comparisons.dim() < 2:
+            raise InputDataError(
+                f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"
+            )
+        if not (isinstance(nugget, int | float) and nugget >= 0):
+            raise InputDataError(f"nugget must be a float >= 0, got {nugget!r}")
+        batch_shape = torch.broadcast_shapes(datapoints.shape[:-2], comparisons.shape[:-2])
+        m = comparisons.shape[-2]
+        if weights is None:
+            weights = torch.ones(*batch_shape, m, dtype=datapoints.dtype, device=datapoints.device)
+        if kinds is None:
+            kinds = torch.zeros(*batch_shape, m, dtype=torch.long, device=datapoints.device)
+        comparisons = validate_comparisons(comparisons, datapoints.shape[-2], weights)
+        self._datapoints = datapoints.expand(*batch_shape, *datapoints.shape[-2:])
+        self._comparisons = comparisons.expand(*batch_shape, m, 2)
+        self._weights = weights.to(datapoints).expand(*batch_shape, m)
+        self._kinds = kinds.long().expand(*batch_shape, m)
+        check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
+        self.likelihood = (likelihood or ProbitLikelihood(noise=2**-0.5)).to(datapoints)
+        d = datapoints.shape[-1]
+        self.covar_module = (covar_module or default_covar_module(d)).to(datapoints)
+        self.nugget = float(nugget)
+        if input_transform is not None:
+            input_transform.to(datapoints)
+            input_transform.train()
+            input_transform(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
+            input_transform.eval()
+            self.input_transform = input_transform
+        self.newton_tol = newton_tol
+        self.max_newton_iter = max_newton_iter
+        self._cache_key: tuple | None = None
+        self._state: laplace.LaplaceState | None = None
+        self._warm_beta: Tensor | None = None
+        self.to(datapoints)
+
+    # ----------------------------------------------------------------- data API
+    @property
+    def datapoints(self) -> Tensor:
+        """`batch_shape x n x d` datapoints (untransformed)."""
+        return self._datapoints
+
+    @property
+    def comparisons(self) -> Tensor:
+        """`batch_shape x m x 2` long comparisons."""
+        return self._comparisons
+
+    @property
+    def weights(self) -> Tensor:
+        """`batch_shape x m` comparison weights."""
+        return self._weights
+
+    @property
+    def kinds(self) -> Tensor:
+        """`batch_shape x m` comparison kinds."""
+        return self._kinds
+
+    @property
+    def train_inputs(self) -> tuple[Tensor]:
+        """``(datapoints,)``, as BoTorch's fitting code expects."""
+        return (self._datapoints,)
+
+    @property
+    def train_targets(self) -> Tensor:
+        """The comparisons, as BoTorch's fitting code expects."""
+        return self._comparisons
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """The batch shape of the model."""
+        return self._datapoints.shape[:-2]
+
+    @property
+    def num_outputs(self) -> int:
+        """One latent utility."""
+        return 1
+
+    # Input transforms are applied inside the model; Model's train/eval swapping of
+    # train_inputs is not used.
+    def _set_transformed_inputs(self) -> None:
+        pass
+
+    def _revert_to_original_inputs(self) -> None:
+        pass
+
+    def _transform(self, X: Tensor) -> Tensor:
+        tf = getattr(self, "input_transform", None)
+        return X if tf is None else tf.preprocess_transform(X)
+
+    # ------------------------------------------------------------------ kernels
+    def prior_covariance(self, X1: Tensor, X2: Tensor) -> Tensor:
+        r"""Dense prior covariance :math:`k(X_1, X_2)` of transformed inputs.
+
+        Args:
+            X1: `batch x n1 x d`; X2: `batch x n2 x d`.
+
+        Returns:
+            `batch x n1 x n2` (batch dims broadcast).
+        """
+        K = self.covar_module(X1, X2).to_dense()
+        if self.nugget > 0:
+            same = (X1.unsqueeze(-2) == X2.unsqueeze(-3)).all(-1)  # batch x n1 x n2
+            K = K + self.nugget * same.to(K)
+        return K
+
+    def _observations(self) -> laplace.PairObservations:
+        scale = self.likelihood.scale(self._kinds).to(self._datapoints)
+        return laplace.PairObservations(self._comparisons, scale)
+
+    def _gram(self) -> tuple[Tensor, Tensor, laplace.PairObservations]:
+        X = self._transform(self._datapoints)
+        K = self.prior_covariance(X, X)  # batch x n x n
+        obs = self._observations()
+        return X, obs.gram(K), obs
+
+    def _key(self) -> tuple:
+        tensors = [*self.parameters(), *self.buffers()]
+        return tuple((t.data_ptr(), t._version) for t in tensors) + (self.nugget,)
+
+    def laplace_state(self, differentiable: bool = False) -> laplace.LaplaceState:
+        """The Laplace mode, warm-started and cached while hyperparameters are unchanged.
+
+        Args:
+            differentiable: Re-attach the mode to the hyperparameters' graph with
+                one Newton step (for evidence gradients).
+        """
+        key = self._key()
+        if self._state is None or key != self._cache_key or differentiable:
+            _, M, _ = self._gram()
+            if self._state is None or key != self._cache_key:
+                self._state = laplace.find_mode(
+                    M,
+                    self.likelihood,
+                    self._weights,
+                    init=self._warm_beta,
+                    tol=self.newton_tol,
+                    max_iter=self.max_newton_iter,
+                )
+                self._warm_beta = self._state.beta
+                self._cache_key = key
+            if differentiable:
+                return laplace.differentiable_state(M, self._state, self.likelihood, self._weights)
+        return self._state
+
+    def log_marginal_likelihood(self) -> Tensor:
+        """Laplace log evidence (`batch_shape`), differentiable in the hyperparameters."""
+        _, M, _ = self._gram()
+        state = self.laplace_state(differentiable=True)
+        return laplace.log_evidence(M, state, self.likelihood, self._weights)
+
+    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PreferenceGP:
+        self = super()._apply(fn, *args, **kwargs)
+        for name in ("_datapoints", "_weights"):
+            setattr(self, name, fn(getattr(self, name)))
+        self._comparisons = fn(self._comparisons)
+        self._kinds = fn(self._kinds)
+        self._state, self._cache_key, self._warm_beta = None, None, None
+        return self
+
+    # -------------------------------------------------------------- prediction
+    def forward(self, X: Tensor) -> MultivariateNormal:
+        """The Laplace posterior at ``X`` (`batch x q x d`) as a MultivariateNormal."""
+        Xt = self._transform(X)
+        Xtrain = self._transform(self._datapoints)
+        state = self.laplace_state(differentiable=self.training)
+        obs = self._observations()
+        cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
+        mean, cov = laplace.posterior_moments(state, cross, self.prior_covariance(Xt, Xt))
+        return MultivariateNormal(mean, cov)
+
+    def posterior(
+        self,
+        X: Tensor,
+        output_indices: list[int] | None = None,
+        observation_noise: bool | Tensor = False,
+        posterior_transform: PosteriorTransform | None = None,
+        **kwargs: Any,
+    ) -> GPyTorchPosterior:
+        r"""Posterior of the latent utility at ``X``.
+
+        Args:
+            X: `batch_shape' x q x d` points; batch dims broadcast with the model's.
+            output_indices: Not supported (single output).
+            observation_noise: Ignored: the comparison noise is a property of pairs,
+                not of a single point.
+            posterior_transform: Optional BoTorch posterior transform.
+
+        Returns:
+            A ``GPyTorchPosterior`` of shape `broadcast(batch_shape', batch_shape) x q x 1`.
+        """
+        if output_indices is not None and list(output_indices) != [0]:
+            raise UnsupportedError("PreferenceGP has one output; output_indices must be None")
+        X = validate_points(X, "X")
+        if X.shape[-1] != self._datapoints.shape[-1]:
+            raise InputDataError(
+                f"X must be `... x q x {self._datapoints.shape[-1]}`, got {tuple(X.shape)}"
+            )
+        mvn = self.forward(X)
+        post = GPyTorchPosterior(mvn)
+        return post if posterior_transform is None else posterior_transform(post)
+
+    # ------------------------------------------------------------- conditioning
+    def condition_on_observations(self, X: Tensor, Y: Tensor, **kwargs: Any) -> PreferenceGP:
+        r"""A new model with ``X`` appended and comparisons ``Y`` among them added.
+
+        Follows BoTorch's ``PairwiseGP``: ``Y`` holds long comparisons with indices
+        into ``X``; they are shifted by ``n``. A leading ``num_fantasies`` dim in
+        ``Y`` gives a batched model. The new model shares hyperparameters (a deep
+        copy), is warm-started from this model's mode (new points start at the
+        current posterior mean), and this model is left untouched.
+
+        Args:
+            X: `batch_shape x q x d` new points.
+            Y: `[num_fantasies x] batch_shape x m' x 2` long comparisons into ``X``.
+
+        Raises:
+            UnsupportedError: If ``Y`` is not an integer comparison tensor.
+        """
+        if Y.is_floating_point() or Y.shape[-1] != 2:
+            raise UnsupportedError(
+                "PreferenceGP.condition_on_observations expects `... x m x 2` long "
+                f"comparison indices into X, got {Y.dtype} of shape {tuple(Y.shape)}"
+            )
+        weights = kwargs.get("weights")
+        kinds = kwargs.get("kinds")
+        n = self._datapoints.shape[-2]
+        batch = torch.broadcast_shapes(Y.shape[:-2], X.shape[:-2], self.batch_shape)
+        X_all = torch.cat(
+            [
+                self._datapoints.expand(*batch, *self._datapoints.shape[-2:]),
+                X.to(self._datapoints).expand(*batch, *X.shape[-2:]),
+            ],
+            dim=-2,
+        )  # batch x (n + q) x d
+        m_new = Y.shape[-2]
+        ones = torch.ones(*batch, m_new, dtype=self._weights.dtype, device=Y.device)
+        comps = torch.cat(
+            [self._comparisons.expand(*batch, -1, 2), (Y.long() + n).expand(*batch, m_new, 2)],
+            dim=-2,
+        )  # batch x (m + m') x 2
+        w = torch.cat(
+            [self._weights.expand(*batch, -1), ones if weights is None else weights.expand_as(ones)],
+            dim=-1,
+        )
+        k = torch.cat(
+            [
+                self._kinds.expand(*batch, -1),
+                torch.zeros_like(ones, dtype=torch.long) if kinds is None else kinds.expand(*batch, m_new),
+            ],
+            dim=-1,
+        )
+        new = self.__class__(
+            X_all,
+            comps,
+            weights=w,
+            kinds=k,
+            likelihood=self._copy(self.likelihood),
+            covar_module=self._copy(self.covar_module),
+            nugget=self.nugget,
+            input_transform=self._copy(getattr(self, "input_transform", None)),
+            newton_tol=self.newton_tol,
+            max_newton_iter=self.max_newton_iter,
+        )
+        if self._state is not None or self._warm_beta is not None:
+            beta = self.laplace_state().beta.expand(*batch, -1)
+            new._warm_beta = torch.cat([beta, torch.zeros_like(ones)], dim=-1)
+        new.train(self.training)
+        return new
+
+    @staticmethod
+    def _copy(module: Any) -> Any:
+        import copy
+
+        return None if module is None else copy.deepcopy(module)
+
+    def transform_inputs(self, X: Tensor, input_transform: Any = None) -> Tensor:
+        """Identity: PreferenceGP applies its input transform inside ``posterior``."""
+        return X
+
+    def fantasize(self, X: Tensor, sampler: Any, observation_noise: Any = None, **kwargs: Any) -> PreferenceGP:
+        """Fantasy model from a BoTorch pairwise sampler (e.g. ``PairwiseSobolQMCNormalSampler``).
+
+        Only pairwise samplers (which return comparisons) are supported.
+        """
+        from botorch.sampling.pairwise_samplers import PairwiseMCSampler
+
+        if not isinstance(sampler, PairwiseMCSampler):
+            raise BotorchUnsupportedError(
+                "PreferenceGP.fantasize needs a pairwise sampler such as "
+                "PairwiseSobolQMCNormalSampler (it must return comparisons)"
+            )
+        return super().fantasize(X, sampler, observation_noise=None, **kwargs)
