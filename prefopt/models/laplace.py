@@ -239,17 +239,16 @@ def find_mode(
     if init is not None:
         beta = beta + init.detach().to(M)
     converged = m == 0
-    num_iter = 0
+    num_iter = num_flat = 0
     with torch.no_grad():
         psi, _ = _objective(M, beta, likelihood, weights)
-        for num_iter in range(1, max_iter + 1):  # noqa: B007
+        for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
             beta_new, resid, _ = newton_step(M, beta, likelihood, weights)
-            scale = 1.0 + beta.abs().amax(-1)
-            done = resid.abs().amax(-1) <= tol * scale  # batch
+            step = beta_new - beta
+            done = resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))  # batch
             if bool(done.all()):
                 converged = True
                 break
-            step = beta_new - beta
             t = torch.ones_like(psi)
             accepted = done.clone()
             cand, psi_cand = beta, psi
@@ -263,10 +262,12 @@ def find_mode(
                 if bool(accepted.all()):
                     break
                 t = torch.where(accepted, t, 0.5 * t)
-            stalled = not bool((cand != beta).any())
+            gain = psi_cand - psi
             beta, psi = cand, psi_cand
-            if stalled:
-                # No step improves Psi in floating point: we are at the mode.
+            # At the floating-point resolution of Psi, steps stop paying: the mode.
+            flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
+            num_flat = num_flat + 1 if flat else 0
+            if num_flat >= 3:
                 converged = True
                 break
         if not converged:

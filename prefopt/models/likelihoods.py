@@ -6,8 +6,8 @@ An observation is a row :math:`a_k` over the latent values :math:`f` (for a pair
 
 - :class:`ProbitLikelihood`: :math:`g = \Phi`, :math:`s = \sqrt{2}\,c` (the
   Chu-Ghahramani / CoSpar convention of two independent :math:`N(0, c^2)`
-  noises); ``sqrt2=False`` gives :math:`s = c` (BoTorch's ``PairwiseGP`` is
-  ``sqrt2=False, noise=1``).
+  noises; BoTorch's ``PairwiseGP`` link is ``ProbitLikelihood(noise=1)``);
+  ``sqrt2=False`` gives :math:`s = c` (POLAR's 'gaussian' link).
 - :class:`LogisticLikelihood`: :math:`g = \sigma`, :math:`s = c` (LineCoSpar, DPS).
 
 The noise :math:`c` is a fixed buffer per :class:`~prefopt.data.ComparisonKind`,

@@ -34,6 +34,7 @@ from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.models import GP
 from gpytorch.priors import GammaPrior
+from linear_operator import to_linear_operator
 from torch import Tensor
 
 from prefopt.data import check_weights_and_kinds, validate_comparisons, validate_points
@@ -50,7 +51,7 @@ def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> Sc
     Inputs are expected on (roughly) the unit cube (use a ``Normalize`` input
     transform otherwise). Lengthscale prior Gamma(2.4, 2.7) (as BoTorch's
     ``PairwiseGP``), outputscale prior Gamma(2, 0.2) (mean 10): with probit
-    noise :math:`s = 1` this keeps nearly noise-free data from driving the
+    noise (BoTorch's link) this keeps nearly noise-free data from driving the
     latent scale to infinity, where it is identified only by the prior.
     """
     base = RBFKernel(
@@ -101,8 +102,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             weights: `batch_shape x m` log-likelihood weights (default 1; 0 = padding).
             kinds: `batch_shape x m` :class:`~prefopt.data.ComparisonKind` values
                 (default all preferences).
-            likelihood: Comparison likelihood (default probit with
-                :math:`s = \sqrt 2 c = 1`, i.e. BoTorch's ``PairwiseGP`` link).
+            likelihood: Comparison likelihood (default probit with unit noise,
+                :math:`\Phi((f_w - f_l) / \sqrt 2)`: BoTorch's ``PairwiseGP`` link).
             covar_module: Kernel of the latent utility (default
                 :func:`default_covar_module`).
             nugget: Constant variance :math:`\sigma_n^2 \ge 0` added where two
@@ -133,7 +134,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._weights = weights.to(datapoints).expand(*batch_shape, m)
         self._kinds = kinds.long().expand(*batch_shape, m)
         check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
-        self.likelihood = (likelihood or ProbitLikelihood(noise=2**-0.5)).to(datapoints)
+        self.likelihood = (likelihood or ProbitLikelihood(noise=1.0)).to(datapoints)
         d = datapoints.shape[-1]
         self.covar_module = (covar_module or default_covar_module(d)).to(datapoints)
         self.nugget = float(nugget)
@@ -282,7 +283,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         obs = self._observations()
         cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
         mean, cov = laplace.posterior_moments(state, cross, self.prior_covariance(Xt, Xt))
-        return MultivariateNormal(mean, cov)
+        # lazy covariance: no Cholesky unless someone samples (then with jitter)
+        return MultivariateNormal(mean, to_linear_operator(cov))
 
     def posterior(
         self,

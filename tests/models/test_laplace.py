@@ -1,0 +1,167 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from prefopt.models import laplace
+from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
+
+
+def _problem(n=25, m=30, d=2, ls=0.2, var=1.0, nugget=1e-6, seed=0, batch=()):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(*batch, n, d, generator=g, dtype=torch.float64)
+    K = var * torch.exp(-0.5 * torch.cdist(X, X) ** 2 / ls**2)
+    K = K + nugget * torch.eye(n, dtype=torch.float64)
+    first = torch.randint(0, n, (*batch, m), generator=g)
+    offset = torch.randint(1, n, (*batch, m), generator=g)
+    comps = torch.stack([first, (first + offset) % n], dim=-1)
+    return K, comps
+
+
+def _dense_A(comps, n, scale):
+    m = comps.shape[-2]
+    A = torch.zeros(*comps.shape[:-1], n, dtype=torch.float64)
+    A.scatter_(-1, comps[..., :1], 1.0)
+    A.scatter_add_(
+        -1, comps[..., 1:], -torch.ones(*comps.shape[:-1], 1, dtype=torch.float64)
+    )
+    assert A.shape[-2] == m
+    return A / scale.unsqueeze(-1)
+
+
+def _dense_solution(K, A, lik, w):
+    """Independent dense computation: Newton in f-space with explicit K^-1."""
+    n = K.shape[-1]
+    f = torch.zeros(n, dtype=torch.float64)
+    Kinv = torch.linalg.inv(K)
+    for _ in range(200):
+        _, g1, g2 = lik.link_terms(A @ f)
+        grad = -Kinv @ f + A.T @ (w * g1)
+        H = Kinv + A.T @ torch.diag(w * g2) @ A
+        f = f + torch.linalg.solve(H, grad)
+        if grad.abs().max() < 1e-13:
+            break
+    _, _, g2 = lik.link_terms(A @ f)
+    cov = torch.linalg.inv(Kinv + A.T @ torch.diag(w * g2) @ A)
+    return f, cov
+
+
+@pytest.mark.parametrize(
+    "lik", [ProbitLikelihood(noise=0.5), LogisticLikelihood(noise=0.3)]
+)
+def test_mode_and_moments_match_dense_newton(lik):
+    K, comps = _problem()
+    n, m = K.shape[-1], comps.shape[-2]
+    scale = lik.scale(torch.zeros(m, dtype=torch.long))
+    w = torch.ones(m, dtype=torch.float64)
+    obs = laplace.PairObservations(comps, scale)
+    state = laplace.find_mode(obs.gram(K), lik, w)
+    mean, cov = laplace.posterior_moments(state, obs.cross(K), K)
+    f_ref, cov_ref = _dense_solution(K, _dense_A(comps, n, scale), lik, w)
+    assert state.converged
+    assert torch.allclose(mean, f_ref, atol=1e-9, rtol=1e-8)
+    assert torch.allclose(cov, cov_ref, atol=1e-9, rtol=1e-7)
+
+
+def test_gradient_of_log_posterior_at_mode_is_tiny():
+    K, comps = _problem(n=40, m=60)
+    lik = ProbitLikelihood(noise=0.1)
+    m = comps.shape[-2]
+    scale = lik.scale(torch.zeros(m, dtype=torch.long))
+    w = torch.ones(m, dtype=torch.float64)
+    obs = laplace.PairObservations(comps, scale)
+    state = laplace.find_mode(obs.gram(K), lik, w)
+    f_hat, _ = laplace.posterior_moments(state, obs.cross(K), K)
+    A = _dense_A(comps, K.shape[-1], scale)
+    grad = -torch.linalg.solve(K, f_hat) + A.T @ (w * lik.link_terms(A @ f_hat)[1])
+    assert grad.abs().max() < 1e-8
+
+
+def test_dense_and_pair_observations_agree():
+    K, comps = _problem()
+    lik = LogisticLikelihood(noise=0.2)
+    m = comps.shape[-2]
+    scale = lik.scale(torch.zeros(m, dtype=torch.long))
+    w = torch.ones(m, dtype=torch.float64)
+    pair = laplace.PairObservations(comps, scale)
+    dense = laplace.DenseObservations(
+        _dense_A(comps, K.shape[-1], torch.ones(m, dtype=torch.float64)), scale
+    )
+    assert torch.allclose(pair.gram(K), dense.gram(K), atol=1e-12)
+    f = torch.randn(
+        K.shape[-1], dtype=torch.float64, generator=torch.Generator().manual_seed(1)
+    )
+    assert torch.allclose(pair.apply(f), dense.apply(f), atol=1e-12)
+    s1 = laplace.find_mode(pair.gram(K), lik, w)
+    s2 = laplace.find_mode(dense.gram(K), lik, w)
+    assert torch.allclose(s1.beta, s2.beta, atol=1e-10)
+
+
+def test_batch_equals_loop_and_padding_is_inert():
+    K, comps = _problem(batch=(3,), m=20)
+    lik = ProbitLikelihood(noise=0.3)
+    w = torch.ones(3, 20, dtype=torch.float64)
+    w[1, 15:] = 0.0  # padding rows in run 1
+    scale = lik.scale(torch.zeros(3, 20, dtype=torch.long))
+    obs = laplace.PairObservations(comps, scale)
+    state = laplace.find_mode(obs.gram(K), lik, w)
+    mean, cov = laplace.posterior_moments(state, obs.cross(K), K)
+    for b in range(3):
+        keep = w[b] > 0
+        ob = laplace.PairObservations(comps[b, keep], scale[b, keep])
+        sb = laplace.find_mode(ob.gram(K[b]), lik, w[b, keep])
+        mb, cb = laplace.posterior_moments(sb, ob.cross(K[b]), K[b])
+        assert torch.allclose(mean[b], mb, atol=1e-10)
+        assert torch.allclose(cov[b], cb, atol=1e-10)
+    ev = laplace.log_evidence(obs.gram(K), state, lik, w)
+    assert ev.shape == (3,) and torch.isfinite(ev).all()
+
+
+@pytest.mark.parametrize("ls", [1e-3, 1e-1, 1e1, 1e3])
+@pytest.mark.parametrize("noise", [1e-4, 1e-2, 1.0, 10.0])
+@pytest.mark.parametrize("link", [ProbitLikelihood, LogisticLikelihood])
+def test_newton_converges_over_extreme_hyperparameters(ls, noise, link):
+    K, comps = _problem(n=30, m=45, ls=ls, nugget=1e-8)
+    lik = link(noise=noise)
+    m = comps.shape[-2]
+    w = torch.ones(m, dtype=torch.float64)
+    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(m, dtype=torch.long)))
+    M = obs.gram(K)
+    state = laplace.find_mode(M, lik, w)
+    mean, cov = laplace.posterior_moments(state, obs.cross(K), K)
+    assert state.converged
+    assert torch.isfinite(mean).all() and torch.isfinite(cov).all()
+    resid = w * lik.link_terms(state.z)[1] - state.beta
+    assert resid.abs().max() <= 1e-6 * (1 + state.beta.abs().max())
+    assert torch.isfinite(laplace.log_evidence(M, state, lik, w)).all()
+
+
+def test_newton_converges_with_1000_duplicated_points():
+    g = torch.Generator().manual_seed(3)
+    base = torch.rand(10, 2, generator=g, dtype=torch.float64)
+    X = base.repeat(100, 1)  # 1000 points, each location 100 times
+    K = torch.exp(-0.5 * torch.cdist(X, X) ** 2 / 0.3**2)  # singular without a nugget
+    first = torch.randint(0, 1000, (400,), generator=g)
+    comps = torch.stack(
+        [first, (first + 1 + torch.randint(0, 998, (400,), generator=g)) % 1000], -1
+    )
+    lik = ProbitLikelihood(noise=0.05)
+    w = torch.ones(400, dtype=torch.float64)
+    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(400, dtype=torch.long)))
+    state = laplace.find_mode(obs.gram(K), lik, w)
+    mean, _ = laplace.posterior_moments(state, obs.cross(K[:, :10]), K[:10, :10])
+    assert state.converged and torch.isfinite(mean).all()
+    # duplicates share one latent value
+    full, _ = laplace.posterior_moments(state, obs.cross(K), K)
+    assert torch.allclose(full.view(100, 10), full[:10].expand(100, 10), atol=1e-8)
+
+
+def test_warm_start_reaches_the_same_mode_in_fewer_steps():
+    K, comps = _problem(n=30, m=40)
+    lik = ProbitLikelihood(noise=0.05)
+    w = torch.ones(40, dtype=torch.float64)
+    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(40, dtype=torch.long)))
+    M = obs.gram(K)
+    cold = laplace.find_mode(M, lik, w)
+    warm = laplace.find_mode(M, lik, w, init=cold.beta)
+    assert warm.num_iter <= 2 and torch.allclose(warm.beta, cold.beta, atol=1e-10)

@@ -1,0 +1,75 @@
+from __future__ import annotations
+
+import torch
+from botorch.fit import fit_gpytorch_mll
+
+from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP
+
+DT = torch.float64
+
+
+def _branin_data(n, m, seed):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(n, 2, generator=g, dtype=DT)
+    x1, x2 = 15 * X[:, 0] - 5, 15 * X[:, 1]
+    branin = (x2 - 5.1 / (4 * torch.pi**2) * x1**2 + 5 / torch.pi * x1 - 6) ** 2
+    util = -(branin + 10 * (1 - 1 / (8 * torch.pi)) * torch.cos(x1) + 10) / 50
+    noisy = util + 0.1 * torch.randn(n, generator=g, dtype=DT)
+    pairs = torch.randperm(n, generator=g)[: 2 * m].view(m, 2)
+    comps = torch.where((noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1))
+    return X, comps, util
+
+
+def test_evidence_gradient_matches_finite_differences():
+    X, comps, _ = _branin_data(40, 20, 0)
+    model = PreferenceGP(X, comps)
+    params = [model.covar_module.raw_outputscale, model.covar_module.base_kernel.raw_lengthscale]
+    value = model.log_marginal_likelihood()
+    grads = torch.autograd.grad(value, params)
+    eps = 1e-6
+    for p, g in zip(params, grads):
+        flat = p.data.view(-1)
+        for i in range(flat.numel()):
+            old = flat[i].item()
+            flat[i] = old + eps
+            up = model.log_marginal_likelihood().item()
+            flat[i] = old - eps
+            down = model.log_marginal_likelihood().item()
+            flat[i] = old
+            fd = (up - down) / (2 * eps)
+            assert abs(fd - g.view(-1)[i].item()) < 1e-5 * max(1.0, abs(fd))
+
+
+def test_fit_is_robust_and_meaningful():
+    X, comps, util = _branin_data(200, 100, 1)
+    model = PreferenceGP(X, comps)
+    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
+    ls = model.covar_module.base_kernel.lengthscale
+    assert torch.isfinite(ls).all() and (ls > 0.05).all()
+    g = torch.Generator().manual_seed(5)
+    Xt = torch.rand(500, 2, generator=g, dtype=DT)
+    x1, x2 = 15 * Xt[:, 0] - 5, 15 * Xt[:, 1]
+    truth = -((x2 - 5.1 / (4 * torch.pi**2) * x1**2 + 5 / torch.pi * x1 - 6) ** 2 + 10 * (1 - 1 / (8 * torch.pi)) * torch.cos(x1))
+    with torch.no_grad():
+        mean = model.posterior(Xt).mean.squeeze(-1)
+    i, j = torch.randint(0, 500, (2, 2000), generator=g)
+    acc = ((mean[i] > mean[j]) == (truth[i] > truth[j])).double().mean()
+    assert acc > 0.85
+    del util
+
+
+def test_batched_fit_equals_separate_fits():
+    data = [_branin_data(30, 15, s) for s in range(3)]
+    X = torch.stack([d[0] for d in data])
+    comps = torch.stack([d[1] for d in data])
+    from prefopt.models import default_covar_module
+
+    batched = PreferenceGP(X, comps, covar_module=default_covar_module(2, torch.Size([3])))
+    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(batched), optimizer_kwargs={"options": {"maxiter": 200}})
+    for b in range(3):
+        single = PreferenceGP(X[b], comps[b])
+        fit_gpytorch_mll(LaplaceMarginalLogLikelihood(single), optimizer_kwargs={"options": {"maxiter": 200}})
+        ev_b = batched.log_marginal_likelihood()[b].item()
+        ev_s = single.log_marginal_likelihood().item()
+        # the summed objective is separable, so each batch member reaches its own optimum
+        assert abs(ev_b - ev_s) < 1e-3 * max(1.0, abs(ev_s))

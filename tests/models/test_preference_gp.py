@@ -1,0 +1,229 @@
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from botorch.acquisition.preference import (
+    AnalyticExpectedUtilityOfBestOption,
+    qExpectedUtilityOfBestOption,
+)
+from botorch.generation.sampling import MaxPosteriorSampling
+from botorch.models.pairwise_gp import PairwiseGP
+from botorch.models.transforms.input import Normalize
+from botorch.optim import optimize_acqf
+from botorch.sampling.pairwise_samplers import PairwiseSobolQMCNormalSampler
+from gpytorch.kernels import RBFKernel, ScaleKernel
+
+from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
+from prefopt.models import PreferenceGP, ProbitLikelihood
+from prefopt.models.presets import COSPAR_2D
+
+DT = torch.float64
+
+
+def _data(n, d, m, seed=0, spread=1.0, batch=()):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(*batch, n, d, generator=g, dtype=DT)
+    util = spread * torch.sin(3 * X).sum(-1)
+    first = torch.randint(0, n, (*batch, m), generator=g)
+    second = (first + torch.randint(1, n, (*batch, m), generator=g)) % n
+    pairs = torch.stack([first, second], -1)
+    uw = util.gather(-1, first)
+    ul = util.gather(-1, second)
+    comps = torch.where((uw >= ul).unsqueeze(-1), pairs, pairs.flip(-1))
+    return X, comps
+
+
+def _kernel(d, ls=0.4, scale=1.5):
+    k = ScaleKernel(RBFKernel(ard_num_dims=d)).to(DT)
+    k.base_kernel.lengthscale = ls
+    k.outputscale = scale
+    return k
+
+
+@pytest.mark.parametrize("d", [1, 2, 6])
+def test_agrees_with_botorch_pairwise_gp(d):
+    n, m = {1: (8, 12), 2: (20, 30), 6: (30, 40)}[d]
+    X, comps = _data(n, d, m, seed=d)
+    kernel = _kernel(d, ls=0.25 if d == 1 else 0.5, scale=0.5)
+    ref = PairwiseGP(X, comps, covar_module=copy.deepcopy(kernel)).eval()
+    ours = PreferenceGP(
+        X, comps, covar_module=copy.deepcopy(kernel), nugget=0.0,
+        likelihood=ProbitLikelihood(noise=1.0),
+    ).eval()
+    Xt = torch.cat([X, torch.rand(15, d, generator=torch.Generator().manual_seed(9), dtype=DT)])
+    with torch.no_grad():
+        pr, po = ref.posterior(Xt), ours.posterior(Xt)
+        assert (ref.utility.abs() < 2.5).all()  # PairwiseGP's z clamp (±3) does not bind
+        assert torch.allclose(po.mean, pr.mean, atol=1e-6)
+        assert torch.allclose(po.covariance_matrix, pr.covariance_matrix, atol=1e-6)
+
+
+def test_cospar_preset_matches_dense_grid_computation():
+    grid = torch.stack(torch.meshgrid(*[torch.linspace(0, 1, 30, dtype=DT)] * 2, indexing="ij"), -1)
+    grid = grid.reshape(900, 2)
+    g = torch.Generator().manual_seed(0)
+    visited = torch.randperm(900, generator=g)[:60]
+    f_true = torch.sin(5 * grid[:, 0]) * torch.cos(4 * grid[:, 1])
+    a = torch.randint(0, 60, (100,), generator=g)
+    b = (a + torch.randint(1, 60, (100,), generator=g)) % 60
+    pairs = torch.stack([a, b], -1)
+    comps = torch.where((f_true[visited[a]] > f_true[visited[b]]).unsqueeze(-1), pairs, pairs.flip(-1))
+    model = COSPAR_2D.make_model(grid[visited], comps)
+    with torch.no_grad():
+        post = model.posterior(grid)
+        mean, cov = post.mean.squeeze(-1), post.covariance_matrix
+    # independent dense computation over all 900 grid points (the reference model)
+    K = 1e-4 * torch.exp(-0.5 * torch.cdist(grid, grid) ** 2 / 0.15**2) + 1e-5 * torch.eye(900, dtype=DT)
+    Kinv = torch.linalg.inv(K)
+    A = torch.zeros(100, 900, dtype=DT)
+    A[torch.arange(100), visited[comps[:, 0]]] = 1.0
+    A[torch.arange(100), visited[comps[:, 1]]] -= 1.0
+    A = A / (2**0.5 * 0.01)
+    lik = ProbitLikelihood()
+    f = torch.zeros(900, dtype=DT)
+    for _ in range(50):
+        _, g1, g2 = lik.link_terms(A @ f)
+        grad = -Kinv @ f + A.T @ g1
+        f = f + torch.linalg.solve(Kinv + A.T @ torch.diag(g2) @ A, grad)
+    cov_ref = torch.linalg.inv(Kinv + A.T @ torch.diag(lik.link_terms(A @ f)[2]) @ A)
+    assert grad.abs().max() < 1e-8
+    assert torch.allclose(mean, f, atol=1e-6 * 1e-2)  # values are O(1e-2)
+    assert torch.allclose(cov, cov_ref, atol=1e-6 * 1e-4)  # variances are O(1e-4)
+    rel = (mean - f).abs().max() / f.abs().max()
+    assert rel < 1e-6
+
+
+def test_batch_equals_loop_with_padding():
+    X, comps = _data(15, 2, 20, batch=(3,))
+    w = torch.ones(3, 20, dtype=DT)
+    w[2, 12:] = 0.0
+    comps[2, 12:] = torch.tensor([0, 0])  # padding rows may be self-pairs
+    model = PreferenceGP(X, comps, weights=w, covar_module=_kernel(2)).eval()
+    Xt = torch.rand(3, 7, 2, dtype=DT, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        post = model.posterior(Xt)
+        assert post.mean.shape == (3, 7, 1)
+        for b in range(3):
+            keep = w[b] > 0
+            single = PreferenceGP(X[b], comps[b, keep], covar_module=_kernel(2)).eval()
+            ps = single.posterior(Xt[b])
+            assert torch.allclose(post.mean[b], ps.mean, atol=1e-9)
+            assert torch.allclose(post.covariance_matrix[b], ps.covariance_matrix, atol=1e-9)
+
+
+def test_posterior_broadcasts_t_batches():
+    X, comps = _data(12, 2, 15)
+    model = PreferenceGP(X, comps).eval()
+    with torch.no_grad():
+        post = model.posterior(torch.rand(4, 5, 2, dtype=DT))
+    assert post.mean.shape == (4, 5, 1)
+    assert torch.isfinite(post.variance).all() and (post.variance > 0).all()
+
+
+def test_condition_on_observations_is_a_new_warm_started_model():
+    X, comps = _data(12, 2, 15)
+    model = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
+    Xt = torch.rand(6, 2, dtype=DT, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        before = model.posterior(Xt).mean.clone()
+    X_new = torch.rand(3, 2, dtype=DT, generator=torch.Generator().manual_seed(3))
+    Y_new = torch.tensor([[0, 1], [2, 1]])
+    cond = model.condition_on_observations(X_new, Y_new)
+    assert cond is not model and model.comparisons.shape == (15, 2)
+    with torch.no_grad():
+        assert torch.equal(model.posterior(Xt).mean, before)
+        full = PreferenceGP(torch.cat([X, X_new]), torch.cat([comps, Y_new + 12]), covar_module=_kernel(2)).eval()
+        assert torch.allclose(cond.posterior(Xt).mean, full.posterior(Xt).mean, atol=1e-9)
+    assert cond.laplace_state().num_iter <= full.laplace_state().num_iter
+    with pytest.raises(UnsupportedError, match="long"):
+        model.condition_on_observations(X_new, torch.rand(3, 1, dtype=DT))
+
+
+def test_fantasize_with_pairwise_sampler():
+    X, comps = _data(10, 2, 12)
+    model = PreferenceGP(X, comps).eval()
+    sampler = PairwiseSobolQMCNormalSampler(sample_shape=torch.Size([4]), seed=0)
+    fant = model.fantasize(torch.rand(3, 2, dtype=DT), sampler)
+    assert fant.batch_shape == (4,)
+    with torch.no_grad():
+        assert fant.posterior(torch.rand(5, 2, dtype=DT)).mean.shape == (4, 5, 1)
+
+
+def test_botorch_acquisitions_run():
+    X, comps = _data(20, 2, 25)
+    model = PreferenceGP(X, comps).eval()
+    eubo = AnalyticExpectedUtilityOfBestOption(pref_model=model)
+    vals = eubo(torch.rand(8, 2, 2, dtype=DT))
+    assert vals.shape == (8,) and torch.isfinite(vals).all()
+    qeubo = qExpectedUtilityOfBestOption(pref_model=model)
+    assert torch.isfinite(qeubo(torch.rand(4, 3, 2, dtype=DT))).all()
+    bounds = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=DT)
+    cand, val = optimize_acqf(eubo, bounds=bounds, q=2, num_restarts=2, raw_samples=16)
+    assert cand.shape == (2, 2) and torch.isfinite(val)
+    mps = MaxPosteriorSampling(model=model, replacement=True)
+    pts = mps(torch.rand(50, 2, dtype=DT), num_samples=3)
+    assert pts.shape == (3, 2)
+
+
+def test_input_transform_normalize_equals_unit_inputs():
+    X, comps = _data(15, 2, 20)
+    lo, hi = torch.tensor([2.0, -5.0], dtype=DT), torch.tensor([4.0, 5.0], dtype=DT)
+    Xs = lo + (hi - lo) * X
+    bounds = torch.stack([lo, hi])
+    a = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
+    b = PreferenceGP(Xs, comps, covar_module=_kernel(2), input_transform=Normalize(2, bounds=bounds)).eval()
+    Xt = torch.rand(6, 2, dtype=DT)
+    with torch.no_grad():
+        assert torch.allclose(a.posterior(Xt).mean, b.posterior(lo + (hi - lo) * Xt).mean, atol=1e-10)
+
+
+def test_posterior_is_differentiable_in_X():
+    X, comps = _data(12, 2, 15)
+    model = PreferenceGP(X, comps).eval()
+    Xt = torch.rand(4, 2, dtype=DT, requires_grad=True)
+    model.posterior(Xt).mean.sum().backward()
+    assert Xt.grad is not None and torch.isfinite(Xt.grad).all()
+
+
+def test_no_comparisons_gives_the_prior():
+    X = torch.rand(3, 2, dtype=DT)
+    model = PreferenceGP(X, torch.zeros(0, 2, dtype=torch.long), covar_module=_kernel(2)).eval()
+    with torch.no_grad():
+        post = model.posterior(X)
+    assert torch.allclose(post.mean, torch.zeros(3, 1, dtype=DT))
+    assert torch.allclose(post.variance.squeeze(-1), torch.full((3,), 1.5 + 1e-6, dtype=DT))
+
+
+@pytest.mark.parametrize(
+    ("X", "comps", "match"),
+    [
+        (torch.tensor([[0.1], [float("nan")]], dtype=DT), torch.tensor([[0, 1]]), "NaN"),
+        (torch.tensor([[0.1], [float("inf")]], dtype=DT), torch.tensor([[0, 1]]), "NaN or inf"),
+        (torch.rand(3, dtype=DT), torch.tensor([[0, 1]]), "batch_shape x n x d"),
+        (torch.zeros(0, 2, dtype=DT), torch.zeros(0, 2, dtype=torch.long), "at least 1"),
+        (torch.rand(3, 1, dtype=DT), torch.tensor([[0, 3]]), r"\[0, 3\)"),
+        (torch.rand(3, 1, dtype=DT), torch.tensor([[-1, 0]]), r"\[0, 3\)"),
+        (torch.rand(3, 1, dtype=DT), torch.tensor([[1, 1]]), "itself"),
+        (torch.rand(3, 1, dtype=DT), torch.tensor([[0.0, 1.0]]), "long"),
+        (torch.rand(3, 1, dtype=DT), torch.tensor([[0, 1, 2]]), "m x 2"),
+        (torch.tensor([[0, 1]]), torch.tensor([[0, 1]]), "floating"),
+    ],
+)
+def test_bad_input_raises(X, comps, match):
+    with pytest.raises(InputDataError, match=match):
+        PreferenceGP(X, comps)
+
+
+def test_bad_posterior_input_raises():
+    model = PreferenceGP(torch.rand(4, 2, dtype=DT), torch.tensor([[0, 1]])).eval()
+    with pytest.raises(InputDataError, match="x 2"):
+        model.posterior(torch.rand(3, 3, dtype=DT))
+    with pytest.raises(InputDataError, match="NaN"):
+        model.posterior(torch.tensor([[0.0, float("nan")]], dtype=DT))
+
+
+def test_float32_warns():
+    with pytest.warns(InputDataWarning, match="float32"):
+        PreferenceGP(torch.rand(4, 2), torch.tensor([[0, 1]]))
