@@ -73,8 +73,24 @@ class PairObservations:
         self.losers = comparisons[..., 1]  # batch_shape x m
         self.inv_scale = 1.0 / scale  # batch_shape x m
 
+    def remap(self, index: Tensor) -> PairObservations:
+        """The same observations with item ``i`` renamed ``index[..., i]``.
+
+        Args:
+            index: `batch_shape x n` long, e.g. each datapoint's row in a candidate set.
+        """
+        out = PairObservations.__new__(PairObservations)
+        w, idx = _bcast(self.winners, index, core=(1, 1))
+        out.winners = idx.gather(-1, w)
+        out.losers = idx.gather(-1, _bcast(self.losers, index, core=(1, 1))[0])
+        out.inv_scale = self.inv_scale
+        return out
+
     def cross(self, K_nq: Tensor) -> Tensor:
         r"""Rows of :math:`\tilde A K(X, X_*)`: `batch x n x q` -> `batch x m x q`."""
+        if K_nq.dim() == 2:  # shared K: plain row indexing (fast path)
+            diff = K_nq[self.winners] - K_nq[self.losers]  # batch x m x q
+            return diff * self.inv_scale.unsqueeze(-1)
         w, K_b = _bcast(self.winners, K_nq, core=(1, 2))
         l, _ = _bcast(self.losers, K_nq, core=(1, 2))
         q = K_b.shape[-1]
@@ -83,14 +99,24 @@ class PairObservations:
         diff = K_b.gather(-2, idx_w) - K_b.gather(-2, idx_l)  # batch x m x q
         return diff * self.inv_scale.unsqueeze(-1)
 
-    def gram(self, K: Tensor) -> Tensor:
-        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`."""
-        C = self.cross(K)  # batch x m x n
-        return self.cross(C.transpose(-1, -2))  # batch x m x m
+    def gram(self, K: Tensor, cross: Tensor | None = None) -> Tensor:
+        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`.
+
+        ``cross`` may pass a precomputed ``self.cross(K)``.
+        """
+        C = self.cross(K) if cross is None else cross  # batch x m x n
+        w, C = _bcast(self.winners, C, core=(1, 2))
+        l, _ = _bcast(self.losers, C, core=(1, 2))
+        m = w.shape[-1]
+        Cw = C.gather(-1, w.unsqueeze(-2).expand(*w.shape[:-1], m, m))  # batch x m x m
+        Cl = C.gather(-1, l.unsqueeze(-2).expand(*l.shape[:-1], m, m))  # batch x m x m
+        return (Cw - Cl) * self.inv_scale.unsqueeze(-2)
 
     def apply(self, f: Tensor) -> Tensor:
         r""":math:`\tilde A f`: `batch x n` -> `batch x m`."""
-        return self.cross(f.unsqueeze(-1)).squeeze(-1)
+        w, f_b = _bcast(self.winners, f, core=(1, 1))
+        l, _ = _bcast(self.losers, f, core=(1, 1))
+        return (f_b.gather(-1, w) - f_b.gather(-1, l)) * self.inv_scale
 
 
 class DenseObservations:
@@ -242,13 +268,15 @@ def find_mode(
     num_iter = num_flat = 0
     with torch.no_grad():
         psi, _ = _objective(M, beta, likelihood, weights)
+        L = None
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
-            beta_new, resid, _ = newton_step(M, beta, likelihood, weights)
+            beta_new, resid, L = newton_step(M, beta, likelihood, weights)
             step = beta_new - beta
             done = resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))  # batch
             if bool(done.all()):
-                converged = True
+                converged = True  # L is the factor at beta, the mode
                 break
+            L = None
             t = torch.ones_like(psi)
             accepted = done.clone()
             cand, psi_cand = beta, psi
@@ -279,7 +307,8 @@ def find_mode(
             )
         z = (M @ beta.unsqueeze(-1)).squeeze(-1)
         sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
-        L = _cholesky_B(M, sqrt_lam)
+        if L is None:
+            L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged)
 
 

@@ -65,6 +65,14 @@ def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> Sc
     return kernel.to(torch.float64)
 
 
+def _to(module: Any, like: Tensor) -> Any:
+    """``module.to(like)`` unless its floating tensors already match (cheap check)."""
+    for t in (*module.parameters(), *module.buffers()):
+        if t.is_floating_point() and (t.dtype != like.dtype or t.device != like.device):
+            return module.to(like)
+    return module
+
+
 class PreferenceGP(Model, GP, FantasizeMixin):
     r"""Laplace preference GP over ``batch_shape`` independent problems.
 
@@ -93,6 +101,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         input_transform: InputTransform | None = None,
         newton_tol: float = 1e-10,
         max_newton_iter: int = 100,
+        candidate_prior: Any = None,
+        candidate_index: Tensor | None = None,
+        warm_start: Tensor | None = None,
     ) -> None:
         r"""Create the model.
 
@@ -113,6 +124,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             newton_tol: Tolerance of the Newton solver (see
                 :func:`~prefopt.models.laplace.find_mode`).
             max_newton_iter: Newton iteration limit.
+            candidate_prior: A :class:`~prefopt.models.sampling.CandidatePrior` of
+                this kernel on a fixed candidate set containing every datapoint
+                (e.g. CoSpar's grid); prior covariances are then read from it
+                instead of evaluating the kernel.
+            candidate_index: `batch_shape x n` indices of the datapoints in
+                ``candidate_prior.candidates`` (located by exact match if omitted).
+            warm_start: `batch_shape x m` dual variable to start Newton from
+                (see :mod:`prefopt.models.laplace`).
         """
         super().__init__()
         datapoints = validate_points(datapoints)
@@ -134,9 +153,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._weights = weights.to(datapoints).expand(*batch_shape, m)
         self._kinds = kinds.long().expand(*batch_shape, m)
         check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
-        self.likelihood = (likelihood or ProbitLikelihood(noise=1.0)).to(datapoints)
+        self.likelihood = _to(likelihood or ProbitLikelihood(noise=1.0), datapoints)
         d = datapoints.shape[-1]
-        self.covar_module = (covar_module or default_covar_module(d)).to(datapoints)
+        self.covar_module = _to(covar_module or default_covar_module(d), datapoints)
         self.nugget = float(nugget)
         if input_transform is not None:
             input_transform.to(datapoints)
@@ -148,8 +167,35 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self.max_newton_iter = max_newton_iter
         self._cache_key: tuple | None = None
         self._state: laplace.LaplaceState | None = None
-        self._warm_beta: Tensor | None = None
-        self.to(datapoints)
+        self._warm_beta: Tensor | None = warm_start
+        self._candidate_prior = None
+        self._candidate_index: Tensor | None = None
+        self._cross_cache: Tensor | None = None
+        if candidate_prior is not None:
+            self.attach_candidate_prior(candidate_prior, candidate_index)
+
+    def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
+        """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
+
+        Raises:
+            InputDataError: If a datapoint is not among the prior's candidates or
+                the prior was computed for other hyperparameters.
+        """
+        from prefopt.models.sampling import locate
+
+        if not prior.matches_hyperparameters(self):
+            raise InputDataError("candidate_prior was computed for other hyperparameters")
+        if index is None:
+            index = locate(self._datapoints, prior.candidates)
+        index = index.expand(self.batch_shape + index.shape[-1:])
+        if index.shape[-1] != self._datapoints.shape[-2] or bool((index < 0).any()):
+            raise InputDataError(
+                "candidate_index must give, for every datapoint, its row in the "
+                f"candidate set; got shape {tuple(index.shape)} for "
+                f"{self._datapoints.shape[-2]} datapoints"
+            )
+        self._candidate_prior, self._candidate_index = prior, index
+        self._cross_cache = None
 
     # ----------------------------------------------------------------- data API
     @property
@@ -226,9 +272,22 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
     def _gram(self) -> tuple[Tensor, Tensor, laplace.PairObservations]:
         X = self._transform(self._datapoints)
-        K = self.prior_covariance(X, X)  # batch x n x n
         obs = self._observations()
+        if self._candidate_index is not None and not torch.is_grad_enabled():
+            # M from the cached candidate covariance: A K(X, X*) rows, then columns
+            obs_c = obs.remap(self._candidate_index)
+            return X, obs_c.gram(None, cross=self.candidate_cross()), obs  # type: ignore[arg-type]
+        K = self.prior_covariance(X, X)  # batch x n x n
         return X, obs.gram(K), obs
+
+    def candidate_cross(self) -> Tensor:
+        r""":math:`\tilde A K(X, X_*)` on the attached candidate set (`batch x m x N`)."""
+        if self._candidate_index is None:
+            raise InputDataError("no candidate prior is attached to this model")
+        if self._cross_cache is None:
+            obs_c = self._observations().remap(self._candidate_index)
+            self._cross_cache = obs_c.cross(self._candidate_prior.covariance)
+        return self._cross_cache
 
     def _key(self) -> tuple:
         tensors = [*self.parameters(), *self.buffers()]
@@ -272,6 +331,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._comparisons = fn(self._comparisons)
         self._kinds = fn(self._kinds)
         self._state, self._cache_key, self._warm_beta = None, None, None
+        self._candidate_prior, self._candidate_index = None, None
+        self._cross_cache = None
         return self
 
     # -------------------------------------------------------------- prediction

@@ -1,0 +1,200 @@
+r"""Joint posterior samples on a discrete candidate set, fast when the set is fixed.
+
+For the Laplace posterior of :class:`~prefopt.models.preference_gp.PreferenceGP`
+a joint sample on candidates :math:`X_*` is drawn pathwise (Matheron's rule):
+the Laplace posterior is the exact posterior of the Gaussian pseudo-observations
+:math:`y = \tilde A f + \varepsilon`, :math:`\varepsilon \sim N(0, \Lambda^{-1})`, so
+
+.. math::
+    f_*^{\text{post}} = \mu_* + f_*^{\text{prior}}
+    - C^\top \Lambda^{1/2} B^{-1} \bigl(\Lambda^{1/2} \tilde A f^{\text{prior}} + \xi\bigr),
+    \qquad \xi \sim N(0, I_m),
+
+with :math:`C = \tilde A K(X, X_*)`. The prior draw needs a factor of
+:math:`K(X_*, X_*)`, which :class:`CandidatePrior` computes once and reuses while
+the candidates and hyperparameters stay fixed (CoSpar's grid): an iteration then
+costs one ``N x N`` by ``N x s`` product and ``m x m`` triangular solves instead
+of an ``N x N`` Cholesky. When some datapoints are not candidates, they are
+appended to the prior draw.
+
+For any other BoTorch model, :func:`joint_samples` draws
+``posterior.rsample_from_base_samples`` with base samples from the caller's
+generator (for the linear models these are weight draws).
+
+.. [Wilson2020pathwise] J. Wilson et al. Efficiently sampling functions from
+   Gaussian process posteriors. ICML 2020.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from botorch.models.model import Model
+from torch import Tensor
+
+from prefopt.exceptions import InputDataError
+from prefopt.models.preference_gp import PreferenceGP
+
+__all__ = ["CandidatePrior", "joint_samples", "locate"]
+
+
+@dataclass
+class CandidatePrior:
+    r"""A cached prior factor on a fixed candidate set.
+
+    Attributes:
+        candidates: `N x d` (untransformed) candidate points.
+        covariance: `batch x N x N` prior covariance of the model's kernel there.
+        root: `batch x N x N` lower Cholesky factor of ``covariance``.
+        key: The model hyperparameter key the factor was computed for.
+    """
+
+    candidates: Tensor
+    covariance: Tensor
+    root: Tensor
+    key: tuple
+
+    @classmethod
+    def compute(cls, model: PreferenceGP, candidates: Tensor) -> CandidatePrior:
+        """Factor the prior of ``model`` on ``candidates`` (`N x d`)."""
+        with torch.no_grad():
+            Xc = model._transform(candidates)
+            K = model.prior_covariance(Xc, Xc)  # batch x N x N
+            root = _psd_cholesky(K)
+        return cls(candidates, K, root, _hyper_key(model))
+
+    def matches(self, model: PreferenceGP, candidates: Tensor) -> bool:
+        """Whether this factor is valid for ``model`` on ``candidates``."""
+        return (
+            self.candidates.shape == candidates.shape
+            and (self.candidates is candidates or torch.equal(self.candidates, candidates))
+            and self.matches_hyperparameters(model)
+        )
+
+    def matches_hyperparameters(self, model: PreferenceGP) -> bool:
+        """Whether this factor was computed with ``model``'s kernel values."""
+        return self.key == _hyper_key(model)
+
+
+def _hyper_key(model: PreferenceGP) -> tuple:
+    values = [p.detach().cpu() for p in model.covar_module.parameters()]
+    tf = getattr(model, "input_transform", None)
+    if tf is not None:
+        values += [b.detach().cpu() for b in tf.buffers()]
+    return tuple(tuple(v.reshape(-1).tolist()) for v in values) + (model.nugget,)
+
+
+def _psd_cholesky(K: Tensor) -> Tensor:
+    L, info = torch.linalg.cholesky_ex(K)
+    jitter = 1e-12 * K.diagonal(dim1=-2, dim2=-1).mean().clamp_min(1e-300).item()
+    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+    while bool((info > 0).any()):
+        if jitter > 1e-3 * K.diagonal(dim1=-2, dim2=-1).abs().max().item():
+            raise InputDataError("prior covariance on the candidates is not positive definite")
+        L, info = torch.linalg.cholesky_ex(K + jitter * eye)
+        jitter *= 10.0
+    return L
+
+
+def locate(datapoints: Tensor, candidates: Tensor) -> Tensor:
+    """Index of each datapoint in ``candidates`` (-1 if absent): `batch x n`."""
+    eq = (datapoints.unsqueeze(-2) == candidates.unsqueeze(-3)).all(-1)  # batch x n x N
+    found = eq.any(-1)
+    idx = eq.to(torch.int8).argmax(-1)
+    return torch.where(found, idx, torch.full_like(idx, -1))
+
+
+def joint_samples(
+    model: Model,
+    candidates: Tensor,
+    num_samples: int,
+    *,
+    generator: torch.Generator | None = None,
+    prior: CandidatePrior | None = None,
+) -> Tensor:
+    r"""Joint posterior samples of the utility on a candidate set.
+
+    Args:
+        model: A BoTorch model with one output (pathwise for :class:`PreferenceGP`).
+        candidates: `N x d` candidates shared by the model's batch, or
+            `batch_shape x N x d`.
+        num_samples: Number of joint draws ``s``.
+        generator: Source of the standard normals (default: torch's global RNG).
+        prior: A :class:`CandidatePrior` for ``candidates`` to reuse (shared `N x d`
+            candidates only); recomputed if it does not match.
+
+    Returns:
+        `num_samples x batch_shape x N` samples.
+    """
+    if num_samples < 1:
+        raise InputDataError(f"num_samples must be >= 1, got {num_samples}")
+    if isinstance(model, PreferenceGP):
+        return _pathwise(model, candidates, num_samples, generator, prior)
+    with torch.no_grad():
+        post = model.posterior(candidates)
+        base_shape = post.base_sample_shape
+        base = torch.randn(
+            num_samples, *base_shape, generator=generator, dtype=candidates.dtype
+        ).to(candidates.device)
+        samples = post.rsample_from_base_samples(torch.Size([num_samples]), base)
+    return samples.squeeze(-1)  # num_samples x batch_shape x N
+
+
+def _pathwise(
+    model: PreferenceGP,
+    candidates: Tensor,
+    s: int,
+    generator: torch.Generator | None,
+    prior: CandidatePrior | None,
+) -> Tensor:
+    dtype, device = model.datapoints.dtype, model.datapoints.device
+    batch = model.batch_shape
+    with torch.no_grad():
+        state = model.laplace_state()
+        obs = model._observations()
+        X = model.datapoints  # batch x n x d
+        if candidates.dim() == 2:
+            attached = model._candidate_prior
+            if prior is None and attached is not None and attached.candidates is candidates:
+                prior = attached
+            if prior is None or not prior.matches(model, candidates):
+                prior = CandidatePrior.compute(model, candidates)
+            cand_all, root = candidates, prior.root
+            if prior is attached and model._candidate_index is not None:
+                idx = model._candidate_index
+            else:
+                idx = locate(X, candidates)  # batch x n
+            if bool((idx < 0).any()):
+                cand_all = torch.cat([candidates.expand(*batch, *candidates.shape), X], dim=-2)
+                idx = None
+                root = None
+        else:
+            cand_all, idx, root = torch.cat([candidates, X], dim=-2), None, None
+        N = candidates.shape[-2]
+        if root is None:
+            Xc = model._transform(cand_all)
+            root = _psd_cholesky(model.prior_covariance(Xc, Xc))  # batch x N' x N'
+        z = torch.randn(s, *root.shape[:-2], root.shape[-1], generator=generator, dtype=dtype)
+        z = z.to(device)
+        f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch' x N'
+        f_prior = f_prior.expand(s, *batch, f_prior.shape[-1]) if batch else f_prior
+        xi = torch.randn(s, *state.beta.shape, generator=generator, dtype=dtype).to(device)
+        if idx is None:
+            f_cand = f_prior[..., :N]
+            Af = obs.apply(f_prior[..., N:])  # s x batch x m
+        else:
+            f_cand = f_prior
+            Af = obs.remap(idx).apply(f_prior)  # s x batch x m
+        rhs = state.sqrt_lam * Af + xi  # s x batch x m
+        sol = torch.cholesky_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
+        if idx is not None and model._candidate_prior is prior:
+            cross = model.candidate_cross()  # batch x m x N, cached by the model
+        elif idx is not None:  # rows of the cached candidate covariance
+            assert prior is not None
+            cross = obs.remap(idx).cross(prior.covariance)  # batch x m x N
+        else:
+            K_xc = model.prior_covariance(model._transform(X), model._transform(candidates))
+            cross = obs.cross(K_xc)  # batch x m x N
+        w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
+        return f_cand + (cross.transpose(-1, -2) @ w.unsqueeze(-1)).squeeze(-1)
