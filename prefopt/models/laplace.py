@@ -55,7 +55,10 @@ __all__ = [
 
 def _bcast(*tensors: Tensor, core: tuple[int, ...]) -> list[Tensor]:
     """Broadcast the batch dims of tensors whose last ``core[i]`` dims are kept."""
-    batch = torch.broadcast_shapes(*(t.shape[: t.dim() - c] for t, c in zip(tensors, core)))
+    shapes = [t.shape[: t.dim() - c] for t, c in zip(tensors, core)]
+    if all(sh == shapes[0] for sh in shapes):
+        return list(tensors)
+    batch = torch.broadcast_shapes(*shapes)
     return [t.expand(*batch, *t.shape[t.dim() - c :]) for t, c in zip(tensors, core)]
 
 
@@ -111,6 +114,21 @@ class PairObservations:
         Cw = C.gather(-1, w.unsqueeze(-2).expand(*w.shape[:-1], m, m))  # batch x m x m
         Cl = C.gather(-1, l.unsqueeze(-2).expand(*l.shape[:-1], m, m))  # batch x m x m
         return (Cw - Cl) * self.inv_scale.unsqueeze(-2)
+
+    def gram_from_shared(self, K: Tensor) -> Tensor:
+        r""":math:`M` from a shared (unbatched) `n x n` ``K`` by four gathers."""
+        w, l = self.winners, self.losers
+        wr, wc, lr, lc = w.unsqueeze(-1), w.unsqueeze(-2), l.unsqueeze(-1), l.unsqueeze(-2)
+        M = K[wr, wc] - K[wr, lc] - K[lr, wc] + K[lr, lc]  # batch x m x m
+        return M * (self.inv_scale.unsqueeze(-1) * self.inv_scale.unsqueeze(-2))
+
+    def adjoint(self, v: Tensor, size: int) -> Tensor:
+        r""":math:`\tilde A^\top v`: `batch x m` -> `batch x size` (a scatter)."""
+        vs = v * self.inv_scale
+        w, vs = _bcast(self.winners, vs, core=(1, 1))
+        l, _ = _bcast(self.losers, vs, core=(1, 1))
+        out = vs.new_zeros(*vs.shape[:-1], size)
+        return out.scatter_add_(-1, w, vs).scatter_add_(-1, l, -vs)
 
     def apply(self, f: Tensor) -> Tensor:
         r""":math:`\tilde A f`: `batch x n` -> `batch x m`."""
@@ -178,8 +196,8 @@ class LaplaceState:
 
 def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
-    B = sqrt_lam.unsqueeze(-1) * M * sqrt_lam.unsqueeze(-2)  # batch x m x m
-    B = B + torch.eye(B.shape[-1], dtype=B.dtype, device=B.device)
+    B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))  # batch x m x m
+    B.diagonal(dim1=-2, dim2=-1).add_(1.0)
     L, info = torch.linalg.cholesky_ex(B)
     jitter = 1e-10
     while bool((info > 0).any()):
@@ -267,31 +285,39 @@ def find_mode(
     converged = m == 0
     num_iter = num_flat = 0
     with torch.no_grad():
-        psi, _ = _objective(M, beta, likelihood, weights)
-        L = None
+        z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
+        log_g, g1, g2 = likelihood.link_terms(z)
+        psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
-            beta_new, resid, L = newton_step(M, beta, likelihood, weights)
-            step = beta_new - beta
-            done = resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))  # batch
-            if bool(done.all()):
-                converged = True  # L is the factor at beta, the mode
+            resid = weights * g1 - beta
+            if bool((resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))).all()):
+                converged = True
                 break
-            L = None
+            lam = weights * g2
+            sqrt_lam = lam.sqrt()
+            L = _cholesky_B(M, sqrt_lam)
+            c = lam * z + weights * g1  # batch x m
+            Mc = (M @ c.unsqueeze(-1)).squeeze(-1)
+            corr = torch.cholesky_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
+            d_beta = c - sqrt_lam * corr - beta  # Newton direction
+            d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
             t = torch.ones_like(psi)
-            accepted = done.clone()
-            cand, psi_cand = beta, psi
+            accepted = torch.zeros_like(psi, dtype=torch.bool)
+            new_beta, new_z, new_psi = beta, z, psi
             for _ in range(40):
-                trial = beta + t.unsqueeze(-1) * step
-                psi_trial, _ = _objective(M, trial, likelihood, weights)
-                ok = ~accepted & torch.isfinite(psi_trial) & (psi_trial >= psi - 1e-12 * psi.abs())
-                cand = torch.where(ok.unsqueeze(-1), trial, cand)
-                psi_cand = torch.where(ok, psi_trial, psi_cand)
+                tb, tz = beta + t.unsqueeze(-1) * d_beta, z + t.unsqueeze(-1) * d_z
+                psi_t = -0.5 * (tb * tz).sum(-1) + (weights * likelihood.link_terms(tz)[0]).sum(-1)
+                ok = ~accepted & torch.isfinite(psi_t) & (psi_t >= psi - 1e-12 * psi.abs())
+                new_beta = torch.where(ok.unsqueeze(-1), tb, new_beta)
+                new_z = torch.where(ok.unsqueeze(-1), tz, new_z)
+                new_psi = torch.where(ok, psi_t, new_psi)
                 accepted = accepted | ok
                 if bool(accepted.all()):
                     break
                 t = torch.where(accepted, t, 0.5 * t)
-            gain = psi_cand - psi
-            beta, psi = cand, psi_cand
+            gain = new_psi - psi
+            beta, z, psi = new_beta, new_z, new_psi
+            log_g, g1, g2 = likelihood.link_terms(z)
             # At the floating-point resolution of Psi, steps stop paying: the mode.
             flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
             num_flat = num_flat + 1 if flat else 0
@@ -305,10 +331,9 @@ def find_mode(
                 ConvergenceWarning,
                 stacklevel=2,
             )
-        z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+        z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # exact z at the returned beta
         sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
-        if L is None:
-            L = _cholesky_B(M, sqrt_lam)
+        L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged)
 
 

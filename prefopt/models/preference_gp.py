@@ -104,6 +104,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         candidate_prior: Any = None,
         candidate_index: Tensor | None = None,
         warm_start: Tensor | None = None,
+        prior_gram: Tensor | None = None,
     ) -> None:
         r"""Create the model.
 
@@ -132,6 +133,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 ``candidate_prior.candidates`` (located by exact match if omitted).
             warm_start: `batch_shape x m` dual variable to start Newton from
                 (see :mod:`prefopt.models.laplace`).
+            prior_gram: `batch_shape x m x m` precomputed
+                :math:`\tilde A K \tilde A^\top` for exactly these comparisons, kinds
+                and (fixed) hyperparameters, e.g. updated incrementally by a loop;
+                used whenever gradients are off. Rows of weight 0 may be stale.
         """
         super().__init__()
         datapoints = validate_points(datapoints)
@@ -168,9 +173,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._cache_key: tuple | None = None
         self._state: laplace.LaplaceState | None = None
         self._warm_beta: Tensor | None = warm_start
+        self._prior_gram = prior_gram
         self._candidate_prior = None
         self._candidate_index: Tensor | None = None
-        self._cross_cache: Tensor | None = None
         if candidate_prior is not None:
             self.attach_candidate_prior(candidate_prior, candidate_index)
 
@@ -195,7 +200,6 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 f"{self._datapoints.shape[-2]} datapoints"
             )
         self._candidate_prior, self._candidate_index = prior, index
-        self._cross_cache = None
 
     # ----------------------------------------------------------------- data API
     @property
@@ -273,21 +277,27 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     def _gram(self) -> tuple[Tensor, Tensor, laplace.PairObservations]:
         X = self._transform(self._datapoints)
         obs = self._observations()
+        if self._prior_gram is not None and not torch.is_grad_enabled():
+            return X, self._prior_gram, obs
         if self._candidate_index is not None and not torch.is_grad_enabled():
-            # M from the cached candidate covariance: A K(X, X*) rows, then columns
+            # M read from the cached candidate covariance (no kernel evaluation)
             obs_c = obs.remap(self._candidate_index)
-            return X, obs_c.gram(None, cross=self.candidate_cross()), obs  # type: ignore[arg-type]
+            Kc = self._candidate_prior.covariance
+            if Kc.dim() == 2:
+                return X, obs_c.gram_from_shared(Kc), obs
+            return X, obs_c.gram(Kc), obs
         K = self.prior_covariance(X, X)  # batch x n x n
         return X, obs.gram(K), obs
 
-    def candidate_cross(self) -> Tensor:
-        r""":math:`\tilde A K(X, X_*)` on the attached candidate set (`batch x m x N`)."""
+    def candidate_mean(self) -> Tensor:
+        r"""Posterior mean on the attached candidate set (`batch x N`)."""
         if self._candidate_index is None:
             raise InputDataError("no candidate prior is attached to this model")
-        if self._cross_cache is None:
-            obs_c = self._observations().remap(self._candidate_index)
-            self._cross_cache = obs_c.cross(self._candidate_prior.covariance)
-        return self._cross_cache
+        beta = self.laplace_state().beta
+        obs_c = self._observations().remap(self._candidate_index)
+        Kc = self._candidate_prior.covariance
+        u = obs_c.adjoint(beta, Kc.shape[-1])  # batch x N
+        return (Kc @ u.unsqueeze(-1)).squeeze(-1) if Kc.dim() > 2 else u @ Kc
 
     def _key(self) -> tuple:
         tensors = [*self.parameters(), *self.buffers()]
@@ -331,8 +341,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._comparisons = fn(self._comparisons)
         self._kinds = fn(self._kinds)
         self._state, self._cache_key, self._warm_beta = None, None, None
+        self._prior_gram = None
         self._candidate_prior, self._candidate_index = None, None
-        self._cross_cache = None
         return self
 
     # -------------------------------------------------------------- prediction

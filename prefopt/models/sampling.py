@@ -154,47 +154,45 @@ def _pathwise(
         state = model.laplace_state()
         obs = model._observations()
         X = model.datapoints  # batch x n x d
+        K_all: Tensor | None = None
         if candidates.dim() == 2:
             attached = model._candidate_prior
             if prior is None and attached is not None and attached.candidates is candidates:
                 prior = attached
             if prior is None or not prior.matches(model, candidates):
                 prior = CandidatePrior.compute(model, candidates)
-            cand_all, root = candidates, prior.root
+            cand_all, root, K_all = candidates, prior.root, prior.covariance
             if prior is attached and model._candidate_index is not None:
                 idx = model._candidate_index
             else:
                 idx = locate(X, candidates)  # batch x n
-            if bool((idx < 0).any()):
-                cand_all = torch.cat([candidates.expand(*batch, *candidates.shape), X], dim=-2)
-                idx = None
-                root = None
-        else:
-            cand_all, idx, root = torch.cat([candidates, X], dim=-2), None, None
+        else:  # batched candidates: factor their prior now
+            cand_all, idx, root = candidates, locate(X, candidates), None
+        if bool((idx < 0).any()):  # some datapoints are not candidates: draw them too
+            cand_all = torch.cat([cand_all.expand(*batch, *cand_all.shape[-2:]), X], dim=-2)
+            idx, root, K_all = None, None, None
         N = candidates.shape[-2]
         if root is None:
             Xc = model._transform(cand_all)
-            root = _psd_cholesky(model.prior_covariance(Xc, Xc))  # batch x N' x N'
+            K_all = model.prior_covariance(Xc, Xc)  # batch x N' x N'
+            root = _psd_cholesky(K_all)
+        assert K_all is not None
         z = torch.randn(s, *root.shape[:-2], root.shape[-1], generator=generator, dtype=dtype)
         z = z.to(device)
         f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch' x N'
-        f_prior = f_prior.expand(s, *batch, f_prior.shape[-1]) if batch else f_prior
+        f_prior = f_prior.expand(s, *batch, f_prior.shape[-1])  # s x batch x N'
         xi = torch.randn(s, *state.beta.shape, generator=generator, dtype=dtype).to(device)
-        if idx is None:
-            f_cand = f_prior[..., :N]
-            Af = obs.apply(f_prior[..., N:])  # s x batch x m
-        else:
-            f_cand = f_prior
-            Af = obs.remap(idx).apply(f_prior)  # s x batch x m
+        if idx is None:  # datapoints are the last n rows of cand_all
+            n = X.shape[-2]
+            idx = torch.arange(N, N + n, device=device).expand(*batch, n)
+        obs_c = obs.remap(idx)  # observations in the index space of cand_all
+        Af = obs_c.apply(f_prior)  # s x batch x m
         rhs = state.sqrt_lam * Af + xi  # s x batch x m
         sol = torch.cholesky_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
-        if idx is not None and model._candidate_prior is prior:
-            cross = model.candidate_cross()  # batch x m x N, cached by the model
-        elif idx is not None:  # rows of the cached candidate covariance
-            assert prior is not None
-            cross = obs.remap(idx).cross(prior.covariance)  # batch x m x N
-        else:
-            K_xc = model.prior_covariance(model._transform(X), model._transform(candidates))
-            cross = obs.cross(K_xc)  # batch x m x N
         w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
-        return f_cand + (cross.transpose(-1, -2) @ w.unsqueeze(-1)).squeeze(-1)
+        u = obs_c.adjoint(w, K_all.shape[-1])  # s x batch x N'
+        if K_all.dim() == 2:  # shared prior: one GEMM for every run and sample
+            update = u @ K_all[:, :N]  # s x batch x N
+        else:
+            update = (K_all[..., :N, :] @ u.unsqueeze(-1)).squeeze(-1)  # s x batch x N
+        return f_prior[..., :N] + update

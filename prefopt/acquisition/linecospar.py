@@ -1,0 +1,185 @@
+r"""LineCoSpar: CoSpar restricted to the visited actions plus a random line.
+
+Each iteration (POLAR / thesis semantics, ``algorithms.md`` §3.1):
+
+1. the incumbent :math:`x_{best}` is the argmax of the posterior mean over the
+   visited actions :math:`W` (a uniformly random point of the box before any
+   feedback);
+2. a random line :math:`L` through :math:`x_{best}` is built with the
+   per-dimension step (see :func:`~prefopt.acquisition.candidates.random_line_candidates`);
+   :math:`x_{best}` is on it and a new line is drawn every iteration;
+3. CoSpar's selection runs on joint posterior samples over :math:`W \cup L`.
+
+The visited actions are the caller's registry of distinct actions keyed by
+their coordinates (e.g. the model's datapoints), so there is one index space.
+
+.. [Tucker2020linecospar] M. Tucker, M. Cheng, E. Novoseller, et al.
+   Human preference-based learning for high-dimensional optimization of
+   exoskeleton walking gaits. IROS 2020.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from botorch.models.model import Model
+from torch import Tensor
+
+from prefopt.acquisition.base import Query, QueryStrategy
+from prefopt.acquisition.candidates import check_bounds, random_line_candidates, snap_to_grid
+from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
+from prefopt.data import validate_points
+from prefopt.exceptions import InputDataError
+from prefopt.models.sampling import joint_samples
+
+__all__ = ["LineCoSpar", "LineQuery"]
+
+
+@dataclass(frozen=True)
+class LineQuery(Query):
+    """A :class:`Query` with the line it was drawn on.
+
+    Attributes:
+        incumbent: `batch x d` the posterior-mean argmax the line goes through.
+        line: `batch x L x d` line points; line_mask: `batch x L` bool.
+    """
+
+    incumbent: Tensor | None = None
+    line: Tensor | None = None
+    line_mask: Tensor | None = None
+
+
+class LineCoSpar(QueryStrategy):
+    r"""LineCoSpar with ``n`` samples, a buffer of ``b`` and a step per dimension.
+
+    Example:
+        >>> strategy = LineCoSpar(model, bounds, step=0.1, num_samples=1, buffer_size=1)
+        >>> query = strategy(visited, buffer=last, generator=g)
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        bounds: Tensor,
+        step: float | Tensor,
+        num_samples: int = 1,
+        buffer_size: int = 1,
+        *,
+        coordinate_aligned: bool = False,
+        snap: bool = False,
+    ) -> None:
+        r"""Create the strategy.
+
+        Args:
+            model: The utility model (posterior over the visited actions and lines).
+            bounds: `2 x d` box of actions.
+            step: Per-dimension step :math:`\delta` (scalar or `d`).
+            num_samples: ``n``. buffer_size: ``b`` (as :class:`CoSpar`).
+            coordinate_aligned: Lines along a random coordinate axis.
+            snap: Round line points to the grid ``lb + k * step`` (POLAR snaps to
+                its action grid; the reference Python code does not).
+        """
+        super().__init__(model)
+        self.bounds = check_bounds(bounds)
+        d = self.bounds.shape[-1]
+        self.step = torch.as_tensor(step, dtype=torch.float64).expand(d).clone()
+        if not (torch.isfinite(self.step).all() and (self.step > 0).all()):
+            raise InputDataError(f"step must be positive in every dimension, got {step}")
+        self._cospar = CoSpar(model, num_samples=num_samples, buffer_size=buffer_size)
+        self.coordinate_aligned = coordinate_aligned
+        self.snap = snap
+
+    @property
+    def num_samples(self) -> int:
+        """``n``."""
+        return self._cospar.num_samples
+
+    @property
+    def buffer_size(self) -> int:
+        """``b``."""
+        return self._cospar.buffer_size
+
+    def incumbent(
+        self,
+        visited: Tensor,
+        visited_mask: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Posterior-mean argmax over the visited actions (`batch x d`).
+
+        Runs with no visited action get a uniformly random point of the box.
+        """
+        batch = self.model.batch_shape
+        d = self.bounds.shape[-1]
+        lb, ub = self.bounds
+        rand = lb + (ub - lb) * torch.rand(*batch, d, generator=generator, dtype=torch.float64)
+        if self.snap:
+            rand = snap_to_grid(rand, self.bounds, self.step)
+        if visited.shape[-2] == 0:
+            return rand
+        with torch.no_grad():
+            mean = self.model.posterior(visited).mean.squeeze(-1)  # batch x V
+        if visited_mask is not None:
+            mean = mean.masked_fill(~visited_mask, float("-inf"))
+        best = mean.argmax(-1)  # batch
+        Xv = visited.expand(*batch, *visited.shape[-2:])
+        x_best = Xv.gather(-2, best.view(*batch, 1, 1).expand(*batch, 1, d)).squeeze(-2)
+        if visited_mask is not None:
+            has = visited_mask.any(-1, keepdim=True)
+            x_best = torch.where(has, x_best, rand)
+        return x_best
+
+    def __call__(
+        self,
+        candidates: Tensor,
+        *,
+        buffer: Tensor | None = None,
+        buffer_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        visited_mask: Tensor | None = None,
+    ) -> LineQuery:
+        """Build a line through the incumbent and select on ``visited ∪ line``.
+
+        Args:
+            candidates: `batch x V x d` (or `V x d`) visited actions (may be empty).
+            buffer, buffer_mask: As :class:`CoSpar`.
+            generator: Source of randomness (incumbent before data, line, samples).
+            visited_mask: `batch x V` bool, False for padding rows.
+        """
+        d = self.bounds.shape[-1]
+        visited = candidates
+        if visited.shape[-1] != d:
+            raise InputDataError(
+                f"visited actions must be `batch x V x {d}`, got {tuple(visited.shape)}"
+            )
+        if visited.shape[-2] > 0:
+            validate_points(visited, "visited")
+        batch = self.model.batch_shape
+        x_best = self.incumbent(visited, visited_mask, generator=generator)
+        line, line_mask, _ = random_line_candidates(
+            x_best, self.bounds, self.step,
+            coordinate_aligned=self.coordinate_aligned, generator=generator,
+        )  # batch x L x d
+        if self.snap:
+            line = snap_to_grid(line, self.bounds, self.step)
+        V = visited.expand(*batch, *visited.shape[-2:]).to(line)
+        vmask = (
+            torch.ones(V.shape[:-1], dtype=torch.bool)
+            if visited_mask is None
+            else visited_mask.expand(*batch, -1)
+        )
+        cand = torch.cat([V, line], dim=-2)  # batch x (V + L) x d
+        cmask = torch.cat([vmask, line_mask], dim=-1)  # batch x (V + L)
+        samples = joint_samples(self.model, cand, self.num_samples, generator=generator)
+        q = select_argmax(
+            samples, cand,
+            buffer=buffer, buffer_mask=buffer_mask,
+            buffer_size=self.buffer_size, candidate_mask=cmask,
+        )
+        return LineQuery(
+            points=q.points, candidate_indices=q.candidate_indices, items=q.items,
+            pairs=q.pairs, pair_mask=q.pair_mask,
+            incumbent=x_best, line=line, line_mask=line_mask,
+        )

@@ -1,0 +1,470 @@
+r"""The preference-learning loop, batched over runs.
+
+``R`` independent runs advance in lockstep as one batched
+:class:`~prefopt.models.PreferenceGP` (``batch_shape = R``). Every iteration has
+the same number of question and suggestion slots in every run; a slot that gets
+no answer (an identical pair, an empty buffer, a skipped or tied answer, no
+suggestion) stays in the data with weight 0, so runs of different histories
+batch together. The model of iteration ``t + 1`` is warm-started from the mode
+of iteration ``t`` (new comparisons start at 0 in the dual variable, i.e. the
+current posterior mean).
+
+Two action domains:
+
+- :class:`GridDomain`: a fixed candidate set (CoSpar's grid). The latent utility
+  lives on the whole grid, whose prior factor is computed once.
+- :class:`BoxDomain`: a box explored by LineCoSpar; the datapoints are each run's
+  registry of distinct visited actions, keyed by their coordinates.
+
+The result is a :class:`History` of tensors; :func:`history_frame` turns it into
+the tidy table of :mod:`prefopt.experiments.results`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import pandas as pd
+import torch
+from torch import Tensor
+
+from prefopt.acquisition import CoSpar, LineCoSpar
+from prefopt.data import ComparisonKind
+from prefopt.exceptions import InputDataError
+from prefopt.models import PreferenceGP
+from prefopt.models.presets import GPPreset
+from prefopt.models.sampling import CandidatePrior
+
+__all__ = ["BoxDomain", "GridDomain", "History", "history_frame", "run_preference_loop"]
+
+Utility = Callable[[Tensor], Tensor]
+
+
+@dataclass
+class History:
+    r"""What happened in every run and trial (all `R x T` unless noted).
+
+    Attributes:
+        points: `R x T x d` executed actions.
+        values: Objective value of each executed action.
+        normalized: Normalized value of each executed action.
+        incumbent_values: Value of the incumbent (posterior-mean argmax) when the
+            action was chosen.
+        incumbent_normalized: Its normalized value.
+        num_preferences: Answered preferences so far (after the trial's iteration).
+        num_suggestions: Coactive suggestions so far.
+        model: The final batched model.
+    """
+
+    points: Tensor
+    values: Tensor
+    normalized: Tensor
+    incumbent_values: Tensor
+    incumbent_normalized: Tensor
+    num_preferences: Tensor
+    num_suggestions: Tensor
+    model: PreferenceGP | None = None
+    extra: dict[str, Tensor] = field(default_factory=dict)
+
+
+def history_frame(history: History, *, variant: str | None = None) -> pd.DataFrame:
+    """Tidy results: one row per run x trial (``trial`` is 1-based)."""
+    R, T = history.values.shape
+    frame = pd.DataFrame(
+        {
+            "run": torch.arange(R).repeat_interleave(T).numpy(),
+            "trial": torch.arange(1, T + 1).repeat(R).numpy(),
+            "value": history.values.reshape(-1).numpy(),
+            "normalized_value": history.normalized.reshape(-1).numpy(),
+            "incumbent_value": history.incumbent_values.reshape(-1).numpy(),
+            "incumbent_normalized_value": history.incumbent_normalized.reshape(-1).numpy(),
+            "num_preferences": history.num_preferences.reshape(-1).numpy(),
+            "num_suggestions": history.num_suggestions.reshape(-1).numpy(),
+        }
+    )
+    for j in range(history.points.shape[-1]):
+        frame[f"x{j}"] = history.points[..., j].reshape(-1).numpy()
+    if variant is not None:
+        frame.insert(0, "variant", variant)
+    return frame
+
+
+@dataclass
+class GridDomain:
+    r"""A fixed candidate set with the true utility of every run on it.
+
+    Attributes:
+        points: `N x d` candidates.
+        values: `R x N` true utility of each run's function on the candidates.
+        coactive: Optional rule ``(executed: R x k long, generator) -> feedback``
+            in grid indices (e.g. ``CoSparGradientFeedback``).
+    """
+
+    points: Tensor
+    values: Tensor
+    coactive: Callable[..., object] | None = None
+
+
+@dataclass
+class BoxDomain:
+    r"""A box explored by lines (LineCoSpar).
+
+    Attributes:
+        bounds: `2 x d` box.
+        step: `d` line step.
+        utility: Batched true utility, `R x k x d -> R x k`.
+        optimum: `R` true optimal values (for normalization ``v / optimum`` unless
+            ``normalize`` is given).
+        normalize: Optional map of values `R x k` to normalized values.
+        coactive: Optional rule ``(X: R x k x d, generator) -> feedback`` on points.
+        coordinate_aligned, snap: Line options of :class:`LineCoSpar`.
+    """
+
+    bounds: Tensor
+    step: Tensor
+    utility: Utility
+    optimum: Tensor
+    normalize: Callable[[Tensor], Tensor] | None = None
+    coactive: Callable[..., object] | None = None
+    coordinate_aligned: bool = False
+    snap: bool = False
+
+
+class _Data:
+    """Comparison slots of all runs: `R x m x 2` indices, weights, kinds.
+
+    New answers fill each run's free (weight-0) slots before ``m`` grows, so
+    ``m`` tracks the largest number of answered comparisons over runs. With a
+    shared prior covariance ``K`` of the index space (a grid), the Gram matrix
+    :math:`\tilde A K \tilde A^\top` is updated row by row as slots change.
+    """
+
+    def __init__(self, R: int, likelihood: object, K: Tensor | None = None) -> None:
+        self.R, self.likelihood, self.K = R, likelihood, K
+        self.comps = torch.zeros(R, 0, 2, dtype=torch.long)
+        self.weights = torch.zeros(R, 0, dtype=torch.float64)
+        self.kinds = torch.zeros(R, 0, dtype=torch.long)
+        self.gram = torch.zeros(R, 0, 0, dtype=torch.float64) if K is not None else None
+
+    def add(self, comps: Tensor, weights: Tensor, kind: ComparisonKind) -> None:
+        """Write the rows with positive weight into free slots (`R x k` new rows)."""
+        active = weights > 0  # R x k
+        if not bool(active.any()):
+            return
+        free = self.weights <= 0  # R x m
+        need = int((active.sum(1) - free.sum(1)).clamp_min(0).max())
+        if need:
+            self._grow(need)
+            free = self.weights <= 0
+        k = comps.shape[1]
+        slots = torch.argsort((~free).to(torch.int8), dim=1, stable=True)[:, :k]  # R x k
+        rank = (active.cumsum(1) - 1).clamp_min(0)  # R x k
+        target = slots.gather(1, rank)  # R x k, slot of each new row
+        rows = torch.arange(self.R).unsqueeze(-1).expand(-1, k)[active]
+        cols = target[active]
+        self.comps[rows, cols] = comps[active]
+        self.weights[rows, cols] = weights[active].to(torch.float64)
+        self.kinds[rows, cols] = int(kind)
+        if self.gram is not None:
+            self._update_gram(rows, cols)
+
+    def _grow(self, extra: int) -> None:
+        R = self.R
+        self.comps = torch.cat([self.comps, torch.zeros(R, extra, 2, dtype=torch.long)], 1)
+        self.weights = torch.cat([self.weights, torch.zeros(R, extra, dtype=torch.float64)], 1)
+        self.kinds = torch.cat([self.kinds, torch.zeros(R, extra, dtype=torch.long)], 1)
+        if self.gram is not None:
+            m = self.gram.shape[-1]
+            g = torch.zeros(R, m + extra, m + extra, dtype=torch.float64)
+            g[:, :m, :m] = self.gram
+            self.gram = g
+
+    def _update_gram(self, rows: Tensor, cols: Tensor) -> None:
+        assert self.K is not None and self.gram is not None
+        inv_s = 1.0 / self.likelihood.scale(self.kinds)  # type: ignore[attr-defined]
+        w, l = self.comps[..., 0], self.comps[..., 1]  # R x m
+        cw, cl = w[rows, cols], l[rows, cols]  # c changed slots
+        # K rows of the changed comparisons against every slot of their run
+        Kw, Kl = self.K[cw], self.K[cl]  # c x N
+        aw, al = w[rows], l[rows]  # c x m
+        new = Kw.gather(1, aw) - Kw.gather(1, al) - Kl.gather(1, aw) + Kl.gather(1, al)
+        new = new * inv_s[rows] * inv_s[rows, cols].unsqueeze(-1)  # c x m
+        self.gram[rows, cols, :] = new
+        self.gram[rows, :, cols] = new
+
+
+def run_preference_loop(
+    domain: GridDomain | BoxDomain,
+    preset: GPPreset,
+    user: object,
+    *,
+    num_trials: int,
+    num_samples: int = 1,
+    buffer_size: int = 1,
+    runs: int | None = None,
+    generator: torch.Generator | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> History:
+    r"""Run ``R`` simulated studies of CoSpar (grid) or LineCoSpar (box) in lockstep.
+
+    Args:
+        domain: A :class:`GridDomain` or :class:`BoxDomain`.
+        preset: Fixed GP hyperparameters (:mod:`prefopt.models.presets`).
+        user: A ``SimulatedUser``-like object with ``compare_values(values: R x k,
+            pairs: R x p x 2, generator=...)`` returning ``comparisons`` and
+            ``weights``.
+        num_trials: ``T`` executed actions per run (``ceil(T / n)`` iterations).
+        num_samples: ``n``; buffer_size: ``b``.
+        runs: ``R`` for a :class:`BoxDomain` (a grid takes it from ``values``).
+        generator: The one source of randomness of the whole study.
+        progress: Called as ``progress(iteration, num_iterations)``.
+
+    Returns:
+        The :class:`History`.
+    """
+    if num_trials < 1:
+        raise InputDataError(f"num_trials must be >= 1, got {num_trials}")
+    CoSpar(_Dummy(), num_samples, buffer_size)  # validates n and b
+    if isinstance(domain, GridDomain):
+        return _GridLoop(domain, preset, user, num_samples, buffer_size).run(
+            num_trials, generator, progress
+        )
+    if runs is None or runs < 1:
+        raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
+    return _BoxLoop(domain, preset, user, num_samples, buffer_size, runs).run(
+        num_trials, generator, progress
+    )
+
+
+class _Dummy:
+    datapoints = None
+
+
+class _LoopBase:
+    n: int
+    b: int
+    R: int
+
+    def __init__(self, preset: GPPreset, user: object, n: int, b: int) -> None:
+        self.preset, self.user, self.n, self.b = preset, user, n, b
+        self.likelihood = preset.likelihood()
+
+    def run(
+        self, T: int, generator: torch.Generator | None, progress: Callable[[int, int], None] | None
+    ) -> History:
+        iters = -(-T // self.n)
+        rec: dict[str, list[Tensor]] = {k: [] for k in ("x", "v", "vn", "iv", "ivn", "np", "ns")}
+        self.data = _Data(self.R, self.likelihood, self.shared_K())
+        self.history_idx: list[Tensor] = []  # executed actions (domain indices), R x 1 each
+        model = self.make_model(None)
+        for it in range(iters):
+            query, inc_v, inc_vn = self.ask(model, generator)
+            new_idx = self.register(query.points)  # R x n
+            buf_idx = self.buffer_indices()  # R x b'
+            items_idx = torch.cat([new_idx, buf_idx], dim=1)  # R x (n + b')
+            values = self.values(items_idx)
+            pairs = query.pairs[..., : self.num_pairs(buf_idx.shape[1]), :]
+            mask = query.pair_mask[..., : pairs.shape[-2]]
+            ans = self.user.compare_values(values, pairs, generator=generator)  # type: ignore[attr-defined]
+            comps = items_idx.gather(1, ans.comparisons.reshape(self.R, -1)).view(self.R, -1, 2)
+            self.data.add(comps, ans.weights * mask, ComparisonKind.PREFERENCE)
+            self.coactive(new_idx, query.points, generator)
+            for j in range(self.n):
+                self.history_idx.append(new_idx[:, j : j + 1])
+            v = values[:, : self.n]
+            rec["x"].append(query.points)
+            rec["v"].append(v)
+            rec["vn"].append(self.normalize(v))
+            rec["iv"].append(inc_v.unsqueeze(-1).expand(-1, self.n))
+            rec["ivn"].append(inc_vn.unsqueeze(-1).expand(-1, self.n))
+            w, k = self.data.weights, self.data.kinds
+            npref = ((w > 0) & (k == ComparisonKind.PREFERENCE)).sum(-1)
+            nsug = ((w > 0) & (k == ComparisonKind.COACTIVE)).sum(-1)
+            rec["np"].append(npref.unsqueeze(-1).expand(-1, self.n))
+            rec["ns"].append(nsug.unsqueeze(-1).expand(-1, self.n))
+            model = self.make_model(self.warm(model))
+            if progress is not None:
+                progress(it + 1, iters)
+        out = {k: torch.cat(v, dim=1)[:, :T] for k, v in rec.items()}
+        return History(
+            out["x"], out["v"], out["vn"], out["iv"], out["ivn"], out["np"], out["ns"], model
+        )
+
+    def num_pairs(self, num_buffer: int) -> int:
+        n = self.n
+        return n * (n - 1) // 2 + n * min(num_buffer, self.b)
+
+    def buffer_indices(self) -> Tensor:
+        if self.b == 0 or not self.history_idx:
+            return torch.zeros(self.R, 0, dtype=torch.long)
+        return torch.cat(self.history_idx[-self.b :], dim=1)
+
+    def warm(self, previous: PreferenceGP | None) -> Tensor | None:
+        if previous is None:
+            return None
+        beta = previous.laplace_state().beta
+        extra = self.data.comps.shape[1] - beta.shape[-1]
+        return torch.cat([beta, beta.new_zeros(self.R, extra)], dim=-1)
+
+    # domain-specific
+    def shared_K(self) -> Tensor | None:
+        return None
+
+    def make_model(self, warm: Tensor | None) -> PreferenceGP:
+        raise NotImplementedError
+
+    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+        raise NotImplementedError
+
+    def register(self, points: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def values(self, idx: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def normalize(self, v: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+        raise NotImplementedError
+
+
+class _GridLoop(_LoopBase):
+    def __init__(self, domain: GridDomain, preset: GPPreset, user: object, n: int, b: int) -> None:
+        super().__init__(preset, user, n, b)
+        self.domain = domain
+        self.R, self.N = domain.values.shape
+        d = domain.points.shape[-1]
+        self.kernel = preset.covar_module(d)
+        probe = PreferenceGP(
+            domain.points, torch.zeros(0, 2, dtype=torch.long),
+            covar_module=self.kernel, likelihood=self.likelihood, nugget=preset.nugget,
+        )
+        self.prior = CandidatePrior.compute(probe, domain.points)
+        self.index = torch.arange(self.N)
+        lo = domain.values.amin(-1, keepdim=True)
+        hi = domain.values.amax(-1, keepdim=True)
+        self.lo, self.span = lo, (hi - lo).clamp_min(1e-300)
+
+    def shared_K(self) -> Tensor | None:
+        return self.prior.covariance
+
+    def make_model(self, warm: Tensor | None) -> PreferenceGP:
+        X = self.domain.points.expand(self.R, *self.domain.points.shape)
+        return PreferenceGP(
+            X, self.data.comps, weights=self.data.weights, kinds=self.data.kinds,
+            covar_module=self.kernel, likelihood=self.likelihood, nugget=self.preset.nugget,
+            candidate_prior=self.prior, candidate_index=self.index.expand(self.R, self.N),
+            warm_start=warm, newton_tol=1e-8, prior_gram=self.data.gram,
+        ).eval()
+
+    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+        buf = self.domain.points[self.buffer_indices()]  # R x b' x d
+        strategy = CoSpar(model, self.n, self.b, prior=self.prior)
+        query = strategy(self.domain.points, buffer=buf, generator=generator)
+        state = model.laplace_state()
+        mean = model.candidate_mean()  # R x N
+        inc = mean.argmax(-1, keepdim=True)  # R x 1
+        inc_v = self.domain.values.gather(-1, inc).squeeze(-1)
+        return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
+
+    def register(self, points: Tensor) -> Tensor:
+        eq = (points.unsqueeze(-2) == self.domain.points).all(-1)  # R x n x N
+        return eq.to(torch.int8).argmax(-1)
+
+    def values(self, idx: Tensor) -> Tensor:
+        return self.domain.values.gather(-1, idx)
+
+    def normalize(self, v: Tensor) -> Tensor:
+        return (v - self.lo) / self.span
+
+    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+        if self.domain.coactive is None:
+            return
+        fb = self.domain.coactive(idx, generator=generator)
+        self.data.add(fb.index_comparisons(), fb.weights, ComparisonKind.COACTIVE)  # type: ignore[attr-defined]
+
+
+class _BoxLoop(_LoopBase):
+    def __init__(
+        self, domain: BoxDomain, preset: GPPreset, user: object, n: int, b: int, R: int
+    ) -> None:
+        super().__init__(preset, user, n, b)
+        self.domain, self.R = domain, R
+        d = domain.bounds.shape[-1]
+        self.kernel = preset.covar_module(d)
+        center = domain.bounds.mean(0)
+        self.registry = center.expand(R, 1, d).clone()  # slot 0: unused placeholder
+        self.valid = torch.zeros(R, 1, dtype=torch.bool)
+        self.count = torch.ones(R, dtype=torch.long)
+
+    def make_model(self, warm: Tensor | None) -> PreferenceGP:
+        return PreferenceGP(
+            self.registry, self.data.comps, weights=self.data.weights, kinds=self.data.kinds,
+            covar_module=self.kernel, likelihood=self.likelihood, nugget=self.preset.nugget,
+            warm_start=warm, newton_tol=1e-8,
+        ).eval()
+
+    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+        buf = self.registry.gather(
+            1, self.buffer_indices().unsqueeze(-1).expand(-1, -1, self.registry.shape[-1])
+        )
+        strategy = LineCoSpar(
+            model, self.domain.bounds, self.domain.step, self.n, self.b,
+            coordinate_aligned=self.domain.coordinate_aligned, snap=self.domain.snap,
+        )
+        query = strategy(self.registry, buffer=buf, visited_mask=self.valid, generator=generator)
+        assert query.incumbent is not None
+        inc_v = self.domain.utility(query.incumbent.unsqueeze(-2)).squeeze(-1)
+        return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
+
+    def register(self, points: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Registry indices of `R x k x d` points, appending new ones (one index space).
+
+        Where ``mask`` (`R x k`) is False nothing is registered and 0 is returned.
+        """
+        if mask is None:
+            mask = torch.ones(points.shape[:2], dtype=torch.bool)
+        out = []
+        for j in range(points.shape[1]):
+            p, use = points[:, j], mask[:, j]  # R x d, R
+            eq = (self.registry == p.unsqueeze(1)).all(-1) & self.valid  # R x V
+            found = eq.any(-1)
+            new = use & ~found
+            idx = torch.where(found, eq.to(torch.int8).argmax(-1), self.count)
+            if bool(new.any()):
+                self._grow(int(self.count.max()) + 1)
+                rows = torch.arange(self.R)[new]
+                self.registry[rows, self.count[new]] = p[new]
+                self.valid[rows, self.count[new]] = True
+                self.count = self.count + new.long()
+            out.append(torch.where(use, idx, torch.zeros_like(idx)))
+        return torch.stack(out, dim=1)
+
+    def _grow(self, size: int) -> None:
+        V = self.registry.shape[1]
+        if size <= V:
+            return
+        extra = size - V
+        pad = self.registry[:, :1].expand(-1, extra, -1)
+        self.registry = torch.cat([self.registry, pad], dim=1)
+        self.valid = torch.cat([self.valid, torch.zeros(self.R, extra, dtype=torch.bool)], 1)
+
+    def values(self, idx: Tensor) -> Tensor:
+        d = self.registry.shape[-1]
+        X = self.registry.gather(1, idx.unsqueeze(-1).expand(*idx.shape, d))
+        return self.domain.utility(X)
+
+    def normalize(self, v: Tensor) -> Tensor:
+        if self.domain.normalize is not None:
+            return self.domain.normalize(v)
+        return v / self.domain.optimum.unsqueeze(-1)
+
+    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+        if self.domain.coactive is None:
+            return
+        fb = self.domain.coactive(points, generator=generator)
+        s_idx = self.register(fb.suggested, fb.mask)  # type: ignore[attr-defined]
+        comps = torch.stack([s_idx, idx], dim=-1)  # R x k x 2: suggested ≻ executed
+        self.data.add(comps, fb.weights, ComparisonKind.COACTIVE)  # type: ignore[attr-defined]
