@@ -1,0 +1,333 @@
+r"""Simulated people who answer pairwise preference queries.
+
+A :class:`SimulatedUser` holds a hidden utility :math:`u` and answers "which
+of these two do you prefer?" for pairs of actions. With
+:math:`\Delta = u(x_a) - u(x_b)` and noise :math:`c`, the first item wins with
+probability
+
+- ``"deterministic"``: 1 if :math:`\Delta > 0`, 0 if :math:`\Delta < 0`, and
+  1/2 on exact ties (ties broken uniformly at random, as the reference CoSpar
+  and LineCoSpar simulations do);
+- ``"probit"``: :math:`\Phi(\Delta / (\sqrt 2 c))` (Chu & Ghahramani, CoSpar's
+  convention; the default of :class:`~prefopt.models.likelihoods.ProbitLikelihood`);
+- ``"logistic"``: :math:`\sigma(\Delta / c)` (LineCoSpar, DPS);
+- ``"linear-clipped"``: :math:`\min(1, \max(0, 1/2 + \Delta / c))` (DPS's
+  linear noise with slope :math:`1/c`).
+
+On top of the link, B-Pref-style irrationality (Lee et al., 2021): a query is
+*skipped* with probability ``skip_probability`` (or when both utilities are
+below ``skip_below``); the person is *indifferent* (a tie record) when
+:math:`|\Delta| \le` ``tie_tolerance``; otherwise the link's answer is flipped
+with probability ``mistake_probability``. Ties and skips are kept as their
+own records, never as 1/2 labels.
+
+Every call draws one `batch_shape x p x 3` block of uniforms from the
+generator, so a batched call equals a loop of per-run calls on the same
+generator, run after run.
+
+References: algorithms.md §1.2, §2.2, §5.4; K. Lee, L. Smith, A. Dragan,
+P. Abbeel, "B-Pref: Benchmarking preference-based reinforcement learning",
+NeurIPS Datasets and Benchmarks 2021.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import torch
+from torch import Tensor
+
+from prefopt.data import ComparisonKind
+from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
+
+if TYPE_CHECKING:
+    from prefopt.simulation.coactive import CoactiveFeedback
+
+
+class CoactiveRule(Protocol):
+    """A coactive feedback rule: executed actions in, :class:`CoactiveFeedback` out."""
+
+    def __call__(
+        self, executed: Tensor, *, generator: torch.Generator | None = None
+    ) -> CoactiveFeedback: ...
+
+
+__all__ = ["LINKS", "CoactiveRule", "ComparisonResult", "SimulatedUser"]
+
+LINKS = ("deterministic", "probit", "logistic", "linear-clipped")
+"""The link names :class:`SimulatedUser` accepts."""
+
+
+@dataclass(frozen=True)
+class ComparisonResult:
+    r"""The answers to `batch_shape x p` pairwise queries.
+
+    Attributes:
+        comparisons: `batch_shape x p x 2` long. For an answered row,
+            ``[winner, loser]`` (BoTorch's convention); for a tied or skipped
+            row, the pair in the order it was asked.
+        answered: `batch_shape x p` bool, a strict preference was given.
+        tied: `batch_shape x p` bool, the person was indifferent.
+        skipped: `batch_shape x p` bool, the query went unanswered.
+        prob_first: `batch_shape x p` float64, the link's probability that the
+            first item of the asked pair wins (before mistakes).
+    """
+
+    comparisons: Tensor
+    answered: Tensor
+    tied: Tensor
+    skipped: Tensor
+    prob_first: Tensor
+
+    @property
+    def weights(self) -> Tensor:
+        """`batch_shape x p` float64: 1 for answered rows, 0 for ties and skips."""
+        return self.answered.to(torch.float64)
+
+    @property
+    def kinds(self) -> Tensor:
+        """`batch_shape x p` long, all :attr:`ComparisonKind.PREFERENCE`."""
+        return torch.full_like(
+            self.answered, int(ComparisonKind.PREFERENCE), dtype=torch.long
+        )
+
+    def preferences(self) -> Tensor:
+        """The answered rows of one run, `p' x 2` ``[winner, loser]``."""
+        self._require_unbatched()
+        return self.comparisons[self.answered]
+
+    def ties(self) -> Tensor:
+        """The tied pairs of one run, `t x 2`."""
+        self._require_unbatched()
+        return self.comparisons[self.tied]
+
+    def _require_unbatched(self) -> None:
+        if self.answered.dim() != 1:
+            raise InputDataError(
+                f"this accessor needs one run (`p x 2`), got batch shape "
+                f"{tuple(self.answered.shape[:-1])}; use comparisons and weights"
+            )
+
+
+class SimulatedUser:
+    r"""A simulated person with a hidden utility and a noisy, irrational answer model.
+
+    Args:
+        utility: The hidden utility, `batch_shape x d` -> `batch_shape`
+            (e.g. an :class:`~prefopt.simulation.objectives.Objective`).
+        link: One of :data:`LINKS`.
+        noise: The link's noise :math:`c > 0` (unused by ``"deterministic"``).
+        tie_tolerance: Indifference threshold: pairs with :math:`|\Delta| \le`
+            this are recorded as ties (None: never indifferent; ``0.0``: exact
+            equality is a tie instead of a coin flip).
+        mistake_probability: Probability of flipping a strict answer.
+        skip_probability: Probability of skipping a query at random.
+        skip_below: Skip every query whose two utilities are both below this.
+        coactive: Optional coactive rule (e.g. a
+            :class:`~prefopt.simulation.coactive.CoSparGradientFeedback`) used by
+            :meth:`suggest`.
+
+    Raises:
+        InputDataError: On an unknown link, a non-positive noise or
+            probabilities outside [0, 1].
+    """
+
+    def __init__(
+        self,
+        utility: Callable[[Tensor], Tensor],
+        link: str = "probit",
+        noise: float = 0.05,
+        *,
+        tie_tolerance: float | None = None,
+        mistake_probability: float = 0.0,
+        skip_probability: float = 0.0,
+        skip_below: float | None = None,
+        coactive: CoactiveRule | None = None,
+    ) -> None:
+        if not callable(utility):
+            raise InputDataError(
+                f"utility must be callable, got {type(utility).__name__}"
+            )
+        if link not in LINKS:
+            raise InputDataError(f"link must be one of {LINKS}, got {link!r}")
+        if not (math.isfinite(noise) and noise > 0):
+            raise InputDataError(
+                f"noise must be a positive finite float, got {noise!r}"
+            )
+        for name, p in (
+            ("mistake_probability", mistake_probability),
+            ("skip_probability", skip_probability),
+        ):
+            if not 0.0 <= p <= 1.0:
+                raise InputDataError(f"{name} must lie in [0, 1], got {p!r}")
+        if tie_tolerance is not None and not tie_tolerance >= 0:
+            raise InputDataError(
+                f"tie_tolerance must be >= 0 or None, got {tie_tolerance!r}"
+            )
+        self.utility = utility
+        self.link = link
+        self.noise = float(noise)
+        self.tie_tolerance = tie_tolerance
+        self.mistake_probability = float(mistake_probability)
+        self.skip_probability = float(skip_probability)
+        self.skip_below = skip_below
+        self.coactive = coactive
+
+    def suggest(
+        self, executed: Tensor, *, generator: torch.Generator | None = None
+    ) -> CoactiveFeedback:
+        """Coactive suggestions for executed actions, by the user's ``coactive`` rule.
+
+        Args:
+            executed: What the rule takes: `batch_shape x k x d` points or
+                `batch_shape x k` grid indices.
+            generator: The random generator.
+
+        Raises:
+            UnsupportedError: If the user has no coactive rule.
+        """
+        if self.coactive is None:
+            raise UnsupportedError("this SimulatedUser has no coactive rule")
+        return self.coactive(executed, generator=generator)
+
+    def __repr__(self) -> str:
+        return (
+            f"SimulatedUser(link={self.link!r}, noise={self.noise}, "
+            f"tie_tolerance={self.tie_tolerance}, mistake_probability="
+            f"{self.mistake_probability}, skip_probability={self.skip_probability})"
+        )
+
+    def probability_first_wins(self, delta: Tensor) -> Tensor:
+        r"""The link's probability that the first item wins, given :math:`\Delta`.
+
+        Args:
+            delta: Utility differences :math:`u(x_a) - u(x_b)`, any shape.
+
+        Returns:
+            Probabilities of the same shape.
+        """
+        z = delta / self.noise
+        if self.link == "deterministic":
+            return (torch.sign(delta) + 1) / 2
+        if self.link == "probit":
+            return torch.special.ndtr(z / math.sqrt(2.0))
+        if self.link == "logistic":
+            return torch.sigmoid(z)
+        return (0.5 + z).clamp(0.0, 1.0)
+
+    def compare(
+        self, X: Tensor, pairs: Tensor, *, generator: torch.Generator | None = None
+    ) -> ComparisonResult:
+        r"""Answer pairwise queries about points.
+
+        Args:
+            X: `batch_shape x k x d` float64 points.
+            pairs: `batch_shape x p x 2` long indices into the ``k`` points
+                (`p x 2` is broadcast over the batch).
+            generator: The random generator.
+
+        Returns:
+            The :class:`ComparisonResult`, `batch_shape x p` rows.
+
+        Raises:
+            InputDataError: On bad shapes, NaN or out-of-range indices.
+        """
+        if not isinstance(X, Tensor) or not X.is_floating_point() or X.dim() < 2:
+            raise InputDataError(
+                f"X must be a floating `batch_shape x k x d` tensor, got "
+                f"{getattr(X, 'shape', type(X).__name__)}"
+            )
+        if not torch.isfinite(X).all():
+            raise InputDataError("X contains NaN or inf values")
+        values = self.utility(X)
+        if not isinstance(values, Tensor) or values.shape != X.shape[:-1]:
+            raise InputDataError(
+                f"utility must map `batch_shape x k x d` {tuple(X.shape)} to "
+                f"`batch_shape x k` {tuple(X.shape[:-1])}, got "
+                f"{getattr(values, 'shape', None)}"
+            )
+        return self.compare_values(values, pairs, generator=generator)
+
+    def compare_values(
+        self, values: Tensor, pairs: Tensor, *, generator: torch.Generator | None = None
+    ) -> ComparisonResult:
+        r"""Answer pairwise queries given the hidden utilities of the items.
+
+        Args:
+            values: `batch_shape x k` utilities of the items.
+            pairs: `batch_shape x p x 2` long indices into the ``k`` items
+                (`p x 2` is broadcast over the batch).
+            generator: The random generator.
+
+        Returns:
+            The :class:`ComparisonResult`, `batch_shape x p` rows.
+        """
+        values = self._check_values(values)
+        pairs = self._check_pairs(pairs, values)
+        batch = values.shape[:-1]
+        pairs = pairs.expand(*batch, *pairs.shape[-2:])  # batch_shape x p x 2
+        ua = values.gather(-1, pairs[..., 0])  # batch_shape x p
+        ub = values.gather(-1, pairs[..., 1])  # batch_shape x p
+        delta = ua - ub
+        u = torch.rand(*pairs.shape[:-1], 3, dtype=values.dtype, generator=generator)
+        skipped = u[..., 0] < self.skip_probability
+        if self.skip_below is not None:
+            skipped = skipped | ((ua < self.skip_below) & (ub < self.skip_below))
+        if self.tie_tolerance is not None:
+            tied = (delta.abs() <= self.tie_tolerance) & ~skipped
+        else:
+            tied = torch.zeros_like(skipped)
+        prob = self.probability_first_wins(delta)
+        first = (u[..., 1] < prob) ^ (u[..., 2] < self.mistake_probability)
+        oriented = torch.where(first.unsqueeze(-1), pairs, pairs.flip(-1))
+        answered = ~(skipped | tied)
+        comparisons = torch.where(answered.unsqueeze(-1), oriented, pairs)
+        return ComparisonResult(comparisons, answered, tied, skipped, prob)
+
+    @staticmethod
+    def _check_values(values: Tensor) -> Tensor:
+        if not isinstance(values, Tensor) or not values.is_floating_point():
+            raise InputDataError("values must be a floating `batch_shape x k` tensor")
+        if values.dim() < 1 or values.shape[-1] < 1:
+            raise InputDataError(
+                f"values must be `batch_shape x k` with k >= 1, got "
+                f"{tuple(values.shape)}"
+            )
+        if not torch.isfinite(values).all():
+            raise InputDataError("values contain NaN or inf")
+        if values.dtype != torch.float64:
+            warnings.warn(
+                f"values have dtype {values.dtype}; prefopt compares in float64",
+                InputDataWarning,
+                stacklevel=3,
+            )
+        return values.to(torch.float64)
+
+    @staticmethod
+    def _check_pairs(pairs: Tensor, values: Tensor) -> Tensor:
+        if not isinstance(pairs, Tensor) or pairs.dtype not in (
+            torch.int64,
+            torch.int32,
+        ):
+            raise InputDataError("pairs must be a long `batch_shape x p x 2` tensor")
+        if pairs.dim() < 2 or pairs.shape[-1] != 2:
+            raise InputDataError(
+                f"pairs must be `batch_shape x p x 2`, got {tuple(pairs.shape)}"
+            )
+        batch = values.shape[:-1]
+        if pairs.dim() > 2 and pairs.shape[:-2] != batch:
+            raise InputDataError(
+                f"pairs batch shape {tuple(pairs.shape[:-2])} must equal the points' "
+                f"{tuple(batch)} (or give `p x 2`)"
+            )
+        k = values.shape[-1]
+        if pairs.numel() and (int(pairs.min()) < 0 or int(pairs.max()) >= k):
+            raise InputDataError(
+                f"pairs must index items in [0, {k}), got [{int(pairs.min())}, "
+                f"{int(pairs.max())}]"
+            )
+        return pairs.long()
