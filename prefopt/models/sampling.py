@@ -177,10 +177,12 @@ def _pathwise(
             K_all = model.prior_covariance(Xc, Xc)  # batch x N' x N'
             root = _psd_cholesky(K_all)
         assert K_all is not None
-        z = torch.randn(s, *root.shape[:-2], root.shape[-1], generator=generator, dtype=dtype)
-        z = z.to(device)
-        f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch' x N'
-        f_prior = f_prior.expand(s, *batch, f_prior.shape[-1])  # s x batch x N'
+        # independent prior draws for every sample and every batch member
+        z = torch.randn(s, *batch, root.shape[-1], generator=generator, dtype=dtype).to(device)
+        if root.dim() == 2:
+            f_prior = z @ root.transpose(-1, -2)  # s x batch x N'
+        else:
+            f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch x N'
         xi = torch.randn(s, *state.beta.shape, generator=generator, dtype=dtype).to(device)
         if idx is None:  # datapoints are the last n rows of cand_all
             n = X.shape[-2]

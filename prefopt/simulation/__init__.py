@@ -18,6 +18,7 @@ from prefopt.simulation.coactive import (
     CoactiveFeedback,
     CoSparGradientFeedback,
     GradientFeedback,
+    RandomStepFeedback,
     gradient_thresholds,
 )
 from prefopt.simulation.cospar_2d import (
@@ -65,6 +66,7 @@ __all__ = [
     "CoactiveRule",
     "ComparisonResult",
     "GradientFeedback",
+    "RandomStepFeedback",
     "GridObjective",
     "Objective",
     "SeparablePolynomialObjective",

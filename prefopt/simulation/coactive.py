@@ -34,6 +34,7 @@ __all__ = [
     "CoSparGradientFeedback",
     "CoactiveFeedback",
     "GradientFeedback",
+    "RandomStepFeedback",
     "gradient_thresholds",
 ]
 
@@ -398,3 +399,57 @@ class BoxFeedback:
                 )
         mask = (h > 0) & (best_v > v)
         return CoactiveFeedback(X, torch.where(mask.unsqueeze(-1), best, X), mask)
+
+
+class RandomStepFeedback:
+    r"""The LineCoSpar random-polynomial rule (``algorithms.md`` §3.2).
+
+    Up to ``num_tries`` times, pick a random dimension :math:`j` and direction
+    :math:`\pm 1` and propose :math:`x' = x \pm \delta_j e_j`; give the first
+    in-bounds proposal with :math:`u(x') - u(x) > \text{threshold}`. All tries
+    are drawn at once (batched), so the rule is reproducible from the generator.
+    """
+
+    def __init__(
+        self,
+        utility: Callable[[Tensor], Tensor],
+        bounds: Tensor,
+        step: Tensor,
+        *,
+        threshold: float = 0.1,
+        num_tries: int = 50,
+    ) -> None:
+        r"""Create the rule.
+
+        Args:
+            utility: Batched utility, `batch x q x d -> batch x q`.
+            bounds: `2 x d` box.
+            step: `d` steps :math:`\delta`.
+            threshold: Required improvement of the utility.
+            num_tries: Random proposals per executed action.
+        """
+        self.utility, self.bounds = utility, torch.as_tensor(bounds, dtype=_DTYPE)
+        self.step = torch.as_tensor(step, dtype=_DTYPE).expand(self.bounds.shape[-1])
+        self.threshold, self.num_tries = threshold, num_tries
+
+    def __call__(
+        self, X: Tensor, *, generator: torch.Generator | None = None
+    ) -> CoactiveFeedback:
+        """Suggest for `batch x k x d` executed actions."""
+        if not isinstance(X, Tensor) or X.dim() < 2 or not torch.isfinite(X).all():
+            raise InputDataError("X must be a finite `batch x k x d` tensor")
+        *batch, k, d = X.shape
+        T = self.num_tries
+        dims = torch.randint(0, d, (*batch, k, T), generator=generator)
+        signs = torch.randint(0, 2, (*batch, k, T), generator=generator) * 2 - 1
+        move = torch.nn.functional.one_hot(dims, d).to(_DTYPE) * (signs.to(_DTYPE) * self.step[dims]).unsqueeze(-1)
+        prop = X.unsqueeze(-2) + move  # batch x k x T x d
+        inside = ((prop >= self.bounds[0]) & (prop <= self.bounds[1])).all(-1)
+        u_x = self.utility(X)  # batch x k
+        u_p = self.utility(prop.reshape(*batch, k * T, d)).reshape(*batch, k, T)
+        good = inside & (u_p - u_x.unsqueeze(-1) > self.threshold)  # batch x k x T
+        first = good.to(torch.int8).argmax(-1)  # batch x k
+        mask = good.any(-1)
+        chosen = prop.gather(-2, first.unsqueeze(-1).unsqueeze(-1).expand(*batch, k, 1, d)).squeeze(-2)
+        suggested = torch.where(mask.unsqueeze(-1), chosen, X)
+        return CoactiveFeedback(X, suggested, mask)

@@ -1,0 +1,293 @@
+r"""Named studies reproducing the published CoSpar and LineCoSpar experiments.
+
+Each study runs its runs in lockstep (one batched model), writes
+``results.csv`` (one row per run x trial), a PNG plot and ``summary.txt`` that
+puts the measured means beside the reference numbers, and returns the tidy
+table. ``t`` counts objective evaluations (trials), 1-based.
+
+- ``cospar-2d``: the 100 CoSpar 2-D functions, six variants (``algorithms.md``
+  §2.3; reference means in ``cospar_2d_reference_results.npz``).
+- ``compass-gait``: cost of transport over 24 step lengths, ``n = 2, b = 0``,
+  150 trials (§2.3, §4).
+- ``linecospar-hartmann``: LineCoSpar on Hartmann 3/6, ``n = 1, b = 1`` or
+  ``n = 3, b = 0``, with or without coactive feedback (§3.3; reference: the
+  independent re-implementation's table, 30 runs).
+- ``exo-polynomials``: random separable polynomials over the exoskeleton box,
+  ``n = 1, b = 1``, with and without coactive feedback (§3.3; no published
+  numbers).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import torch
+from torch import Tensor
+
+from prefopt.exceptions import InputDataError
+from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
+from prefopt.experiments.results import (
+    compare_to_reference,
+    cospar_2d_reference_table,
+    plot_learning_curves,
+)
+from prefopt.models.presets import COSPAR_2D, COSPAR_COMPASS_GAIT, LINECOSPAR
+from prefopt.simulation import (
+    EXO_LOWER,
+    EXO_STEPS,
+    EXO_UPPER,
+    CoSparGradientFeedback,
+    GradientFeedback,
+    RandomStepFeedback,
+    SimulatedUser,
+    compass_gait_objective,
+    hartmann,
+    load_cospar_2d_objectives,
+    sample_exo_polynomials,
+)
+
+__all__ = ["STUDIES", "StudyResult", "run_study"]
+
+Progress = Callable[[int, int], None]
+
+COSPAR_VARIANTS = {
+    "n2_b0": (2, 0, False),
+    "n3_b0": (3, 0, False),
+    "n1_b1": (1, 1, False),
+    "n2_b0_coactive": (2, 0, True),
+    "n3_b0_coactive": (3, 0, True),
+    "n1_b1_coactive": (1, 1, True),
+}
+
+# algorithms.md §3.3, independent re-implementation, mean over 30 runs
+LINECOSPAR_REFERENCE = {
+    "h3_n1_b1": {10: 0.374, 25: 0.633, 50: 0.679, 100: 0.788, 150: 0.879},
+    "h3_n1_b1_coactive": {10: 0.578, 25: 0.810, 50: 0.838, 100: 0.871, 150: 0.959},
+    "h3_n3_b0": {10: 0.353, 25: 0.622, 50: 0.765, 100: 0.853, 150: 0.914},
+    "h6_n1_b1": {10: 0.160, 25: 0.273, 50: 0.373, 100: 0.601, 150: 0.676},
+    "h6_n1_b1_coactive": {10: 0.287, 25: 0.522, 50: 0.821, 100: 0.917, 150: 0.936},
+    "h6_n3_b0": {10: 0.148, 25: 0.216, 50: 0.388, 100: 0.617, 150: 0.720},
+}
+
+DETERMINISTIC = SimulatedUser(lambda values: values, link="deterministic")
+
+
+@dataclass
+class StudyResult:
+    """A finished study: the tidy table, what was written, the summary text."""
+
+    frame: pd.DataFrame
+    summary: str
+    files: list[Path]
+
+
+def _write(
+    frame: pd.DataFrame, summary: str, out: Path | None, title: str, ylim: tuple | None = (0.4, 1.0)
+) -> StudyResult:
+    files: list[Path] = []
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        frame.to_csv(out / "results.csv", index=False)
+        (out / "summary.txt").write_text(summary + "\n")
+        plot = plot_learning_curves(frame, out / "learning_curve.png", title=title, ylim=ylim)
+        files = [out / "results.csv", out / "summary.txt", plot]
+    return StudyResult(frame, summary, files)
+
+
+def _table(cmp: pd.DataFrame, name: str) -> str:
+    lines = [f"{name}:", "  trial   mean    sem   reference   difference"]
+    for row in cmp.itertuples():
+        ref = "      -" if pd.isna(row.reference) else f"{row.reference:8.3f}"
+        diff = "      -" if pd.isna(row.difference) else f"{row.difference:+8.3f}"
+        lines.append(f"  {row.trial:5d}  {row.mean:.3f}  {row.sem:.3f}   {ref}   {diff}")
+    return "\n".join(lines)
+
+
+def cospar_2d(
+    variant: str = "n1_b1_coactive",
+    runs: int = 100,
+    *,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """CoSpar on the 100 shipped 2-D functions; run ``r`` uses function ``r``."""
+    variants = list(COSPAR_VARIANTS) if variant == "all" else [variant]
+    unknown = [v for v in variants if v not in COSPAR_VARIANTS]
+    if unknown:
+        raise InputDataError(
+            f"unknown cospar-2d variant {unknown[0]!r}; expected one of "
+            f"{sorted(COSPAR_VARIANTS)} or 'all'"
+        )
+    if not 1 <= runs <= 100:
+        raise InputDataError(f"cospar-2d has 100 functions: runs must be in [1, 100], got {runs}")
+    objectives = load_cospar_2d_objectives()[torch.arange(runs)]
+    reference = cospar_2d_reference_table()
+    frames, parts = [], []
+    for v in variants:
+        n, b, coactive = COSPAR_VARIANTS[v]
+        domain = GridDomain(
+            objectives.points,
+            objectives.values,
+            coactive=CoSparGradientFeedback(objectives) if coactive else None,
+        )
+        gen = torch.Generator().manual_seed(seed)
+        hist = run_preference_loop(
+            domain, COSPAR_2D, DETERMINISTIC, num_trials=trials, num_samples=n,
+            buffer_size=b, generator=gen, progress=progress,
+        )
+        frame = history_frame(hist, variant=v)
+        frames.append(frame)
+        ref_map = _reference_map(reference, v, trials)
+        cmp = compare_to_reference(frame, ref_map, tolerance=0.04)
+        parts.append(_table(cmp, f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results)"))
+    summary = "\n\n".join(parts)
+    return _write(pd.concat(frames, ignore_index=True), summary, out, "CoSpar, 2-D functions")
+
+
+def _reference_map(table: pd.DataFrame, variant: str, trials: int) -> dict[int, float]:
+    """Reference means by trial from :func:`cospar_2d_reference_table`."""
+    row = table.loc[variant]
+    return {int(t): float(v) for t, v in row.items() if int(t) <= trials}
+
+
+def compass_gait(
+    runs: int = 100,
+    *,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """Self-Sparring (``n = 2, b = 0``) over 24 step lengths, lower COT preferred."""
+    obj = compass_gait_objective()
+    values = obj.values.expand(runs, -1)
+    domain = GridDomain(obj.points, values)
+    gen = torch.Generator().manual_seed(seed)
+    hist = run_preference_loop(
+        domain, COSPAR_COMPASS_GAIT, DETERMINISTIC, num_trials=trials,
+        num_samples=2, buffer_size=0, generator=gen, progress=progress,
+    )
+    frame = history_frame(hist, variant="compass_gait_n2_b0")
+    idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
+    frame["step_length_index"] = idx.reshape(-1).numpy()
+    last = idx[:, -10:]
+    opt = int(obj.values.argmax())
+    at_opt = (last == opt).double().mean().item()
+    near = ((last - opt).abs() <= 1).double().mean().item()
+    summary = (
+        f"compass-gait, n = 2, b = 0, {trials} trials, {runs} runs\n"
+        f"  grid optimum: index {opt}, step length {float(obj.points[opt, 0]):.4f} m\n"
+        f"  share of the last 10 trials at the optimum:              {at_opt:.3f}"
+        f"   (reference run 0: 0.4)\n"
+        f"  share of the last 10 trials at the optimum or a neighbour: {near:.3f}"
+        f"   (reference run 0: 1.0 within indices 11-14)\n"
+        f"  runs with most (> 5) of the last 10 trials there:      "
+        f"{(((last - opt).abs() <= 1).sum(-1) > 5).double().mean().item():.3f}"
+    )
+    return _write(frame, summary, out, "CoSpar, compass-gait cost of transport", ylim=None)
+
+
+def linecospar_hartmann(
+    function: str = "h6",
+    variant: str = "n1_b1",
+    runs: int = 100,
+    *,
+    coactive: bool = True,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """LineCoSpar on negated Hartmann 3 or 6 (step 0.1, deterministic answers)."""
+    dims = {"h3": 3, "h6": 6}
+    if function not in dims:
+        raise InputDataError(f"function must be 'h3' or 'h6', got {function!r}")
+    nb = {"n1_b1": (1, 1), "n3_b0": (3, 0)}
+    if variant not in nb:
+        raise InputDataError(f"variant must be one of {sorted(nb)}, got {variant!r}")
+    n, b = nb[variant]
+    H = hartmann(dims[function])
+    opt = torch.full((runs,), float(H.optimal_value), dtype=torch.float64)
+    domain = BoxDomain(
+        H.bounds, torch.full((H.dim,), 0.1, dtype=torch.float64), H, opt,
+        coactive=GradientFeedback(H, H.bounds) if coactive else None,
+    )
+    gen = torch.Generator().manual_seed(seed)
+    hist = run_preference_loop(
+        domain, LINECOSPAR, DETERMINISTIC, num_trials=trials, num_samples=n,
+        buffer_size=b, runs=runs, generator=gen, progress=progress,
+    )
+    name = f"{function}_{variant}" + ("_coactive" if coactive else "")
+    frame = history_frame(hist, variant=name)
+    ref = LINECOSPAR_REFERENCE.get(name, {})
+    ref = {t: v for t, v in ref.items() if t <= trials}
+    marks = [t for t in (10, 25, 50, 100, 150, 300) if t <= trials]
+    cmp = compare_to_reference(frame, {t: ref.get(t, float("nan")) for t in marks})
+    summary = _table(
+        cmp, f"linecospar-hartmann {name} ({runs} runs; reference: algorithms.md §3.3, 30 runs)"
+    )
+    return _write(frame, summary, out, f"LineCoSpar, Hartmann {dims[function]}", ylim=(0.0, 1.0))
+
+
+def exo_polynomials(
+    runs: int = 100,
+    *,
+    coactive: bool = True,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """LineCoSpar (``n = 1, b = 1``) on seeded random polynomials over the exoskeleton box.
+
+    Actions are normalized to ``[0, 1]^6`` (the reference applies lengthscale 0.15
+    to raw units, ``algorithms.md`` §6.3); the step is the exoskeleton step over
+    the range. Values are normalized by each polynomial's exact min and max.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    polys = sample_exo_polynomials(runs, generator=gen)
+    lo = torch.tensor(EXO_LOWER, dtype=torch.float64)
+    hi = torch.tensor(EXO_UPPER, dtype=torch.float64)
+    span = hi - lo
+
+    def utility(Xn: Tensor) -> Tensor:
+        return polys(lo + Xn * span)
+
+    unit = torch.stack([torch.zeros(6), torch.ones(6)]).to(torch.float64)
+    step = torch.tensor(EXO_STEPS, dtype=torch.float64) / span
+    domain = BoxDomain(
+        unit, step, utility, polys.optimal_value,  # type: ignore[arg-type]
+        normalize=polys.normalize,
+        coactive=RandomStepFeedback(utility, unit, step) if coactive else None,
+        snap=True,
+    )
+    hist = run_preference_loop(
+        domain, LINECOSPAR, DETERMINISTIC, num_trials=trials, num_samples=1,
+        buffer_size=1, runs=runs, generator=gen, progress=progress,
+    )
+    name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
+    frame = history_frame(hist, variant=name)
+    marks = [t for t in (10, 25, 50, 100, 150) if t <= trials]
+    cmp = compare_to_reference(frame, {t: float("nan") for t in marks})
+    summary = _table(cmp, f"exo-polynomials {name} ({runs} runs; no published numbers)")
+    return _write(frame, summary, out, "LineCoSpar, exoskeleton polynomials", ylim=(0.0, 1.0))
+
+
+STUDIES: dict[str, Callable[..., StudyResult]] = {
+    "cospar-2d": cospar_2d,
+    "compass-gait": compass_gait,
+    "linecospar-hartmann": linecospar_hartmann,
+    "exo-polynomials": exo_polynomials,
+}
+
+
+def run_study(name: str, **options: object) -> StudyResult:
+    """Run a named study (see :data:`STUDIES`) with its options."""
+    if name not in STUDIES:
+        raise InputDataError(f"unknown study {name!r}; expected one of {sorted(STUDIES)}")
+    return STUDIES[name](**options)
