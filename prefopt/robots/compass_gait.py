@@ -1,0 +1,317 @@
+r"""A hip-actuated compass-gait biped on a slope (Goswami et al., 1996).
+
+Two kneeless legs with point masses ``m`` at distance ``b`` below the hip (``a
+= l - b`` above the foot) and a point hip mass ``m_h``. Angles are measured
+from the vertical, both as the direction from foot to hip, positive when the
+hip is ahead (downhill, ``+x``) of the foot: stance ``theta_st``, swing
+``theta_sw``. Equations (derived by Lagrange, matching the notation of Drake's
+``compass_gait`` example):
+
+* :math:`M\ddot\theta = B u - h`, with
+  :math:`M = [[m_h l^2 + m(l^2 + a^2), -m l b\cos(\theta_{sw}-\theta_{st})],
+  [\cdot, m b^2]]`, :math:`B = [-1, 1]^\top` and the bias
+  :math:`h = [-m l b \dot\theta_{sw}^2\sin(\theta_{st}-\theta_{sw}) - (m_h l +
+  m(a + l)) g\sin\theta_{st},\; m l b\dot\theta_{st}^2\sin(\theta_{st}-
+  \theta_{sw}) + m b g\sin\theta_{sw}]`.
+* Heel strike when :math:`\theta_{st} + \theta_{sw} = 2\gamma` with the swing
+  foot ahead; the inelastic impact is the impulse on the 4-DoF floating model
+  :math:`v^+ = v^- - M_f^{-1}J^\top(JM_f^{-1}J^\top)^{-1}Jv^-`, then the legs
+  swap.
+* Controller: input-output linearization of the virtual constraint
+  :math:`\theta_{sw} = \gamma + \alpha - 2\alpha\, b(s)`, with
+  :math:`s = (\theta_{st} - \gamma + \alpha) / 2\alpha` and :math:`b(s) = 1 -
+  (1 - s)^2`, so the legs strike at half inter-leg angle ``alpha`` (step length
+  :math:`2 l \sin\alpha`).
+* Periodic gaits: a 1-D Poincaré search (``brentq`` on the pre-impact stance
+  velocity) refined by a 3-D root of the full post-impact map.
+* Cost of transport: hip work :math:`\int |u(\dot\theta_{sw} -
+  \dot\theta_{st})| dt` over :math:`(2m + m_h) g d` for a step of length ``d``.
+
+The CoSpar compass-gait study used only a fitted polynomial (fixed speed);
+:func:`cospar_cot` reproduces it for comparison (``ernovoseller/CoSpar``, MIT).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq, root
+
+from prefopt.exceptions import InputDataError, ModelFittingError
+
+__all__ = [
+    "COSPAR_COT_FIT",
+    "CompassGait",
+    "CompassGaitStep",
+    "cospar_cot",
+]
+
+#: CoSpar's 5th-order fit of COT against step length (m), highest power first.
+COSPAR_COT_FIT = (-660.1898, 556.5202, -186.4672, 34.1877, -3.4090, 0.1602)
+
+
+def cospar_cot(step_length: np.ndarray | float) -> np.ndarray:
+    """CoSpar's fitted compass-gait COT at fixed speed, for step lengths in m."""
+    return np.polyval(COSPAR_COT_FIT, np.asarray(step_length, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class CompassGaitStep:
+    """One simulated step from a post-impact state.
+
+    Attributes:
+        x_next: ``4`` post-impact state of the next step (legs swapped).
+        x_minus: ``4`` state just before heel strike.
+        duration: Step duration (s).
+        step_length: Distance between the feet at heel strike (m).
+        hip_work: Absolute hip work over the step (J).
+    """
+
+    x_next: np.ndarray
+    x_minus: np.ndarray
+    duration: float
+    step_length: float
+    hip_work: float
+
+
+@dataclass(frozen=True)
+class CompassGait:
+    """Compass-gait biped with Goswami's standard parameters (Drake's defaults).
+
+    Args:
+        alpha: Target half inter-leg angle at heel strike (rad).
+        m_leg: Leg mass (kg).
+        m_hip: Hip mass (kg).
+        leg_length: Leg length ``l`` (m).
+        b: Hip to leg centre of mass (m).
+        gravity: ``g`` (m/s^2).
+        slope: Ground slope ``gamma`` (rad).
+        kp: Proportional gain of the constraint controller.
+        kd: Derivative gain of the constraint controller.
+    """
+
+    alpha: float = 0.3
+    m_leg: float = 5.0
+    m_hip: float = 10.0
+    leg_length: float = 1.0
+    b: float = 0.5
+    gravity: float = 9.81
+    slope: float = 0.0525
+    kp: float = 400.0
+    kd: float = 40.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.alpha) and 0.02 < self.alpha < 0.8):
+            raise InputDataError(
+                f"Expected alpha in (0.02, 0.8) rad, got {self.alpha}."
+            )
+        for name in ("m_leg", "m_hip", "leg_length", "b", "gravity"):
+            if not getattr(self, name) > 0:
+                raise InputDataError(
+                    f"Expected positive {name}, got {getattr(self, name)}."
+                )
+
+    @property
+    def a(self) -> float:
+        """Foot to leg centre of mass, ``l - b`` (m)."""
+        return self.leg_length - self.b
+
+    def mass_matrix(self, theta: np.ndarray) -> np.ndarray:
+        """``2 x 2`` mass matrix at angles ``(theta_st, theta_sw)``."""
+        m, mh, l, a, b = self.m_leg, self.m_hip, self.leg_length, self.a, self.b
+        c = -m * l * b * math.cos(theta[1] - theta[0])
+        return np.array([[mh * l**2 + m * (l**2 + a**2), c], [c, m * b**2]])
+
+    def bias(self, x: np.ndarray) -> np.ndarray:
+        """``2`` Coriolis and gravity terms ``h`` at state ``x``."""
+        m, mh, l, a, b, g = (
+            self.m_leg, self.m_hip, self.leg_length, self.a, self.b, self.gravity,
+        )  # fmt: skip
+        s = math.sin(x[0] - x[1])
+        return np.array(
+            [
+                -m * l * b * x[3] ** 2 * s
+                - (mh * l + m * (a + l)) * g * math.sin(x[0]),
+                m * l * b * x[2] ** 2 * s + m * b * g * math.sin(x[1]),
+            ]
+        )
+
+    def floating_mass_matrix(self, theta: np.ndarray) -> np.ndarray:
+        """``4 x 4`` mass matrix of ``(x_foot, y_foot, theta_st, theta_sw)``."""
+        l, a, b = self.leg_length, self.a, self.b
+        s1, c1, s2, c2 = (math.sin(theta[0]), math.cos(theta[0]),
+                          math.sin(theta[1]), math.cos(theta[1]))  # fmt: skip
+        bodies = (
+            (self.m_leg, np.array([[1, 0, a * c1, 0], [0, 1, -a * s1, 0]])),
+            (self.m_hip, np.array([[1, 0, l * c1, 0], [0, 1, -l * s1, 0]])),
+            (self.m_leg, np.array([[1, 0, l * c1, -b * c2], [0, 1, -l * s1, b * s2]])),
+        )
+        return sum(mass * J.T @ J for mass, J in bodies)  # type: ignore[return-value]
+
+    def impact(self, x_minus: np.ndarray) -> np.ndarray:
+        """Heel-strike map with leg swap: pre-impact ``4`` -> post-impact ``4``."""
+        l = self.leg_length
+        th = x_minus[:2]
+        Mf = self.floating_mass_matrix(th)
+        J = np.array(
+            [
+                [1, 0, l * math.cos(th[0]), -l * math.cos(th[1])],
+                [0, 1, -l * math.sin(th[0]), l * math.sin(th[1])],
+            ]
+        )
+        v = np.array([0.0, 0.0, x_minus[2], x_minus[3]])
+        MiJt = np.linalg.solve(Mf, J.T)  # 4 x 2
+        v_plus = v - MiJt @ np.linalg.solve(J @ MiJt, J @ v)
+        return np.array([th[1], th[0], v_plus[3], v_plus[2]])
+
+    def _accelerations(self, x: np.ndarray) -> tuple[float, float, float]:
+        """Hip torque and the two angular accelerations at state ``x``."""
+        m, mh, l, a, b, g = (
+            self.m_leg, self.m_hip, self.leg_length, self.a, self.b, self.gravity,
+        )  # fmt: skip
+        al, g0 = self.alpha, self.slope
+        sd, cd = math.sin(x[0] - x[1]), math.cos(x[1] - x[0])
+        m11, m12, m22 = mh * l**2 + m * (l**2 + a**2), -m * l * b * cd, m * b**2
+        h1 = -m * l * b * x[3] ** 2 * sd - (mh * l + m * (a + l)) * g * math.sin(x[0])
+        h2 = m * l * b * x[2] ** 2 * sd + m * b * g * math.sin(x[1])
+        det = m11 * m22 - m12 * m12
+        # M^{-1} B and M^{-1} (-h), with B = [-1, 1]
+        beta1, beta2 = (-m22 - m12) / det, (m12 + m11) / det
+        delta1, delta2 = (-m22 * h1 + m12 * h2) / det, (m12 * h1 - m11 * h2) / det
+        s = (x[0] - g0 + al) / (2 * al)
+        h = g0 + al - 2 * al * (1 - (1 - s) ** 2)
+        dh, ddh = -2 * (1 - s), 1 / al
+        y, dy = x[1] - h, x[3] - dh * x[2]
+        gain = beta2 - dh * beta1
+        drift = delta2 - dh * delta1 - ddh * x[2] ** 2
+        u = (-self.kp * y - self.kd * dy - drift) / gain
+        return u, delta1 + beta1 * u, delta2 + beta2 * u
+
+    def control(self, x: np.ndarray) -> float:
+        """Hip torque ``u`` that drives the virtual-constraint error to zero."""
+        return float(self._accelerations(x)[0])
+
+    def _rhs(self, _t: float, z: np.ndarray) -> list[float]:
+        u, dd1, dd2 = self._accelerations(z)
+        return [z[2], z[3], dd1, dd2, abs(u * (z[3] - z[2]))]
+
+    def step(self, x_plus: np.ndarray, *, max_time: float = 4.0) -> CompassGaitStep:
+        """Simulate one step from a post-impact state to the next heel strike.
+
+        Args:
+            x_plus: ``4`` post-impact state
+                ``(theta_st, theta_sw, dtheta_st, dtheta_sw)``.
+            max_time: Give up after this long (s).
+
+        Returns:
+            The :class:`CompassGaitStep`.
+
+        Raises:
+            ModelFittingError: If the walker falls or stalls before heel strike.
+        """
+        g0 = self.slope
+
+        def crossed(_t: float, z: np.ndarray) -> float:  # legs pass each other
+            return float(z[0] - z[1])
+
+        def strike(_t: float, z: np.ndarray) -> float:  # swing foot hits the slope
+            return float(z[0] + z[1] - 2 * g0)
+
+        def fall(_t: float, z: np.ndarray) -> float:
+            return float(abs(z[0] - g0) - 1.2)
+
+        for ev in (crossed, strike, fall):
+            ev.terminal = True  # type: ignore[attr-defined]
+        crossed.direction, strike.direction = 1.0, 1.0  # type: ignore[attr-defined]
+        z0 = np.concatenate([np.asarray(x_plus, dtype=np.float64), [0.0]])
+        t0 = 0.0
+        for event in (crossed, strike):
+            sol = solve_ivp(
+                self._rhs, (t0, max_time), z0, events=(event, fall),
+                method="DOP853", rtol=1e-10, atol=1e-11,
+            )  # fmt: skip
+            if sol.t_events[0].size == 0:
+                raise ModelFittingError("The compass gait fell or stalled.")
+            z0, t0 = sol.y_events[0][0], float(sol.t_events[0][0])
+        work = float(z0[4])
+        x_minus = z0[:4]
+        length = 2 * self.leg_length * abs(math.sin((x_minus[0] - x_minus[1]) / 2))
+        return CompassGaitStep(
+            x_next=self.impact(x_minus),
+            x_minus=x_minus,
+            duration=t0,
+            step_length=length,
+            hip_work=work,
+        )
+
+    def _reduced(self, omega: float) -> np.ndarray:
+        g0, al = self.slope, self.alpha
+        return self.impact(np.array([g0 + al, g0 - al, omega, 0.0]))
+
+    def fixed_point(self, omega_bounds: tuple[float, float] = (0.2, 3.0)) -> np.ndarray:
+        """The periodic gait's post-impact state (a fixed point of the step map).
+
+        Args:
+            omega_bounds: Range of pre-impact stance velocities (rad/s) scanned
+                for the 1-D Poincaré search.
+
+        Returns:
+            ``4`` post-impact state ``x*`` with ``step(x*).x_next == x*``.
+
+        Raises:
+            ModelFittingError: If no periodic gait is found.
+        """
+
+        def reduced_map(omega: float) -> float:
+            try:
+                return float(self.step(self._reduced(omega)).x_minus[2]) - omega
+            except ModelFittingError:
+                return -omega
+
+        grid = np.linspace(*omega_bounds, 9)
+        values = [reduced_map(w) for w in grid]
+        bracket = [i for i in range(grid.size - 1) if values[i] > 0 > values[i + 1]]
+        if not bracket:
+            raise ModelFittingError(f"No periodic gait for alpha={self.alpha}.")
+        i = bracket[-1]
+        omega = brentq(reduced_map, grid[i], grid[i + 1], xtol=1e-12)
+        guess = self._reduced(omega)
+
+        def residual(z: np.ndarray) -> np.ndarray:
+            x = np.array([z[0], 2 * self.slope - z[0], z[1], z[2]])
+            try:
+                nxt = self.step(x).x_next
+            except ModelFittingError:
+                return np.full(3, 1e3)
+            return nxt[[0, 2, 3]] - z
+
+        sol = root(residual, guess[[0, 2, 3]], tol=1e-12)
+        z = sol.x
+        x_star = np.array([z[0], 2 * self.slope - z[0], z[1], z[2]])
+        if not np.abs(residual(z)).max() < 1e-7:
+            raise ModelFittingError(
+                f"Fixed-point search failed for alpha={self.alpha}."
+            )
+        return x_star
+
+    def cost_of_transport(self, x_star: np.ndarray | None = None) -> dict[str, float]:
+        """Step length, speed and hip-work COT of the periodic gait.
+
+        Args:
+            x_star: The fixed point (found with :meth:`fixed_point` if omitted).
+
+        Returns:
+            ``{"step_length", "speed", "duration", "cot"}``.
+        """
+        x_star = self.fixed_point() if x_star is None else x_star
+        res = self.step(x_star)
+        total = (2 * self.m_leg + self.m_hip) * self.gravity
+        return {
+            "step_length": res.step_length,
+            "speed": res.step_length / res.duration,
+            "duration": res.duration,
+            "cot": res.hip_work / (total * res.step_length),
+        }

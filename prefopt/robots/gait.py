@@ -1,0 +1,251 @@
+r"""A periodic walking-gait generator driven by the six gait parameters.
+
+One step of a periodic gait with the left foot in stance and the right foot
+swinging (the next step is its mirror image). With step length ``L``,
+duration ``T``, width ``W``, clearance ``h``, peak pelvis roll ``phi`` and pelvis
+pitch ``theta``:
+
+* **Centre of mass**: the periodic solution of the linear inverted pendulum
+  with its ZMP at the centre of the stance foot (height ``z_c``,
+  :math:`\omega = \sqrt{g / z_c}`, time ``t`` in ``[0, T]``),
+  :math:`x_G = \tfrac{L}{2}\sinh(\omega(t - T/2)) / \sinh(\omega T / 2)`,
+  :math:`y_G = \tfrac{W}{2}(1 - \cosh(\omega(t - T/2)) / \cosh(\omega T / 2))`;
+  both are continuous in position and velocity across steps.
+* **Feet**: stance sole at ``(0, W/2, 0)``; swing sole at ``y = -W/2`` from
+  ``x = -L`` to ``x = +L`` along a minimum-jerk profile, with height
+  :math:`z = 64 h \tau^3 (1 - \tau)^3` (peak ``h`` at mid-swing); feet stay flat.
+* **Pelvis**: constant pitch ``theta``; roll ``-phi * y_G / max(y_G)``, i.e.
+  the swing-side hip is raised by up to ``phi`` at mid-stance.
+* **Whole-body IK** per knot (:mod:`prefopt.robots.kinematics`): closed-form
+  legs, the pelvis position iterated until Pinocchio's CoM meets its
+  reference (chord Newton with a Jacobian cached per pelvis pitch).
+* **Velocities and accelerations** by fourth-order central differences on the
+  configuration manifold, in the tangent space at each knot: with
+  :math:`d_j = q_{k+j} \ominus q_k` (``pin.difference``),
+  :math:`v_k = (8(d_1 - d_{-1}) - (d_2 - d_{-2})) / 12\Delta t` and
+  :math:`a_k = (16(d_1 + d_{-1}) - (d_2 + d_{-2})) / 12\Delta t^2`, using two
+  ghost knots before and after the step (the references extend smoothly).
+
+The double-support phase is instantaneous (the LIPM support exchange).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from prefopt.exceptions import InputDataError
+from prefopt.robots.gait_parameters import GaitParameters
+from prefopt.robots.kinematics import leg_ik, pelvis_quaternion, pelvis_rotation
+from prefopt.robots.model import ExoskeletonModel
+
+__all__ = ["GRAVITY", "Gait", "GaitGenerator"]
+
+#: Gravity (m/s^2) used by the generator and the evaluation.
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True, eq=False)
+class Gait:
+    """One generated step, sampled at ``K = num_knots + 1`` knots on ``[0, T]``.
+
+    Attributes:
+        params: The gait parameters.
+        t: ``K`` knot times (s).
+        q: ``K x 19`` configurations.
+        v: ``K x 18`` velocities.
+        a: ``K x 18`` accelerations.
+        com_ref: ``K x 3`` CoM references.
+        stance_sole: ``3`` stance (left) sole position.
+        swing_sole_ref: ``K x 3`` swing (right) sole references.
+        com_error: ``K`` CoM error norms of the IK (m).
+        overreach: ``K`` distance by which a sole target was out of reach (m).
+        com_height: LIPM height ``z_c`` (m).
+    """
+
+    params: GaitParameters
+    t: np.ndarray
+    q: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    com_ref: np.ndarray
+    stance_sole: np.ndarray
+    swing_sole_ref: np.ndarray
+    com_error: np.ndarray
+    overreach: np.ndarray
+    com_height: float
+
+
+class GaitGenerator:
+    """Generate periodic gaits of an exoskeleton from :class:`GaitParameters`.
+
+    Args:
+        exo: The exoskeleton model.
+        num_knots: Knot intervals per step (``num_knots + 1`` knots).
+        com_height: LIPM CoM height ``z_c`` (m); by default the CoM height of a
+            posture with the hips ``knee_ratio`` of the leg length above the
+            ankles.
+        knee_ratio: Hip-ankle distance over thigh-plus-shank length for the
+            default ``com_height``.
+        tol: CoM tolerance of the IK (m).
+    """
+
+    def __init__(
+        self,
+        exo: ExoskeletonModel,
+        *,
+        num_knots: int = 30,
+        com_height: float | None = None,
+        knee_ratio: float = 0.95,
+        tol: float = 1e-6,
+    ) -> None:
+        if num_knots < 4:
+            raise InputDataError(f"Expected num_knots >= 4, got {num_knots}.")
+        self.exo = exo
+        self.data = exo.model.createData()
+        self.num_knots = int(num_knots)
+        self.tol = float(tol)
+        self._chord: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._sign_cache: dict[int, np.ndarray] = {}
+        spec = exo.spec
+        self._hip_z = spec.ankle_height + knee_ratio * (
+            spec.thigh_length + spec.shank_length
+        )
+        if com_height is None:
+            offset, _ = self._chord_for(0.0)
+            com_height = self._hip_z - float(offset[2])
+        if not (math.isfinite(com_height) and com_height > 0):
+            raise InputDataError(f"Expected a positive com_height, got {com_height}.")
+        self.com_height = float(com_height)
+
+    def _com(
+        self, p: np.ndarray, R: np.ndarray, quat: np.ndarray, soles: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CoM, configuration and overreach of pelvis positions ``p`` (``N x 3``).
+
+        ``R`` (``2N x 3 x 3``) and ``soles`` (``2N x 3``) stack the left then the
+        right leg; ``quat`` is ``N x 4``.
+        """
+        n = p.shape[0]
+        angles, over = leg_ik(
+            self.exo, self._signs(n), np.concatenate([p, p]), R, soles
+        )
+        q = np.empty((n, self.exo.model.nq))
+        q[:, :3] = p
+        q[:, 3:7] = quat
+        q[:, 7:13] = angles[:n]  # left leg, then right leg (Pinocchio's v order)
+        q[:, 13:] = angles[n:]
+        model, data = self.exo.model, self.data
+        c = np.array([pin.centerOfMass(model, data, qk) for qk in q])
+        return c, q, np.maximum(over[:n], over[n:])
+
+    def _signs(self, n: int) -> np.ndarray:
+        if n not in self._sign_cache:
+            self._sign_cache[n] = np.concatenate([np.ones(n), -np.ones(n)])
+        return self._sign_cache[n]
+
+    def _pose(
+        self, roll: np.ndarray, pitch: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        R = pelvis_rotation(roll, pitch)
+        return np.concatenate([R, R]), pelvis_quaternion(roll, pitch)
+
+    def _chord_for(self, pitch: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pelvis-minus-CoM offset and inverse CoM Jacobian at a reference pose."""
+        key = round(pitch, 12)
+        if key not in self._chord:
+            half = self.exo.spec.hip_width / 2
+            soles = np.array([[0.0, half, 0.0], [0.0, -half, 0.0]])
+            p0 = np.array([[0.0, 0.0, self._hip_z]])
+            R, quat = self._pose(np.zeros(1), np.full(1, pitch))
+            c0 = self._com(p0, R, quat, soles)[0][0]
+            J = np.empty((3, 3))
+            step = 1e-5
+            for i in range(3):
+                dp = p0.copy()
+                dp[0, i] += step
+                J[:, i] = (self._com(dp, R, quat, soles)[0][0] - c0) / step
+            self._chord[key] = (p0[0] - c0, np.linalg.inv(J))
+        return self._chord[key]
+
+    def references(
+        self, params: GaitParameters, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """CoM, swing-sole, pelvis roll and pitch references at times ``t``.
+
+        Args:
+            params: The gait parameters.
+            t: ``N`` times (s); the step is ``[0, T]``.
+
+        Returns:
+            ``(com N x 3, swing_sole N x 3, roll N, pitch N)`` (angles in rad).
+        """
+        T, L, W = params.step_duration, params.step_length, params.step_width
+        h = params.max_foot_clearance
+        omega = math.sqrt(GRAVITY / self.com_height)
+        s = omega * (t - T / 2)
+        com = np.empty((t.size, 3))
+        com[:, 0] = (L / 2) * np.sinh(s) / math.sinh(omega * T / 2)
+        com[:, 1] = (W / 2) * (1 - np.cosh(s) / math.cosh(omega * T / 2))
+        com[:, 2] = self.com_height
+        tau = t / T
+        swing = np.empty((t.size, 3))
+        swing[:, 0] = -L + 2 * L * tau**3 * (10 - 15 * tau + 6 * tau**2)
+        swing[:, 1] = -W / 2
+        swing[:, 2] = 64 * h * tau**3 * (1 - tau) ** 3
+        y_max = (W / 2) * (1 - 1 / math.cosh(omega * T / 2))
+        roll = -math.radians(params.pelvis_roll) * com[:, 1] / y_max
+        pitch = np.full(t.size, math.radians(params.pelvis_pitch))
+        return com, swing, roll, pitch
+
+    def generate(self, params: GaitParameters) -> Gait:
+        """Generate one step of the periodic gait.
+
+        Args:
+            params: The gait parameters.
+
+        Returns:
+            The :class:`Gait` (IK errors are reported, never raised).
+        """
+        n = self.num_knots
+        dt = params.step_duration / n
+        t = dt * np.arange(-2, n + 3, dtype=np.float64)  # two ghost knots per side
+        com, swing, roll, pitch = self.references(params, t)
+        stance = np.array([0.0, params.step_width / 2, 0.0])
+        soles = np.concatenate([np.broadcast_to(stance, swing.shape), swing])
+        offset, J_inv = self._chord_for(float(pitch[0]))
+        p = com + offset
+        R, quat = self._pose(roll, pitch)
+        for _ in range(20):
+            c, q, over = self._com(p, R, quat, soles)
+            err = com - c
+            if np.abs(err).max() < self.tol:
+                break
+            p = p + err @ J_inv.T
+        model = self.exo.model
+        diff = pin.difference
+        # tangent coordinates d_j = q_{k+j} - q_k at each knot k (j = -2..2)
+        knots = range(2, n + 3)
+        d = {
+            j: np.array([diff(model, q[k], q[k + j]) for k in knots])
+            for j in (-2, -1, 1, 2)
+        }
+        v = (8 * (d[1] - d[-1]) - (d[2] - d[-2])) / (12 * dt)
+        a = (16 * (d[1] + d[-1]) - (d[2] + d[-2])) / (12 * dt**2)
+        inner = slice(2, n + 3)
+        return Gait(
+            params=params,
+            t=t[inner],
+            q=q[inner],
+            v=v,
+            a=a,
+            com_ref=com[inner],
+            stance_sole=stance,
+            swing_sole_ref=swing[inner],
+            com_error=np.linalg.norm(err, axis=-1)[inner],
+            overreach=over[inner],
+            com_height=self.com_height,
+        )

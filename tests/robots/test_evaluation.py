@@ -1,0 +1,147 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio")
+
+from prefopt.robots.evaluation import (  # noqa: E402
+    MARGIN_NAMES,
+    GaitEvaluation,
+    GaitEvaluator,
+    contact_wrenches,
+    cost_of_transport,
+)
+from prefopt.robots.gait import GRAVITY  # noqa: E402
+from prefopt.robots.gait_parameters import GaitParameters  # noqa: E402
+from prefopt.robots.model import (  # noqa: E402
+    ExoskeletonModel,
+    ExoskeletonSpec,
+    build_exoskeleton,
+)
+
+
+@pytest.fixture(scope="module")
+def nominal(evaluator: GaitEvaluator) -> GaitEvaluation:
+    return evaluator.evaluate(GaitParameters.nominal())
+
+
+def test_nominal_gait_is_feasible_with_zmp_inside_the_foot(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    assert nominal.feasible
+    assert set(nominal.margins) == set(MARGIN_NAMES)
+    assert nominal.margin_vector().shape == (9,)
+    assert (nominal.margin_vector() >= 0).all()
+    local = nominal.zmp - nominal.gait.stance_sole[:2]
+    assert (np.abs(local[:, 0]) < exo.spec.foot_length / 2).all()
+    assert (np.abs(local[:, 1]) < exo.spec.foot_width / 2).all()
+    assert nominal.margins["zmp"] > 0.01
+
+
+def test_cost_of_transport_is_finite_and_plausible(nominal: GaitEvaluation) -> None:
+    assert math.isfinite(nominal.cot)
+    assert 0.05 < nominal.cot < 2.0
+    metrics = nominal.metrics()
+    assert metrics["cost_of_transport"] == nominal.cot
+    assert metrics["speed"] == pytest.approx(
+        nominal.params.step_length / nominal.params.step_duration
+    )
+
+
+def test_vertical_force_balances_weight(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    # the LIPM keeps the CoM height constant, so f_z = m g at every knot
+    np.testing.assert_allclose(
+        nominal.wrench[:, 2], exo.spec.total_mass * GRAVITY, rtol=1e-3
+    )
+
+
+def test_zmp_matches_centroidal_formula(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    model, data = exo.model, exo.model.createData()
+    gait, m = nominal.gait, exo.spec.total_mass
+    for k in range(0, gait.t.size, 5):
+        q, v, a = gait.q[k], gait.v[k], gait.a[k]
+        dh = pin.computeCentroidalMomentumTimeVariation(model, data, q, v, a)
+        com = data.com[0]
+        acc = dh.linear / m
+        dl = dh.angular
+        denom = acc[2] + GRAVITY
+        x = com[0] - com[2] * acc[0] / denom - dl[1] / (m * denom)
+        y = com[1] - com[2] * acc[1] / denom + dl[0] / (m * denom)
+        np.testing.assert_allclose(nominal.zmp[k], [x, y], atol=1e-8)
+
+
+def test_swing_torques_are_small(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    stance = np.abs(nominal.tau[:, exo.leg_slice("left")]).max()
+    swing = np.abs(nominal.tau[:, exo.leg_slice("right")]).max()
+    assert swing < 0.5 * stance
+
+
+def test_infeasible_gait_reported_by_margins() -> None:
+    weak = ExoskeletonSpec(
+        joint_limits={
+            name: (lo, hi, vel, 20.0)
+            for name, (lo, hi, vel, _) in ExoskeletonSpec().joint_limits.items()
+        }
+    )
+    result = GaitEvaluator(build_exoskeleton(weak)).evaluate(GaitParameters.nominal())
+    assert not result.feasible
+    assert result.margins["torque"] < 0
+    assert result.margins["zmp"] > 0
+
+
+def test_static_double_support_split() -> None:
+    exo = build_exoskeleton()
+    model, data = exo.model, exo.model.createData()
+    q = pin.neutral(model)
+    q[2] = 0.9275  # soles on the ground
+    zero = np.zeros(model.nv)
+    tau = pin.rnea(model, data, q, zero, zero)
+    pin.computeJointJacobians(model, data, q)
+    jacs = [
+        pin.getFrameJacobian(model, data, f, pin.ReferenceFrame.LOCAL)
+        for f in exo.sole_frames
+    ]
+    wrenches = contact_wrenches(tau[:6], jacs)
+    assert wrenches.shape == (2, 6)
+    weight = exo.spec.total_mass * GRAVITY
+    assert wrenches[:, 2].sum() == pytest.approx(weight, rel=1e-9)
+    assert wrenches[0, 2] == pytest.approx(wrenches[1, 2], rel=1e-9)  # symmetric
+    residual = sum(J[:, :6].T @ w for J, w in zip(jacs, wrenches, strict=True))
+    np.testing.assert_allclose(residual, tau[:6], atol=1e-8)
+
+
+def test_cost_of_transport_definition() -> None:
+    t = np.linspace(0, 2, 201)
+    tau = np.full((201, 2), 10.0)
+    v = np.column_stack([np.full(201, 0.5), np.full(201, -0.5)])
+    # |P| = 10 W over 2 s = 20 J
+    assert cost_of_transport(tau, v, t, 10.0, 0.5) == pytest.approx(
+        20 / (10 * GRAVITY * 0.5)
+    )
+
+
+@pytest.mark.parametrize(
+    "normalized",
+    [[0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1], [1, 0, 1, 0, 1, 0], [0, 1, 0, 1, 0, 1]],
+)
+def test_corners_evaluate_without_errors(
+    evaluator: GaitEvaluator, normalized: list[float]
+) -> None:
+    import torch
+
+    params = GaitParameters.from_normalized(
+        torch.tensor(normalized, dtype=torch.float64)
+    )
+    result = evaluator.evaluate(params)
+    assert math.isfinite(result.cot)
+    assert np.isfinite(result.margin_vector()).all()
+    assert result.tau.shape == (31, 12)

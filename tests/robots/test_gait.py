@@ -1,0 +1,112 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio")
+
+from prefopt.exceptions import InputDataError  # noqa: E402
+from prefopt.robots.gait import Gait, GaitGenerator  # noqa: E402
+from prefopt.robots.gait_parameters import GaitParameters  # noqa: E402
+from prefopt.robots.model import ExoskeletonModel  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def gait(exo: ExoskeletonModel) -> Gait:
+    return GaitGenerator(exo).generate(GaitParameters.nominal())
+
+
+def test_ik_converges(gait: Gait) -> None:
+    assert gait.q.shape == (31, 19)
+    assert gait.v.shape == gait.a.shape == (31, 18)
+    assert gait.com_error.max() < 1e-6
+    assert (gait.overreach == 0).all()
+
+
+def test_stance_foot_stays_put_and_swing_follows(
+    exo: ExoskeletonModel, gait: Gait
+) -> None:
+    data = exo.model.createData()
+    stance, swing = exo.sole_frames
+    for k in range(gait.t.size):
+        pin.framesForwardKinematics(exo.model, data, gait.q[k])
+        np.testing.assert_allclose(
+            data.oMf[stance].translation, gait.stance_sole, atol=1e-10
+        )
+        np.testing.assert_allclose(data.oMf[stance].rotation, np.eye(3), atol=1e-10)
+        np.testing.assert_allclose(
+            data.oMf[swing].translation, gait.swing_sole_ref[k], atol=1e-10
+        )
+        com = pin.centerOfMass(exo.model, data, gait.q[k])
+        np.testing.assert_allclose(com, gait.com_ref[k], atol=1e-6)
+
+
+def test_references_follow_the_parameters(gait: Gait) -> None:
+    p = gait.params
+    swing = gait.swing_sole_ref
+    assert swing[0, 0] == pytest.approx(-p.step_length)
+    assert swing[-1, 0] == pytest.approx(p.step_length)
+    assert swing[:, 2].max() == pytest.approx(p.max_foot_clearance, rel=1e-12)
+    assert gait.stance_sole[1] == pytest.approx(p.step_width / 2)
+    assert gait.com_ref[0, 0] == pytest.approx(-p.step_length / 2)
+    assert gait.com_ref[-1, 0] == pytest.approx(p.step_length / 2)
+    # pelvis pitch is constant, peak roll equals the parameter
+    rpy = np.array(
+        [pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).matrix()) for q in gait.q]
+    )
+    np.testing.assert_allclose(rpy[:, 1], math.radians(p.pelvis_pitch), atol=1e-12)
+    assert np.abs(rpy[:, 0]).max() == pytest.approx(
+        math.radians(p.pelvis_roll), rel=1e-9
+    )
+
+
+def test_lipm_com_is_periodic(gait: Gait) -> None:
+    # the mirrored end state equals the start state (x velocity, lateral position)
+    com = gait.com_ref
+    assert com[0, 1] == pytest.approx(0.0, abs=1e-12)
+    assert com[-1, 1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_velocities_match_the_lipm_and_the_stance_foot(
+    exo: ExoskeletonModel, gait: Gait
+) -> None:
+    # two paths: CoM velocity/acceleration from (q, v, a) by Pinocchio versus the
+    # analytic LIPM derivatives; the stance foot does not move
+    p, zc = gait.params, gait.com_height
+    L, T, W = p.step_length, p.step_duration, p.step_width
+    w = math.sqrt(9.81 / zc)
+    s = w * (gait.t - T / 2)
+    vx = (L / 2) * w * np.cosh(s) / math.sinh(w * T / 2)
+    vy = -(W / 2) * w * np.sinh(s) / math.cosh(w * T / 2)
+    data = exo.model.createData()
+    for k in range(gait.t.size):
+        pin.centerOfMass(exo.model, data, gait.q[k], gait.v[k], gait.a[k])
+        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], 0.0], atol=2e-4)
+        acc = w**2 * (gait.com_ref[k] - np.array([0.0, W / 2, zc]))
+        acc[2] = 0.0
+        np.testing.assert_allclose(data.acom[0], acc, atol=5e-3)
+        pin.computeJointJacobians(exo.model, data, gait.q[k])
+        J = pin.getFrameJacobian(
+            exo.model, data, exo.sole_frames[0], pin.ReferenceFrame.LOCAL
+        )
+        np.testing.assert_allclose(J @ gait.v[k], 0.0, atol=2e-4)
+
+
+def test_finite_differences_are_fourth_order(exo: ExoskeletonModel, gait: Gait) -> None:
+    fine = GaitGenerator(exo, num_knots=120).generate(gait.params)
+    mid = GaitGenerator(exo, num_knots=60).generate(gait.params)
+    np.testing.assert_allclose(fine.q[::4], gait.q, atol=1e-6)
+    err_coarse = np.abs(fine.v[::4] - gait.v).max()
+    err_mid = np.abs(fine.v[::2] - mid.v).max()
+    # O(dt^4): (1 - 1/256) / (1/16 - 1/256) = 17
+    assert 12.0 < err_coarse / err_mid < 22.0
+    assert err_coarse < 5e-3
+
+
+def test_bad_generator_arguments(exo: ExoskeletonModel) -> None:
+    with pytest.raises(InputDataError):
+        GaitGenerator(exo, num_knots=2)
+    with pytest.raises(InputDataError):
+        GaitGenerator(exo, com_height=-1.0)
