@@ -19,6 +19,7 @@ from torch import Tensor
 
 from prefopt.data import validate_points
 from prefopt.exceptions import InputDataError
+from prefopt.random import GeneratorLike
 
 __all__ = ["Query", "QueryStrategy", "check_candidates"]
 
@@ -64,7 +65,7 @@ class QueryStrategy(ABC):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
     ) -> Query:
         """Choose what to ask next.
 

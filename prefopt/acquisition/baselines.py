@@ -35,7 +35,9 @@ from torch import Tensor
 
 from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.acquisition.candidates import check_bounds
+from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
+from prefopt.random import GeneratorLike
 
 __all__ = ["ContinuousQEUBO", "DiscreteEUBO", "RandomQuery"]
 
@@ -56,7 +58,7 @@ class RandomQuery(QueryStrategy):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
     ) -> Query:
         """Pick the pair (`batch` from the model, candidates `N x d` or `batch x N x d`)."""
         candidates = check_candidates(candidates, self.model)
@@ -64,8 +66,8 @@ class RandomQuery(QueryStrategy):
         if N < 2:
             raise InputDataError(f"RandomQuery needs at least 2 candidates, got {N}")
         batch = self.model.batch_shape
-        first = torch.randint(0, N, batch, generator=generator)
-        second = (first + torch.randint(1, N, batch, generator=generator)) % N
+        first = prandom.randint(0, N, batch, generator)
+        second = (first + prandom.randint(1, N, batch, generator)) % N
         idx = torch.stack([first, second], dim=-1)  # batch x 2
         cand = candidates.expand(*batch, *candidates.shape[-2:])
         d = cand.shape[-1]
@@ -119,7 +121,7 @@ class DiscreteEUBO(QueryStrategy):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
     ) -> Query:
         """The pair of candidates with the largest EUBO (ties: the first)."""
         candidates = check_candidates(candidates, self.model)
@@ -181,12 +183,12 @@ class ContinuousQEUBO(QueryStrategy):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
     ) -> Query:
         """Optimize qEUBO; seeds for BoTorch are drawn from ``generator``."""
         if len(self.model.batch_shape) > 0:
             raise InputDataError("ContinuousQEUBO supports unbatched models only")
-        seed = int(torch.randint(0, 2**31 - 1, (2,), generator=generator)[0])
+        seed = int(prandom.randint(0, 2**31 - 1, (2,), generator)[0])
         sampler = SobolQMCNormalSampler(torch.Size([self.mc_samples]), seed=seed)
         acqf = qExpectedUtilityOfBestOption(pref_model=self.model, sampler=sampler)
         points, _ = optimize_acqf(

@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
 
 __all__ = ["check_bounds", "grid_candidates", "random_line_candidates", "snap_to_grid"]
@@ -63,7 +64,7 @@ def random_line_candidates(
     *,
     coordinate_aligned: bool = False,
     max_steps: int = 200,
-    generator: torch.Generator | None = None,
+    generator: prandom.GeneratorLike = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     r"""A random discretized line through each anchor, inside the box.
 
@@ -87,10 +88,10 @@ def random_line_candidates(
         raise InputDataError("step must be positive and finite in every dimension")
     batch, d = anchor.shape[:-1], anchor.shape[-1]
     if coordinate_aligned:
-        axis = torch.randint(0, d, batch, generator=generator)
+        axis = prandom.randint(0, d, batch, generator)
         u = torch.nn.functional.one_hot(axis, d).to(torch.float64)
     else:
-        u = torch.randn(*batch, d, generator=generator, dtype=torch.float64)
+        u = prandom.randn((*batch, d), generator)
         u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-300)
     v = step * u  # batch x d, displacement per step
     lo, hi = bounds[0] - anchor, bounds[1] - anchor  # batch x d

@@ -30,6 +30,7 @@ from prefopt.acquisition.base import Query, QueryStrategy
 from prefopt.acquisition.candidates import check_bounds, random_line_candidates, snap_to_grid
 from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
 from prefopt.data import validate_points
+from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import joint_samples
 
@@ -105,7 +106,7 @@ class LineCoSpar(QueryStrategy):
         visited: Tensor,
         visited_mask: Tensor | None = None,
         *,
-        generator: torch.Generator | None = None,
+        generator: prandom.GeneratorLike = None,
     ) -> Tensor:
         """Posterior-mean argmax over the visited actions (`batch x d`).
 
@@ -114,7 +115,7 @@ class LineCoSpar(QueryStrategy):
         batch = self.model.batch_shape
         d = self.bounds.shape[-1]
         lb, ub = self.bounds
-        rand = lb + (ub - lb) * torch.rand(*batch, d, generator=generator, dtype=torch.float64)
+        rand = lb + (ub - lb) * prandom.rand((*batch, d), generator)
         if self.snap:
             rand = snap_to_grid(rand, self.bounds, self.step)
         if visited.shape[-2] == 0:
@@ -137,7 +138,7 @@ class LineCoSpar(QueryStrategy):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: prandom.GeneratorLike = None,
         visited_mask: Tensor | None = None,
     ) -> LineQuery:
         """Build a line through the incumbent and select on ``visited ∪ line``.
@@ -172,7 +173,9 @@ class LineCoSpar(QueryStrategy):
         )
         cand = torch.cat([V, line], dim=-2)  # batch x (V + L) x d
         cmask = torch.cat([vmask, line_mask], dim=-1)  # batch x (V + L)
-        samples = joint_samples(self.model, cand, self.num_samples, generator=generator)
+        samples = joint_samples(
+            self.model, cand, self.num_samples, generator=generator, candidate_mask=cmask
+        )
         q = select_argmax(
             samples, cand,
             buffer=buffer, buffer_mask=buffer_mask,

@@ -36,6 +36,7 @@ from torch import Tensor
 
 from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.exceptions import InputDataError
+from prefopt.random import GeneratorLike
 from prefopt.models.sampling import CandidatePrior, joint_samples
 
 __all__ = ["CoSpar", "DuelingPosteriorSampling", "cospar_pairs", "select_argmax"]
@@ -164,7 +165,7 @@ class CoSpar(QueryStrategy):
         *,
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        generator: GeneratorLike = None,
         candidate_mask: Tensor | None = None,
     ) -> Query:
         """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
@@ -174,7 +175,8 @@ class CoSpar(QueryStrategy):
                 f"buffer must be `batch x b x {candidates.shape[-1]}`, got {tuple(buffer.shape)}"
             )
         samples = joint_samples(
-            self.model, candidates, self.num_samples, generator=generator, prior=self.prior
+            self.model, candidates, self.num_samples, generator=generator, prior=self.prior,
+            candidate_mask=candidate_mask,
         )  # n x batch x N
         return select_argmax(
             samples,

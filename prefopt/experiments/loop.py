@@ -22,7 +22,7 @@ the tidy table of :mod:`prefopt.experiments.results`.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import pandas as pd
@@ -35,6 +35,7 @@ from prefopt.exceptions import InputDataError
 from prefopt.models import PreferenceGP
 from prefopt.models.presets import GPPreset
 from prefopt.models.sampling import CandidatePrior
+from prefopt.random import GeneratorLike, RunGenerators, make_run_generators
 
 __all__ = ["BoxDomain", "GridDomain", "History", "history_frame", "run_preference_loop"]
 
@@ -203,7 +204,7 @@ def run_preference_loop(
     num_samples: int = 1,
     buffer_size: int = 1,
     runs: int | None = None,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | RunGenerators | Sequence[torch.Generator] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> History:
     r"""Run ``R`` simulated studies of CoSpar (grid) or LineCoSpar (box) in lockstep.
@@ -217,7 +218,9 @@ def run_preference_loop(
         num_trials: ``T`` executed actions per run (``ceil(T / n)`` iterations).
         num_samples: ``n``; buffer_size: ``b``.
         runs: ``R`` for a :class:`BoxDomain` (a grid takes it from ``values``).
-        generator: The one source of randomness of the whole study.
+        generator: One generator per run (a sequence or :class:`RunGenerators`), or
+            one generator from which per-run seeds are drawn. Run ``r`` of a batch
+            then equals the same run alone with generator ``r``.
         progress: Called as ``progress(iteration, num_iterations)``.
 
     Returns:
@@ -227,14 +230,12 @@ def run_preference_loop(
         raise InputDataError(f"num_trials must be >= 1, got {num_trials}")
     CoSpar(_Dummy(), num_samples, buffer_size)  # validates n and b
     if isinstance(domain, GridDomain):
-        return _GridLoop(domain, preset, user, num_samples, buffer_size).run(
-            num_trials, generator, progress
-        )
-    if runs is None or runs < 1:
-        raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
-    return _BoxLoop(domain, preset, user, num_samples, buffer_size, runs).run(
-        num_trials, generator, progress
-    )
+        loop: _LoopBase = _GridLoop(domain, preset, user, num_samples, buffer_size)
+    else:
+        if runs is None or runs < 1:
+            raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
+        loop = _BoxLoop(domain, preset, user, num_samples, buffer_size, runs)
+    return loop.run(num_trials, make_run_generators(loop.R, generator), progress)
 
 
 class _Dummy:
@@ -251,7 +252,7 @@ class _LoopBase:
         self.likelihood = preset.likelihood()
 
     def run(
-        self, T: int, generator: torch.Generator | None, progress: Callable[[int, int], None] | None
+        self, T: int, generator: RunGenerators, progress: Callable[[int, int], None] | None
     ) -> History:
         iters = -(-T // self.n)
         rec: dict[str, list[Tensor]] = {k: [] for k in ("x", "v", "vn", "iv", "ivn", "np", "ns")}
@@ -314,7 +315,7 @@ class _LoopBase:
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         raise NotImplementedError
 
-    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+    def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         raise NotImplementedError
 
     def register(self, points: Tensor) -> Tensor:
@@ -326,7 +327,7 @@ class _LoopBase:
     def normalize(self, v: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+    def coactive(self, idx: Tensor, points: Tensor, generator: GeneratorLike) -> None:
         raise NotImplementedError
 
 
@@ -359,7 +360,7 @@ class _GridLoop(_LoopBase):
             warm_start=warm, newton_tol=1e-8, prior_gram=self.data.gram,
         ).eval()
 
-    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+    def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.domain.points[self.buffer_indices()]  # R x b' x d
         strategy = CoSpar(model, self.n, self.b, prior=self.prior)
         query = strategy(self.domain.points, buffer=buf, generator=generator)
@@ -379,7 +380,7 @@ class _GridLoop(_LoopBase):
     def normalize(self, v: Tensor) -> Tensor:
         return (v - self.lo) / self.span
 
-    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+    def coactive(self, idx: Tensor, points: Tensor, generator: GeneratorLike) -> None:
         if self.domain.coactive is None:
             return
         fb = self.domain.coactive(idx, generator=generator)
@@ -406,7 +407,7 @@ class _BoxLoop(_LoopBase):
             warm_start=warm, newton_tol=1e-8,
         ).eval()
 
-    def ask(self, model: PreferenceGP, generator: torch.Generator | None) -> tuple:
+    def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.registry.gather(
             1, self.buffer_indices().unsqueeze(-1).expand(-1, -1, self.registry.shape[-1])
         )
@@ -461,7 +462,7 @@ class _BoxLoop(_LoopBase):
             return self.domain.normalize(v)
         return v / self.domain.optimum.unsqueeze(-1)
 
-    def coactive(self, idx: Tensor, points: Tensor, generator: torch.Generator | None) -> None:
+    def coactive(self, idx: Tensor, points: Tensor, generator: GeneratorLike) -> None:
         if self.domain.coactive is None:
             return
         fb = self.domain.coactive(points, generator=generator)

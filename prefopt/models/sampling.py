@@ -35,6 +35,7 @@ from torch import Tensor
 
 from prefopt.exceptions import InputDataError
 from prefopt.models.preference_gp import PreferenceGP
+from prefopt.random import GeneratorLike, randn, randn_where
 
 __all__ = ["CandidatePrior", "joint_samples", "locate"]
 
@@ -110,8 +111,9 @@ def joint_samples(
     candidates: Tensor,
     num_samples: int,
     *,
-    generator: torch.Generator | None = None,
+    generator: GeneratorLike = None,
     prior: CandidatePrior | None = None,
+    candidate_mask: Tensor | None = None,
 ) -> Tensor:
     r"""Joint posterior samples of the utility on a candidate set.
 
@@ -123,6 +125,9 @@ def joint_samples(
         generator: Source of the standard normals (default: torch's global RNG).
         prior: A :class:`CandidatePrior` for ``candidates`` to reuse (shared `N x d`
             candidates only); recomputed if it does not match.
+        candidate_mask: `batch_shape x N` bool, False for padding candidates
+            (batched candidates only). Padding consumes no random numbers, so a
+            run's samples do not depend on how much padding batching adds.
 
     Returns:
         `num_samples x batch_shape x N` samples.
@@ -130,23 +135,40 @@ def joint_samples(
     if num_samples < 1:
         raise InputDataError(f"num_samples must be >= 1, got {num_samples}")
     if isinstance(model, PreferenceGP):
+        if candidate_mask is not None and candidates.dim() > 2:
+            return _pathwise_masked(model, candidates, candidate_mask, num_samples, generator)
         return _pathwise(model, candidates, num_samples, generator, prior)
     with torch.no_grad():
         post = model.posterior(candidates)
         base_shape = post.base_sample_shape
-        base = torch.randn(
-            num_samples, *base_shape, generator=generator, dtype=candidates.dtype
-        ).to(candidates.device)
+        base = randn((num_samples, *base_shape), generator, run_dim=1, dtype=candidates.dtype)
+        base = base.to(candidates.device)
         samples = post.rsample_from_base_samples(torch.Size([num_samples]), base)
     return samples.squeeze(-1)  # num_samples x batch_shape x N
+
+
+def _pathwise_masked(
+    model: PreferenceGP, candidates: Tensor, mask: Tensor, s: int, generator: GeneratorLike
+) -> Tensor:
+    """Pathwise samples with each run's valid candidates moved to the front."""
+    batch = model.batch_shape
+    mask = mask.expand(*batch, mask.shape[-1])
+    order = torch.argsort((~mask).to(torch.int8), dim=-1, stable=True)  # batch x N
+    d = candidates.shape[-1]
+    cand = candidates.expand(*batch, *candidates.shape[-2:])
+    sorted_cand = cand.gather(-2, order.unsqueeze(-1).expand(*order.shape, d))
+    sorted_mask = mask.gather(-1, order)
+    out = _pathwise(model, sorted_cand, s, generator, None, sorted_mask)  # s x batch x N
+    return torch.empty_like(out).scatter_(-1, order.expand_as(out), out)
 
 
 def _pathwise(
     model: PreferenceGP,
     candidates: Tensor,
     s: int,
-    generator: torch.Generator | None,
+    generator: GeneratorLike,
     prior: CandidatePrior | None,
+    valid: Tensor | None = None,
 ) -> Tensor:
     dtype, device = model.datapoints.dtype, model.datapoints.device
     batch = model.batch_shape
@@ -177,13 +199,21 @@ def _pathwise(
             K_all = model.prior_covariance(Xc, Xc)  # batch x N' x N'
             root = _psd_cholesky(K_all)
         assert K_all is not None
-        # independent prior draws for every sample and every batch member
-        z = torch.randn(s, *batch, root.shape[-1], generator=generator, dtype=dtype).to(device)
+        # independent prior draws for every sample and every batch member; with a
+        # valid-first candidate order, padding gets z = 0 and no random numbers
+        Np = root.shape[-1]
+        if valid is not None:
+            pad = torch.ones(*batch, Np - N, dtype=torch.bool, device=valid.device)
+            z = randn_where(torch.cat([valid, pad], dim=-1), s, generator, dtype=dtype)
+        else:
+            z = randn((s, *batch, Np), generator, run_dim=1, dtype=dtype)
+        z = z.to(device)
         if root.dim() == 2:
             f_prior = z @ root.transpose(-1, -2)  # s x batch x N'
         else:
             f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch x N'
-        xi = torch.randn(s, *state.beta.shape, generator=generator, dtype=dtype).to(device)
+        # only answered comparisons (weight > 0) draw noise: padding rows are inert
+        xi = randn_where(model.weights > 0, s, generator, dtype=dtype).to(device)
         if idx is None:  # datapoints are the last n rows of cand_all
             n = X.shape[-2]
             idx = torch.arange(N, N + n, device=device).expand(*batch, n)

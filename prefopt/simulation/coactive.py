@@ -27,6 +27,9 @@ from torch import Tensor
 
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
+from prefopt.random import GeneratorLike
+from prefopt.random import rand as prand
+from prefopt.random import randint as prandint
 from prefopt.simulation.objectives import GridObjective, check_points
 
 __all__ = [
@@ -154,7 +157,7 @@ class CoSparGradientFeedback:
         self.strides = torch.tensor(strides, dtype=torch.long)  # d
 
     def __call__(
-        self, executed: Tensor, *, generator: torch.Generator | None = None
+        self, executed: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback:
         r"""Suggest improvements of executed grid points.
 
@@ -195,7 +198,7 @@ class CoSparGradientFeedback:
         )  # batch x d x k
         g = grads.gather(-1, idx).transpose(-1, -2)  # batch x k x d
         absg = g.abs()
-        r = torch.rand(absg.shape, dtype=_DTYPE, generator=generator)
+        r = prand(absg.shape, generator)
         top = absg == absg.amax(-1, keepdim=True)
         j = torch.where(top, r, torch.full_like(r, -1.0)).argmax(-1)  # batch x k
         gj = g.gather(-1, j.unsqueeze(-1)).squeeze(-1)  # batch x k
@@ -270,7 +273,7 @@ class GradientFeedback:
         return grad
 
     def __call__(
-        self, X: Tensor, *, generator: torch.Generator | None = None
+        self, X: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback:
         r"""Suggest improvements of executed points.
 
@@ -348,7 +351,7 @@ class BoxFeedback:
         return out
 
     def __call__(
-        self, X: Tensor, *, generator: torch.Generator | None = None
+        self, X: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback:
         r"""Suggest improvements of executed points.
 
@@ -373,9 +376,7 @@ class BoxFeedback:
                 lo = torch.maximum(X - hw, lb).unsqueeze(-2)  # batch x k x 1 x d
                 hi = torch.minimum(X + hw, ub).unsqueeze(-2)
                 shape = (*X.shape[:-1], self.num_samples, X.shape[-1])
-                C = lo + (hi - lo) * torch.rand(
-                    shape, dtype=_DTYPE, generator=generator
-                )
+                C = lo + (hi - lo) * prand(shape, generator)
                 cv = self.utility(C)  # batch x k x S
                 best_v, best_i = cv.max(-1)  # batch x k
                 best = C.gather(
@@ -433,15 +434,15 @@ class RandomStepFeedback:
         self.threshold, self.num_tries = threshold, num_tries
 
     def __call__(
-        self, X: Tensor, *, generator: torch.Generator | None = None
+        self, X: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback:
         """Suggest for `batch x k x d` executed actions."""
         if not isinstance(X, Tensor) or X.dim() < 2 or not torch.isfinite(X).all():
             raise InputDataError("X must be a finite `batch x k x d` tensor")
         *batch, k, d = X.shape
         T = self.num_tries
-        dims = torch.randint(0, d, (*batch, k, T), generator=generator)
-        signs = torch.randint(0, 2, (*batch, k, T), generator=generator) * 2 - 1
+        dims = prandint(0, d, (*batch, k, T), generator)
+        signs = prandint(0, 2, (*batch, k, T), generator) * 2 - 1
         move = torch.nn.functional.one_hot(dims, d).to(_DTYPE) * (signs.to(_DTYPE) * self.step[dims]).unsqueeze(-1)
         prop = X.unsqueeze(-2) + move  # batch x k x T x d
         inside = ((prop >= self.bounds[0]) & (prop <= self.bounds[1])).all(-1)

@@ -43,6 +43,8 @@ from torch import Tensor
 
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
+from prefopt.random import GeneratorLike
+from prefopt.random import rand as prand
 
 if TYPE_CHECKING:
     from prefopt.simulation.coactive import CoactiveFeedback
@@ -52,7 +54,7 @@ class CoactiveRule(Protocol):
     """A coactive feedback rule: executed actions in, :class:`CoactiveFeedback` out."""
 
     def __call__(
-        self, executed: Tensor, *, generator: torch.Generator | None = None
+        self, executed: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback: ...
 
 
@@ -178,7 +180,7 @@ class SimulatedUser:
         self.coactive = coactive
 
     def suggest(
-        self, executed: Tensor, *, generator: torch.Generator | None = None
+        self, executed: Tensor, *, generator: GeneratorLike = None
     ) -> CoactiveFeedback:
         """Coactive suggestions for executed actions, by the user's ``coactive`` rule.
 
@@ -220,7 +222,7 @@ class SimulatedUser:
         return (0.5 + z).clamp(0.0, 1.0)
 
     def compare(
-        self, X: Tensor, pairs: Tensor, *, generator: torch.Generator | None = None
+        self, X: Tensor, pairs: Tensor, *, generator: GeneratorLike = None
     ) -> ComparisonResult:
         r"""Answer pairwise queries about points.
 
@@ -253,7 +255,7 @@ class SimulatedUser:
         return self.compare_values(values, pairs, generator=generator)
 
     def compare_values(
-        self, values: Tensor, pairs: Tensor, *, generator: torch.Generator | None = None
+        self, values: Tensor, pairs: Tensor, *, generator: GeneratorLike = None
     ) -> ComparisonResult:
         r"""Answer pairwise queries given the hidden utilities of the items.
 
@@ -273,7 +275,7 @@ class SimulatedUser:
         ua = values.gather(-1, pairs[..., 0])  # batch_shape x p
         ub = values.gather(-1, pairs[..., 1])  # batch_shape x p
         delta = ua - ub
-        u = torch.rand(*pairs.shape[:-1], 3, dtype=values.dtype, generator=generator)
+        u = prand((*pairs.shape[:-1], 3), generator, dtype=values.dtype)
         skipped = u[..., 0] < self.skip_probability
         if self.skip_below is not None:
             skipped = skipped | ((ua < self.skip_below) & (ub < self.skip_below))

@@ -1,0 +1,164 @@
+r"""Random draws from one generator, or from one generator per run.
+
+Batched studies stack independent runs along a leading ``runs`` dimension. If all
+runs drew from one generator, the numbers a run receives would depend on the
+other runs in the batch. With :class:`RunGenerators` every run owns a
+``torch.Generator`` and each run's slice is drawn from its own generator (a
+short Python loop over runs that only calls the random kernels; the arithmetic
+stays batched), so a run of a batch equals the same run alone.
+
+Every stochastic function of prefopt accepts ``generator: torch.Generator |
+RunGenerators | None`` and draws through :func:`randn`, :func:`rand` and
+:func:`randint`, naming which dimension is the run dimension. ``None`` uses
+torch's global generator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from prefopt.exceptions import InputDataError
+
+__all__ = [
+    "GeneratorLike",
+    "RunGenerators",
+    "make_run_generators",
+    "rand",
+    "randint",
+    "randn",
+    "randn_where",
+]
+
+
+class RunGenerators:
+    """One ``torch.Generator`` per run."""
+
+    def __init__(self, generators: Sequence[torch.Generator]) -> None:
+        """Wrap the generators (run ``r`` draws from ``generators[r]``)."""
+        gens = list(generators)
+        if not gens or not all(isinstance(g, torch.Generator) for g in gens):
+            raise InputDataError("RunGenerators needs a non-empty list of torch.Generator")
+        self.generators = gens
+
+    @classmethod
+    def from_seeds(cls, seeds: Sequence[int]) -> RunGenerators:
+        """One CPU generator per seed."""
+        return cls([torch.Generator().manual_seed(int(s)) for s in seeds])
+
+    def __len__(self) -> int:
+        return len(self.generators)
+
+    def __getitem__(self, index: int) -> torch.Generator:
+        return self.generators[index]
+
+    def rand(self, *shape: int) -> Tensor:
+        """`runs x *shape` uniform draws (float64)."""
+        return rand((len(self), *shape), self)
+
+    def randn(self, *shape: int) -> Tensor:
+        """`runs x *shape` standard normal draws (float64)."""
+        return randn((len(self), *shape), self)
+
+
+GeneratorLike = torch.Generator | RunGenerators | None
+
+
+def make_run_generators(
+    runs: int, generator: GeneratorLike | Sequence[torch.Generator] = None
+) -> RunGenerators:
+    """Per-run generators: given as a sequence, taken from a :class:`RunGenerators`,
+    or seeded from one generator (``runs`` seeds drawn from it; 0 if None)."""
+    if not isinstance(runs, int) or runs < 1:
+        raise InputDataError(f"runs must be a positive int, got {runs!r}")
+    if isinstance(generator, RunGenerators | list | tuple):
+        gens = RunGenerators(list(generator))  # type: ignore[arg-type]
+        if len(gens) != runs:
+            raise InputDataError(f"expected {runs} generators (one per run), got {len(gens)}")
+        return gens
+    base = generator if isinstance(generator, torch.Generator) else torch.Generator().manual_seed(0)
+    seeds = torch.randint(0, 2**62, (runs,), generator=base).tolist()
+    return RunGenerators.from_seeds(seeds)
+
+
+def _per_run(
+    draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: int
+) -> Tensor:
+    if len(shape) <= run_dim or shape[run_dim] != len(generator):
+        if len(generator) == 1:  # one run: draw the whole tensor from it
+            return draw(shape, generator[0])
+        raise InputDataError(
+            f"RunGenerators of {len(generator)} runs cannot draw shape {shape} with "
+            f"the run dimension at {run_dim}"
+        )
+    inner = shape[:run_dim] + shape[run_dim + 1 :]
+    return torch.stack([draw(inner, g) for g in generator.generators], dim=run_dim)
+
+
+def randn(
+    shape: Sequence[int], generator: GeneratorLike, *, run_dim: int = 0,
+    dtype: torch.dtype = torch.float64,
+) -> Tensor:
+    """Standard normals of ``shape``; with :class:`RunGenerators`, ``shape[run_dim]`` is runs."""
+    shape = tuple(shape)
+    if isinstance(generator, RunGenerators):
+        return _per_run(lambda s, g: torch.randn(s, generator=g, dtype=dtype), shape, generator, run_dim)
+    return torch.randn(shape, generator=generator, dtype=dtype)
+
+
+def rand(
+    shape: Sequence[int], generator: GeneratorLike, *, run_dim: int = 0,
+    dtype: torch.dtype = torch.float64,
+) -> Tensor:
+    """Uniforms on [0, 1) of ``shape`` (see :func:`randn`)."""
+    shape = tuple(shape)
+    if isinstance(generator, RunGenerators):
+        return _per_run(lambda s, g: torch.rand(s, generator=g, dtype=dtype), shape, generator, run_dim)
+    return torch.rand(shape, generator=generator, dtype=dtype)
+
+
+def randint(
+    low: int, high: int, shape: Sequence[int], generator: GeneratorLike, *, run_dim: int = 0
+) -> Tensor:
+    """Integers in ``[low, high)`` of ``shape`` (see :func:`randn`)."""
+    shape = tuple(shape)
+    if isinstance(generator, RunGenerators):
+        return _per_run(lambda s, g: torch.randint(low, high, s, generator=g), shape, generator, run_dim)
+    return torch.randint(low, high, shape, generator=generator)
+
+
+def randn_where(
+    mask: Tensor, num_samples: int, generator: GeneratorLike, *, dtype: torch.dtype = torch.float64
+) -> Tensor:
+    r"""`num_samples x mask.shape` normals where ``mask`` is True, zeros elsewhere.
+
+    Only the True entries consume random numbers (per run, in order), so the draws
+    of a run do not depend on padding that batching adds around it.
+
+    Args:
+        mask: `runs x n` (or `n`) bool.
+        num_samples: ``s``.
+        generator: One generator or per-run generators.
+    """
+    out = torch.zeros(num_samples, *mask.shape, dtype=dtype)
+    if mask.numel() == 0:
+        return out
+    if mask.dim() == 1:
+        mask = mask.unsqueeze(0)
+        view = out.unsqueeze(1)
+    else:
+        view = out
+    rows = mask.reshape(-1, mask.shape[-1])
+    flat = view.reshape(num_samples, -1, mask.shape[-1])
+    gens = generator.generators if isinstance(generator, RunGenerators) else None
+    if gens is not None and len(gens) not in (1, rows.shape[0]):
+        raise InputDataError(f"{len(gens)} generators for {rows.shape[0]} runs")
+    for r in range(rows.shape[0]):
+        k = int(rows[r].sum())
+        if k == 0:
+            continue
+        g = generator if gens is None else gens[r if len(gens) > 1 else 0]
+        flat[:, r, rows[r]] = torch.randn(num_samples, k, generator=g, dtype=dtype)
+    return out
