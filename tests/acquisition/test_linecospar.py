@@ -1,0 +1,77 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from prefopt.acquisition import LineCoSpar, random_line_candidates, snap_to_grid
+from prefopt.exceptions import InputDataError
+from prefopt.models.presets import LINECOSPAR
+
+DT = torch.float64
+BOX = torch.tensor([[0.0] * 4, [1.0] * 4], dtype=DT)
+
+
+@pytest.mark.parametrize("aligned", [False, True])
+def test_lines_stay_in_the_box_and_pass_through_the_anchor(aligned):
+    g = torch.Generator().manual_seed(0)
+    anchor = torch.rand(50, 4, generator=g, dtype=DT)
+    step = torch.tensor([0.1, 0.05, 0.2, 0.1], dtype=DT)
+    pts, mask, u = random_line_candidates(anchor, BOX, step, coordinate_aligned=aligned, generator=g)
+    L = pts.shape[1]
+    assert torch.equal(pts[:, L // 2], anchor) and mask[:, L // 2].all()
+    assert ((pts >= 0) & (pts <= 1)).all()
+    # valid points are anchor + k * step * u for consecutive integers k
+    k = torch.arange(L, dtype=DT) - L // 2
+    expected = anchor.unsqueeze(1) + k.view(1, -1, 1) * (step * u).unsqueeze(1)
+    assert torch.allclose(pts[mask], expected[mask], atol=1e-12)
+    # walking one more step leaves the box on both ends
+    kmin = torch.where(mask, k, torch.tensor(1e9, dtype=DT)).amin(1)
+    kmax = torch.where(mask, k, torch.tensor(-1e9, dtype=DT)).amax(1)
+    for kk in (kmin - 1, kmax + 1):
+        out = anchor + kk.unsqueeze(-1) * step * u
+        assert (((out < -1e-9) | (out > 1 + 1e-9)).any(-1)).all()
+    if aligned:
+        assert ((u != 0).sum(-1) == 1).all()
+
+
+def test_snap_to_grid():
+    step = torch.tensor([0.25, 0.5], dtype=DT)
+    X = torch.tensor([[0.3, 0.74], [0.99, -0.1]], dtype=DT)
+    out = snap_to_grid(X, torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=DT), step)
+    assert out.tolist() == [[0.25, 0.5], [1.0, 0.0]]
+
+
+def test_linecospar_query_is_on_visited_or_line_and_in_box():
+    g = torch.Generator().manual_seed(1)
+    X = torch.rand(3, 6, 4, generator=g, dtype=DT)
+    comps = torch.tensor([[0, 1], [2, 3], [4, 5]]).expand(3, 3, 2)
+    model = LINECOSPAR.make_model(X, comps)
+    strategy = LineCoSpar(model, BOX, 0.1, num_samples=2, buffer_size=1)
+    q = strategy(X, buffer=X[:, :1], generator=g)
+    assert q.points.shape == (3, 2, 4)
+    mean = model.posterior(X).mean.squeeze(-1)
+    assert torch.equal(q.incumbent, X[torch.arange(3), mean.argmax(-1)])
+    for r in range(3):
+        for p in q.points[r]:
+            on_line = ((q.line[r][q.line_mask[r]] - p).abs().max(-1).values < 1e-12).any()
+            visited = ((X[r] - p).abs().max(-1).values < 1e-12).any()
+            assert on_line or visited
+    assert ((q.points >= 0) & (q.points <= 1)).all()
+
+
+def test_linecospar_without_visited_actions_uses_a_random_incumbent():
+    X = torch.rand(1, 4, dtype=DT)
+    model = LINECOSPAR.make_model(X, torch.zeros(0, 2, dtype=torch.long))
+    strategy = LineCoSpar(model, BOX, 0.1, num_samples=2, buffer_size=0)
+    q = strategy(torch.zeros(0, 4, dtype=DT), generator=torch.Generator().manual_seed(0))
+    assert q.points.shape == (2, 4) and torch.isfinite(q.points).all()
+
+
+def test_bad_input():
+    model = LINECOSPAR.make_model(torch.rand(2, 4, dtype=DT), torch.tensor([[0, 1]]))
+    with pytest.raises(InputDataError, match="step"):
+        LineCoSpar(model, BOX, 0.0)
+    with pytest.raises(InputDataError, match="bounds"):
+        LineCoSpar(model, torch.tensor([[1.0] * 4, [0.0] * 4], dtype=DT), 0.1)
+    with pytest.raises(InputDataError, match="x 4"):
+        LineCoSpar(model, BOX, 0.1)(torch.rand(3, 5, dtype=DT))

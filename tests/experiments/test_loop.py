@@ -1,0 +1,95 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from prefopt.exceptions import InputDataError
+from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
+from prefopt.models.presets import COSPAR_2D, LINECOSPAR
+from prefopt.random import RunGenerators
+from prefopt.simulation import (
+    CoSparGradientFeedback,
+    GradientFeedback,
+    SimulatedUser,
+    hartmann,
+    load_cospar_2d_objectives,
+    sample_cospar_2d_functions,
+)
+
+USER = SimulatedUser(lambda v: v, link="deterministic")
+SEEDS = [3, 4, 5]
+
+
+def _grid(idx):
+    obj = load_cospar_2d_objectives()[torch.tensor(idx)]
+    return GridDomain(obj.points, obj.values, coactive=CoSparGradientFeedback(obj))
+
+
+def test_grid_batch_equals_loop_of_single_runs():
+    batched = run_preference_loop(
+        _grid([0, 1, 2]), COSPAR_2D, USER, num_trials=24, num_samples=2, buffer_size=1,
+        generator=RunGenerators.from_seeds(SEEDS),
+    )
+    for r in range(3):
+        single = run_preference_loop(
+            _grid([r]), COSPAR_2D, USER, num_trials=24, num_samples=2, buffer_size=1,
+            generator=[torch.Generator().manual_seed(SEEDS[r])],
+        )
+        assert torch.equal(single.points[0], batched.points[r])
+        assert torch.equal(single.num_preferences[0], batched.num_preferences[r])
+
+
+def _box(R):
+    H = hartmann(3)
+    opt = torch.full((R,), float(H.optimal_value), dtype=torch.float64)
+    step = torch.full((3,), 0.1, dtype=torch.float64)
+    return BoxDomain(H.bounds, step, H, opt, coactive=GradientFeedback(H, H.bounds))
+
+
+def test_box_batch_equals_loop_of_single_runs():
+    batched = run_preference_loop(
+        _box(3), LINECOSPAR, USER, num_trials=15, num_samples=1, buffer_size=1, runs=3,
+        generator=RunGenerators.from_seeds(SEEDS),
+    )
+    for r in range(3):
+        single = run_preference_loop(
+            _box(1), LINECOSPAR, USER, num_trials=15, num_samples=1, buffer_size=1, runs=1,
+            generator=[torch.Generator().manual_seed(SEEDS[r])],
+        )
+        assert torch.allclose(single.points[0], batched.points[r], atol=1e-12)
+
+
+def test_history_bookkeeping_and_tidy_frame():
+    h = run_preference_loop(
+        _grid([0, 1]), COSPAR_2D, USER, num_trials=10, num_samples=1, buffer_size=1,
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert h.values.shape == (2, 10) and h.points.shape == (2, 10, 2)
+    assert ((h.normalized >= 0) & (h.normalized <= 1)).all()
+    assert (h.num_preferences[:, -1] <= 9).all()  # n = 1, b = 1: at most T - 1 questions
+    assert (h.num_preferences.diff(dim=1) >= 0).all()
+    frame = history_frame(h, variant="x")
+    assert list(frame.columns[:5]) == ["variant", "run", "trial", "value", "normalized_value"]
+    assert frame["trial"].min() == 1 and len(frame) == 20
+
+
+def test_cospar_beats_random_querying_on_held_out_functions():
+    funcs = sample_cospar_2d_functions(6, generator=torch.Generator().manual_seed(123))
+    dom = GridDomain(funcs.points, funcs.values, coactive=CoSparGradientFeedback(funcs))
+    h = run_preference_loop(
+        dom, COSPAR_2D, USER, num_trials=40, num_samples=1, buffer_size=1,
+        generator=torch.Generator().manual_seed(0),
+    )
+    late = h.normalized[:, -10:].mean()
+    lo, hi = funcs.values.amin(-1, keepdim=True), funcs.values.amax(-1, keepdim=True)
+    random_expected = ((funcs.values - lo) / (hi - lo)).mean()  # uniform random actions
+    assert late > random_expected + 0.25
+
+
+def test_bad_loop_input():
+    with pytest.raises(InputDataError):
+        run_preference_loop(_grid([0]), COSPAR_2D, USER, num_trials=0)
+    with pytest.raises(InputDataError):
+        run_preference_loop(_grid([0]), COSPAR_2D, USER, num_trials=5, num_samples=0)
+    with pytest.raises(InputDataError):
+        run_preference_loop(_box(1), LINECOSPAR, USER, num_trials=5, runs=None)

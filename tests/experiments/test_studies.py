@@ -1,0 +1,45 @@
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from prefopt.exceptions import InputDataError
+from prefopt.experiments.studies import run_study
+
+
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [
+        ("cospar-2d", {"variant": "n1_b1_coactive", "runs": 2, "trials": 12}),
+        ("compass-gait", {"runs": 2, "trials": 12}),
+        ("linecospar-hartmann", {"function": "h3", "variant": "n3_b0", "runs": 2, "trials": 12}),
+        ("exo-polynomials", {"runs": 2, "trials": 8}),
+    ],
+)
+def test_studies_write_results_plot_and_summary(tmp_path, name, options):
+    result = run_study(name, out=tmp_path, **options)
+    frame = pd.read_csv(tmp_path / "results.csv")
+    assert {"run", "trial", "value", "normalized_value"} <= set(frame.columns)
+    assert frame["trial"].min() == 1 and frame["run"].nunique() == options["runs"]
+    assert (tmp_path / "summary.txt").read_text().strip() == result.summary.strip()
+    assert any(p.suffix == ".png" and p.stat().st_size > 0 for p in tmp_path.iterdir())
+
+
+def test_cospar_summary_has_the_reference_numbers(tmp_path):
+    result = run_study("cospar-2d", variant="n2_b0", runs=2, trials=10, out=tmp_path)
+    assert "0.502" in result.summary  # the reference mean at t = 10
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "match"),
+    [
+        ("nope", {}, "unknown study"),
+        ("cospar-2d", {"variant": "n9_b9"}, "unknown cospar-2d variant"),
+        ("cospar-2d", {"runs": 101}, "runs"),
+        ("linecospar-hartmann", {"function": "h4"}, "h3"),
+        ("linecospar-hartmann", {"variant": "n2_b2"}, "variant"),
+    ],
+)
+def test_bad_study_input(name, options, match):
+    with pytest.raises(InputDataError, match=match):
+        run_study(name, **options)
