@@ -19,10 +19,10 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import time  # noqa: E402
+import argparse
+import time
 
-import torch  # noqa: E402
+import torch
 
 torch.set_num_threads(1)
 
@@ -52,7 +52,12 @@ def one_iteration(repeats: int) -> tuple[float, float, int]:
     stamps: list[float] = []
     user = SimulatedUser(lambda v: v, link="deterministic")
     hist = run_preference_loop(
-        domain, COSPAR_2D, user, num_trials=150 + repeats, num_samples=1, buffer_size=1,
+        domain,
+        COSPAR_2D,
+        user,
+        num_trials=150 + repeats,
+        num_samples=1,
+        buffer_size=1,
         generator=torch.Generator().manual_seed(0),
         progress=lambda i, n: stamps.append(time.perf_counter()),
     )
@@ -98,9 +103,14 @@ def main() -> None:
             dt = time.perf_counter() - t
             total += dt
             agg = res.frame.groupby("trial")["normalized_value"].mean()
-            print(f"| cospar-2d {v}, {args.runs} runs x 150 trials | {dt:.1f} s | | | "
-                  f"t=50: {agg[50]:.3f}, t=150: {agg[150]:.3f} |")
-        print(f"| total, {len(variants)} variant(s) | {total:.1f} s | | | about 100 CPU-hours for 600 runs |")
+            print(
+                f"| cospar-2d {v}, {args.runs} runs x 150 trials | {dt:.1f} s | | | "
+                f"t=50: {agg[50]:.3f}, t=150: {agg[150]:.3f} |"
+            )
+        print(
+            f"| total, {len(variants)} variant(s) | {total:.1f} s | | | "
+            "about 100 CPU-hours for 600 runs |"
+        )
 
 
 if __name__ == "__main__":

@@ -21,13 +21,11 @@ app = typer.Typer(
 console = Console()
 
 PREFERENCE_STUDIES = ("cospar-2d", "compass-gait", "linecospar-hartmann", "exo-polynomials")
-RL_STUDIES = {
-    "dps-riverswim": ("riverswim", "dps"),
-    "dps-random-mdp": ("random-mdp", "dps"),
-    "dps-mountain-car": ("mountain-car", "dps"),
-    "epmc-riverswim": ("riverswim", "epmc"),
-    "psrl-riverswim": ("riverswim", "psrl"),
-}
+RL_STUDIES = tuple(
+    f"{method}-{env}"
+    for method in ("dps", "epmc", "psrl")
+    for env in ("riverswim", "random-mdp", "mountain-car")
+)
 ALL_STUDIES = (*PREFERENCE_STUDIES, *RL_STUDIES, "dps-bandit")
 
 
@@ -37,8 +35,13 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
     from rich.progress import BarColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
 
     with Progress(
-        f"[bold]{label}", BarColumn(), "{task.completed}/{task.total}",
-        TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False,
+        f"[bold]{label}",
+        BarColumn(),
+        "{task.completed}/{task.total}",
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
     ) as bar:
         task = bar.add_task(label, total=None)
 
@@ -95,29 +98,60 @@ def study(
     runs: int = typer.Option(None, help="Independent runs (default: the study's)."),
     trials: int = typer.Option(None, help="Trials per run (preference studies)."),
     iterations: int = typer.Option(200, help="Iterations per run (RL and bandit studies)."),
-    variant: str = typer.Option(None, help="cospar-2d: n2_b0 ... n1_b1_coactive or 'all'; linecospar-hartmann: n1_b1 | n3_b0."),
+    variant: str = typer.Option(
+        None,
+        help="cospar-2d: n2_b0 ... n1_b1_coactive or 'all'; linecospar-hartmann: n1_b1 | n3_b0.",
+    ),
     function: str = typer.Option("h6", help="linecospar-hartmann: h3 | h6."),
-    coactive: bool = typer.Option(True, help="With coactive feedback (linecospar-hartmann, exo-polynomials)."),
-    credit: str = typer.Option("blr", help="DPS credit model: blr | logistic | gpr | gp-preference."),
-    noise: str = typer.Option("logistic:1", help="Simulated noise: logistic:SLOPE | linear:SLOPE | deterministic."),
+    coactive: bool = typer.Option(
+        True, help="With coactive feedback (linecospar-hartmann, exo-polynomials)."
+    ),
+    credit: str = typer.Option(
+        "blr", help="DPS credit model: blr | logistic | gpr | gp-preference."
+    ),
+    noise: str = typer.Option(
+        "logistic:1", help="Simulated noise: logistic:SLOPE | linear:SLOPE | deterministic."
+    ),
     method: str = typer.Option(None, help="RL method: dps | epmc | psrl (default from NAME)."),
     seed: int = typer.Option(0, help="Seed of the whole study."),
 ) -> None:
     """Run a named study; writes results.csv, a plot and summary.txt to the output folder."""
     _threads()
-    from prefopt.exceptions import InputDataError, PrefoptError
+    from prefopt.exceptions import PrefoptError
 
     try:
-        _study(name, out, runs, trials, iterations, variant, function, coactive, credit, noise, method, seed)
+        _study(
+            name,
+            out,
+            runs,
+            trials,
+            iterations,
+            variant,
+            function,
+            coactive,
+            credit,
+            noise,
+            method,
+            seed,
+        )
     except PrefoptError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from err
 
 
 def _study(
-    name: str, out: Path | None, runs: int | None, trials: int | None, iterations: int,
-    variant: str | None, function: str, coactive: bool, credit: str, noise: str,
-    method: str | None, seed: int,
+    name: str,
+    out: Path | None,
+    runs: int | None,
+    trials: int | None,
+    iterations: int,
+    variant: str | None,
+    function: str,
+    coactive: bool,
+    credit: str,
+    noise: str,
+    method: str | None,
+    seed: int,
 ) -> None:
     from prefopt.exceptions import InputDataError
 
@@ -145,17 +179,27 @@ def _study(
         from prefopt.rl.bandit_study import run_bandit_study
 
         res = run_bandit_study(
-            credit=credit, noise=noise, runs=runs or 100, iterations=iterations,
-            out_dir=out, seed=seed,
+            credit=credit,
+            noise=noise,
+            runs=runs or 100,
+            iterations=iterations,
+            out_dir=out,
+            seed=seed,
         )
         console.print(getattr(res, "summary", res))
     else:
-        from prefopt.rl.study import run_rl_study
+        from prefopt.rl.study import STUDIES, run_rl_study
 
-        env, default_method = RL_STUDIES[name]
+        spec = STUDIES[name]
         run_rl_study(
-            env=env, credit=credit, noise=noise, runs=runs or 20, iterations=iterations,
-            out_dir=out, seed=seed, method=method or default_method,
+            env=spec["env"],
+            credit=credit,
+            noise=noise,
+            runs=runs or 20,
+            iterations=iterations,
+            out_dir=out,
+            seed=seed,
+            method=method or spec["method"],
         )
         summary = out / "summary.txt"
         if summary.exists():

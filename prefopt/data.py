@@ -56,9 +56,7 @@ def validate_points(X: Tensor, name: str = "datapoints", *, min_points: int = 1)
     if not X.is_floating_point():
         raise InputDataError(f"{name} must be a floating tensor (float64), got {X.dtype}")
     if X.dim() < 2:
-        raise InputDataError(
-            f"{name} must be `batch_shape x n x d`, got shape {tuple(X.shape)}"
-        )
+        raise InputDataError(f"{name} must be `batch_shape x n x d`, got shape {tuple(X.shape)}")
     if X.shape[-2] < min_points or X.shape[-1] < 1:
         raise InputDataError(
             f"{name} must have at least {min_points} point(s) of dimension >= 1, "
@@ -92,9 +90,7 @@ def validate_comparisons(
             item compared with itself.
     """
     if not isinstance(comparisons, Tensor):
-        raise InputDataError(
-            f"{name} must be a torch.Tensor, got {type(comparisons).__name__}"
-        )
+        raise InputDataError(f"{name} must be a torch.Tensor, got {type(comparisons).__name__}")
     if comparisons.dtype not in (torch.int64, torch.int32):
         raise InputDataError(
             f"{name} must be `batch_shape x m x 2` long (int64) indices, got "
@@ -108,8 +104,7 @@ def validate_comparisons(
         lo, hi = int(comparisons.min()), int(comparisons.max())
         if lo < 0 or hi >= num_points:
             raise InputDataError(
-                f"{name} must index points in [0, {num_points}), got indices in "
-                f"[{lo}, {hi}]"
+                f"{name} must index points in [0, {num_points}), got indices in [{lo}, {hi}]"
             )
         same = comparisons[..., 0] == comparisons[..., 1]
         if weights is not None:
@@ -143,8 +138,7 @@ class PreferenceData:
         X = validate_points(self.datapoints)
         if X.dim() != 2:
             raise InputDataError(
-                f"PreferenceData holds one run: datapoints must be `n x d`, got "
-                f"{tuple(X.shape)}"
+                f"PreferenceData holds one run: datapoints must be `n x d`, got {tuple(X.shape)}"
             )
         m = self.comparisons.shape[0] if self.comparisons.dim() >= 1 else 0
         if self.weights is None:
@@ -199,6 +193,7 @@ class PreferenceData:
         if isinstance(kinds, ComparisonKind | int):
             kinds = torch.full((p,), int(kinds), dtype=torch.long)
         X = torch.cat([self.datapoints, new_points.to(self.datapoints)], dim=0)
+        assert self.weights is not None and self.kinds is not None
         return PreferenceData(
             datapoints=X,
             comparisons=torch.cat([self.comparisons, new_comparisons.long()], dim=0),
@@ -227,8 +222,7 @@ def check_weights_and_kinds(weights: Tensor, kinds: Tensor, shape: torch.Size) -
         raise InputDataError("weights must be finite and non-negative")
     if kinds.shape != shape:
         raise InputDataError(
-            f"kinds must have shape {tuple(shape)} (one per comparison), got "
-            f"{tuple(kinds.shape)}"
+            f"kinds must have shape {tuple(shape)} (one per comparison), got {tuple(kinds.shape)}"
         )
     if kinds.numel() and (int(kinds.min()) < 0 or int(kinds.max()) >= NUM_KINDS):
         raise InputDataError(

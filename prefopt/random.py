@@ -83,9 +83,7 @@ def make_run_generators(
     return RunGenerators.from_seeds(seeds)
 
 
-def _per_run(
-    draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: int
-) -> Tensor:
+def _per_run(draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: int) -> Tensor:
     if len(shape) <= run_dim or shape[run_dim] != len(generator):
         if len(generator) == 1:  # one run: draw the whole tensor from it
             return draw(shape, generator[0])
@@ -98,24 +96,34 @@ def _per_run(
 
 
 def randn(
-    shape: Sequence[int], generator: GeneratorLike, *, run_dim: int = 0,
+    shape: Sequence[int],
+    generator: GeneratorLike,
+    *,
+    run_dim: int = 0,
     dtype: torch.dtype = torch.float64,
 ) -> Tensor:
     """Standard normals of ``shape``; with :class:`RunGenerators`, ``shape[run_dim]`` is runs."""
     shape = tuple(shape)
     if isinstance(generator, RunGenerators):
-        return _per_run(lambda s, g: torch.randn(s, generator=g, dtype=dtype), shape, generator, run_dim)
+        return _per_run(
+            lambda s, g: torch.randn(s, generator=g, dtype=dtype), shape, generator, run_dim
+        )
     return torch.randn(shape, generator=generator, dtype=dtype)
 
 
 def rand(
-    shape: Sequence[int], generator: GeneratorLike, *, run_dim: int = 0,
+    shape: Sequence[int],
+    generator: GeneratorLike,
+    *,
+    run_dim: int = 0,
     dtype: torch.dtype = torch.float64,
 ) -> Tensor:
     """Uniforms on [0, 1) of ``shape`` (see :func:`randn`)."""
     shape = tuple(shape)
     if isinstance(generator, RunGenerators):
-        return _per_run(lambda s, g: torch.rand(s, generator=g, dtype=dtype), shape, generator, run_dim)
+        return _per_run(
+            lambda s, g: torch.rand(s, generator=g, dtype=dtype), shape, generator, run_dim
+        )
     return torch.rand(shape, generator=generator, dtype=dtype)
 
 
@@ -125,7 +133,9 @@ def randint(
     """Integers in ``[low, high)`` of ``shape`` (see :func:`randn`)."""
     shape = tuple(shape)
     if isinstance(generator, RunGenerators):
-        return _per_run(lambda s, g: torch.randint(low, high, s, generator=g), shape, generator, run_dim)
+        return _per_run(
+            lambda s, g: torch.randint(low, high, s, generator=g), shape, generator, run_dim
+        )
     return torch.randint(low, high, shape, generator=generator)
 
 
@@ -159,6 +169,7 @@ def randn_where(
         k = int(rows[r].sum())
         if k == 0:
             continue
-        g = generator if gens is None else gens[r if len(gens) > 1 else 0]
+        g = gens[r if len(gens) > 1 else 0] if gens is not None else generator
+        assert g is None or isinstance(g, torch.Generator)
         flat[:, r, rows[r]] = torch.randn(num_samples, k, generator=g, dtype=dtype)
     return out

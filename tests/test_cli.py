@@ -16,7 +16,19 @@ def test_help_lists_the_commands():
 
 def test_study_command_writes_outputs(tmp_path):
     result = runner.invoke(
-        app, ["study", "cospar-2d", "--variant", "n2_b0", "--runs", "2", "--trials", "6", "--out", str(tmp_path)]
+        app,
+        [
+            "study",
+            "cospar-2d",
+            "--variant",
+            "n2_b0",
+            "--runs",
+            "2",
+            "--trials",
+            "6",
+            "--out",
+            str(tmp_path),
+        ],
     )
     assert result.exit_code == 0, result.output
     assert (tmp_path / "results.csv").exists() and (tmp_path / "summary.txt").exists()

@@ -31,8 +31,8 @@ from prefopt.acquisition.posterior_sampling import (
 )
 
 __all__ = [
-    "ContinuousQEUBO",
     "CoSpar",
+    "ContinuousQEUBO",
     "DiscreteEUBO",
     "DuelingPosteriorSampling",
     "LineCoSpar",

@@ -33,9 +33,9 @@ from botorch.sampling.normal import SobolQMCNormalSampler
 from gpytorch.distributions import MultivariateNormal
 from torch import Tensor
 
+from prefopt import random as prandom
 from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.acquisition.candidates import check_bounds
-from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
 
@@ -129,7 +129,7 @@ class DiscreteEUBO(QueryStrategy):
         if N < 2:
             raise InputDataError(f"DiscreteEUBO needs at least 2 candidates, got {N}")
         with torch.no_grad():
-            post = self.model.posterior(candidates)
+            post: Any = self.model.posterior(candidates)
             mean = post.mean.squeeze(-1)  # batch x N
             cov = post.covariance_matrix  # batch x N x N
             lookup = _LookupModel(mean, cov)

@@ -46,8 +46,10 @@ def grid_candidates(bounds: Tensor, num_per_dim: int | list[int]) -> Tensor:
     counts = [num_per_dim] * d if isinstance(num_per_dim, int) else list(num_per_dim)
     if len(counts) != d or min(counts) < 1:
         raise InputDataError(f"num_per_dim must give d = {d} counts >= 1, got {num_per_dim}")
-    axes = [torch.linspace(float(bounds[0, j]), float(bounds[1, j]), c, dtype=torch.float64)
-            for j, c in enumerate(counts)]
+    axes = [
+        torch.linspace(float(bounds[0, j]), float(bounds[1, j]), c, dtype=torch.float64)
+        for j, c in enumerate(counts)
+    ]
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, d)
 
 

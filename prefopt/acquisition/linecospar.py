@@ -21,16 +21,17 @@ their coordinates (e.g. the model's datapoints), so there is one index space.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from botorch.models.model import Model
 from torch import Tensor
 
+from prefopt import random as prandom
 from prefopt.acquisition.base import Query, QueryStrategy
 from prefopt.acquisition.candidates import check_bounds, random_line_candidates, snap_to_grid
 from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
 from prefopt.data import validate_points
-from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import joint_samples
 
@@ -121,7 +122,8 @@ class LineCoSpar(QueryStrategy):
         if visited.shape[-2] == 0:
             return rand
         with torch.no_grad():
-            mean = self.model.posterior(visited).mean.squeeze(-1)  # batch x V
+            post: Any = self.model.posterior(visited)
+            mean = post.mean.squeeze(-1)  # batch x V
         if visited_mask is not None:
             mean = mean.masked_fill(~visited_mask, float("-inf"))
         best = mean.argmax(-1)  # batch
@@ -160,8 +162,11 @@ class LineCoSpar(QueryStrategy):
         batch = self.model.batch_shape
         x_best = self.incumbent(visited, visited_mask, generator=generator)
         line, line_mask, _ = random_line_candidates(
-            x_best, self.bounds, self.step,
-            coordinate_aligned=self.coordinate_aligned, generator=generator,
+            x_best,
+            self.bounds,
+            self.step,
+            coordinate_aligned=self.coordinate_aligned,
+            generator=generator,
         )  # batch x L x d
         if self.snap:
             line = snap_to_grid(line, self.bounds, self.step)
@@ -177,12 +182,20 @@ class LineCoSpar(QueryStrategy):
             self.model, cand, self.num_samples, generator=generator, candidate_mask=cmask
         )
         q = select_argmax(
-            samples, cand,
-            buffer=buffer, buffer_mask=buffer_mask,
-            buffer_size=self.buffer_size, candidate_mask=cmask,
+            samples,
+            cand,
+            buffer=buffer,
+            buffer_mask=buffer_mask,
+            buffer_size=self.buffer_size,
+            candidate_mask=cmask,
         )
         return LineQuery(
-            points=q.points, candidate_indices=q.candidate_indices, items=q.items,
-            pairs=q.pairs, pair_mask=q.pair_mask,
-            incumbent=x_best, line=line, line_mask=line_mask,
+            points=q.points,
+            candidate_indices=q.candidate_indices,
+            items=q.items,
+            pairs=q.pairs,
+            pair_mask=q.pair_mask,
+            incumbent=x_best,
+            line=line,
+            line_mask=line_mask,
         )

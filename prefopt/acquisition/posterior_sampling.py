@@ -36,8 +36,8 @@ from torch import Tensor
 
 from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.exceptions import InputDataError
-from prefopt.random import GeneratorLike
 from prefopt.models.sampling import CandidatePrior, joint_samples
+from prefopt.random import GeneratorLike
 
 __all__ = ["CoSpar", "DuelingPosteriorSampling", "cospar_pairs", "select_argmax"]
 
@@ -139,15 +139,20 @@ class CoSpar(QueryStrategy):
             prior: A cached prior factor on a fixed candidate set (optional).
         """
         super().__init__(model)
+        self.check_schedule(num_samples, buffer_size)
+        self.num_samples = num_samples
+        self.buffer_size = buffer_size
+        self.prior = prior
+
+    @staticmethod
+    def check_schedule(num_samples: object, buffer_size: object) -> None:
+        """Validate ``n >= 1`` and ``b >= 0`` (and that some question is asked)."""
         if not isinstance(num_samples, int) or num_samples < 1:
             raise InputDataError(f"num_samples (n) must be an int >= 1, got {num_samples!r}")
         if not isinstance(buffer_size, int) or buffer_size < 0:
             raise InputDataError(f"buffer_size (b) must be an int >= 0, got {buffer_size!r}")
         if num_samples == 1 and buffer_size == 0:
             raise InputDataError("n = 1 with b = 0 asks no question: use b >= 1 or n >= 2")
-        self.num_samples = num_samples
-        self.buffer_size = buffer_size
-        self.prior = prior
 
     @classmethod
     def self_sparring(cls, model: Model, num_samples: int = 2, **kwargs: object) -> CoSpar:
@@ -175,7 +180,11 @@ class CoSpar(QueryStrategy):
                 f"buffer must be `batch x b x {candidates.shape[-1]}`, got {tuple(buffer.shape)}"
             )
         samples = joint_samples(
-            self.model, candidates, self.num_samples, generator=generator, prior=self.prior,
+            self.model,
+            candidates,
+            self.num_samples,
+            generator=generator,
+            prior=self.prior,
             candidate_mask=candidate_mask,
         )  # n x batch x N
         return select_argmax(

@@ -228,7 +228,7 @@ def run_preference_loop(
     """
     if num_trials < 1:
         raise InputDataError(f"num_trials must be >= 1, got {num_trials}")
-    CoSpar(_Dummy(), num_samples, buffer_size)  # validates n and b
+    CoSpar.check_schedule(num_samples, buffer_size)
     if isinstance(domain, GridDomain):
         loop: _LoopBase = _GridLoop(domain, preset, user, num_samples, buffer_size)
     else:
@@ -236,10 +236,6 @@ def run_preference_loop(
             raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
         loop = _BoxLoop(domain, preset, user, num_samples, buffer_size, runs)
     return loop.run(num_trials, make_run_generators(loop.R, generator), progress)
-
-
-class _Dummy:
-    datapoints = None
 
 
 class _LoopBase:
@@ -339,8 +335,11 @@ class _GridLoop(_LoopBase):
         d = domain.points.shape[-1]
         self.kernel = preset.covar_module(d)
         probe = PreferenceGP(
-            domain.points, torch.zeros(0, 2, dtype=torch.long),
-            covar_module=self.kernel, likelihood=self.likelihood, nugget=preset.nugget,
+            domain.points,
+            torch.zeros(0, 2, dtype=torch.long),
+            covar_module=self.kernel,
+            likelihood=self.likelihood,
+            nugget=preset.nugget,
         )
         self.prior = CandidatePrior.compute(probe, domain.points)
         self.index = torch.arange(self.N)
@@ -354,17 +353,24 @@ class _GridLoop(_LoopBase):
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         X = self.domain.points.expand(self.R, *self.domain.points.shape)
         return PreferenceGP(
-            X, self.data.comps, weights=self.data.weights, kinds=self.data.kinds,
-            covar_module=self.kernel, likelihood=self.likelihood, nugget=self.preset.nugget,
-            candidate_prior=self.prior, candidate_index=self.index.expand(self.R, self.N),
-            warm_start=warm, newton_tol=1e-8, prior_gram=self.data.gram,
+            X,
+            self.data.comps,
+            weights=self.data.weights,
+            kinds=self.data.kinds,
+            covar_module=self.kernel,
+            likelihood=self.likelihood,
+            nugget=self.preset.nugget,
+            candidate_prior=self.prior,
+            candidate_index=self.index.expand(self.R, self.N),
+            warm_start=warm,
+            newton_tol=1e-8,
+            prior_gram=self.data.gram,
         ).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.domain.points[self.buffer_indices()]  # R x b' x d
         strategy = CoSpar(model, self.n, self.b, prior=self.prior)
         query = strategy(self.domain.points, buffer=buf, generator=generator)
-        state = model.laplace_state()
         mean = model.candidate_mean()  # R x N
         inc = mean.argmax(-1, keepdim=True)  # R x 1
         inc_v = self.domain.values.gather(-1, inc).squeeze(-1)
@@ -402,9 +408,15 @@ class _BoxLoop(_LoopBase):
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         return PreferenceGP(
-            self.registry, self.data.comps, weights=self.data.weights, kinds=self.data.kinds,
-            covar_module=self.kernel, likelihood=self.likelihood, nugget=self.preset.nugget,
-            warm_start=warm, newton_tol=1e-8,
+            self.registry,
+            self.data.comps,
+            weights=self.data.weights,
+            kinds=self.data.kinds,
+            covar_module=self.kernel,
+            likelihood=self.likelihood,
+            nugget=self.preset.nugget,
+            warm_start=warm,
+            newton_tol=1e-8,
         ).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
@@ -412,8 +424,13 @@ class _BoxLoop(_LoopBase):
             1, self.buffer_indices().unsqueeze(-1).expand(-1, -1, self.registry.shape[-1])
         )
         strategy = LineCoSpar(
-            model, self.domain.bounds, self.domain.step, self.n, self.b,
-            coordinate_aligned=self.domain.coordinate_aligned, snap=self.domain.snap,
+            model,
+            self.domain.bounds,
+            self.domain.step,
+            self.n,
+            self.b,
+            coordinate_aligned=self.domain.coordinate_aligned,
+            snap=self.domain.snap,
         )
         query = strategy(self.registry, buffer=buf, visited_mask=self.valid, generator=generator)
         assert query.incumbent is not None

@@ -137,8 +137,14 @@ def cospar_2d(
         )
         gen = torch.Generator().manual_seed(seed)
         hist = run_preference_loop(
-            domain, COSPAR_2D, DETERMINISTIC, num_trials=trials, num_samples=n,
-            buffer_size=b, generator=gen, progress=progress,
+            domain,
+            COSPAR_2D,
+            DETERMINISTIC,
+            num_trials=trials,
+            num_samples=n,
+            buffer_size=b,
+            generator=gen,
+            progress=progress,
         )
         frame = history_frame(hist, variant=v)
         frames.append(frame)
@@ -169,8 +175,14 @@ def compass_gait(
     domain = GridDomain(obj.points, values)
     gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
-        domain, COSPAR_COMPASS_GAIT, DETERMINISTIC, num_trials=trials,
-        num_samples=2, buffer_size=0, generator=gen, progress=progress,
+        domain,
+        COSPAR_COMPASS_GAIT,
+        DETERMINISTIC,
+        num_trials=trials,
+        num_samples=2,
+        buffer_size=0,
+        generator=gen,
+        progress=progress,
     )
     frame = history_frame(hist, variant="compass_gait_n2_b0")
     idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
@@ -212,15 +224,26 @@ def linecospar_hartmann(
         raise InputDataError(f"variant must be one of {sorted(nb)}, got {variant!r}")
     n, b = nb[variant]
     H = hartmann(dims[function])
+    assert H.optimal_value is not None
     opt = torch.full((runs,), float(H.optimal_value), dtype=torch.float64)
     domain = BoxDomain(
-        H.bounds, torch.full((H.dim,), 0.1, dtype=torch.float64), H, opt,
+        H.bounds,
+        torch.full((H.dim,), 0.1, dtype=torch.float64),
+        H,
+        opt,
         coactive=GradientFeedback(H, H.bounds) if coactive else None,
     )
     gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
-        domain, LINECOSPAR, DETERMINISTIC, num_trials=trials, num_samples=n,
-        buffer_size=b, runs=runs, generator=gen, progress=progress,
+        domain,
+        LINECOSPAR,
+        DETERMINISTIC,
+        num_trials=trials,
+        num_samples=n,
+        buffer_size=b,
+        runs=runs,
+        generator=gen,
+        progress=progress,
     )
     name = f"{function}_{variant}" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)
@@ -261,14 +284,24 @@ def exo_polynomials(
     unit = torch.stack([torch.zeros(6), torch.ones(6)]).to(torch.float64)
     step = torch.tensor(EXO_STEPS, dtype=torch.float64) / span
     domain = BoxDomain(
-        unit, step, utility, polys.optimal_value,  # type: ignore[arg-type]
+        unit,
+        step,
+        utility,
+        polys.optimal_value,  # type: ignore[arg-type]
         normalize=polys.normalize,
         coactive=RandomStepFeedback(utility, unit, step) if coactive else None,
         snap=True,
     )
     hist = run_preference_loop(
-        domain, LINECOSPAR, DETERMINISTIC, num_trials=trials, num_samples=1,
-        buffer_size=1, runs=runs, generator=gen, progress=progress,
+        domain,
+        LINECOSPAR,
+        DETERMINISTIC,
+        num_trials=trials,
+        num_samples=1,
+        buffer_size=1,
+        runs=runs,
+        generator=gen,
+        progress=progress,
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)

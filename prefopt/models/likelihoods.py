@@ -45,6 +45,7 @@ class ComparisonLikelihood(Module):
 
     name: str = "base"
     scale_factor: float = 1.0
+    noise: Tensor
 
     def __init__(self, noise: float = 1.0, coactive_noise: float | None = None) -> None:
         r"""Create the likelihood.

@@ -79,9 +79,7 @@ class LinearPosterior:
         """`batch_shape x p x p` posterior covariance ``L L^T``."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
-    def sample(
-        self, num_samples: int, *, generator: torch.Generator | None = None
-    ) -> Tensor:
+    def sample(self, num_samples: int, *, generator: torch.Generator | None = None) -> Tensor:
         r"""Draw weight vectors.
 
         Base normals are drawn on CPU with ``generator`` and moved to the
@@ -121,13 +119,10 @@ def _check_features(X: Tensor, name: str = "X") -> Tensor:
     if not isinstance(X, Tensor):
         raise InputDataError(f"{name} must be a torch.Tensor, got {type(X).__name__}")
     if not X.is_floating_point():
-        raise InputDataError(
-            f"{name} must be a floating tensor (float64), got {X.dtype}"
-        )
+        raise InputDataError(f"{name} must be a floating tensor (float64), got {X.dtype}")
     if X.dim() < 2 or X.shape[-1] < 1:
         raise InputDataError(
-            f"{name} must be `batch_shape x m x p` with p >= 1, got shape "
-            f"{tuple(X.shape)}"
+            f"{name} must be `batch_shape x m x p` with p >= 1, got shape {tuple(X.shape)}"
         )
     if not torch.isfinite(X).all():
         raise InputDataError(f"{name} contains NaN or inf values")
@@ -140,9 +135,7 @@ def _check_features(X: Tensor, name: str = "X") -> Tensor:
     return X.to(torch.float64)
 
 
-def _check_rows(
-    v: Tensor | None, shape: torch.Size, name: str, default: float
-) -> Tensor:
+def _check_rows(v: Tensor | None, shape: torch.Size, name: str, default: float) -> Tensor:
     """Validate a per-row tensor (targets or weights) of the given shape."""
     if v is None:
         return torch.full(shape, default, dtype=torch.float64)
@@ -151,8 +144,7 @@ def _check_rows(
         raise InputDataError(f"{name} must be a floating tensor, got {got}")
     if v.shape != shape:
         raise InputDataError(
-            f"{name} must have shape {tuple(shape)} (one per row of X), got "
-            f"{tuple(v.shape)}"
+            f"{name} must have shape {tuple(shape)} (one per row of X), got {tuple(v.shape)}"
         )
     if not torch.isfinite(v).all():
         raise InputDataError(f"{name} contains NaN or inf values")
@@ -219,9 +211,7 @@ def _root_of_inverse(H: Tensor) -> Tensor:
     return C_inv_T.flip(-1, -2)
 
 
-def _gaussian_whitened(
-    Xw: Tensor, b: Tensor, curvature: Tensor
-) -> tuple[Tensor, Tensor]:
+def _gaussian_whitened(Xw: Tensor, b: Tensor, curvature: Tensor) -> tuple[Tensor, Tensor]:
     r"""Posterior of :math:`v \sim N(0, I)` with precision :math:`I + X_w^\top D X_w`.
 
     Args:
@@ -344,17 +334,14 @@ def bayesian_logistic_regression(
     likelihood = LogisticLikelihood(noise=1.0) if likelihood is None else likelihood
     if not isinstance(likelihood, ComparisonLikelihood):
         raise InputDataError(
-            "likelihood must be a ComparisonLikelihood, got "
-            f"{type(likelihood).__name__}"
+            f"likelihood must be a ComparisonLikelihood, got {type(likelihood).__name__}"
         )
     if kinds is None:
         kinds = torch.zeros(rows, dtype=torch.long, device=X.device)
     if not isinstance(kinds, Tensor) or kinds.dtype not in (torch.int64, torch.int32):
         raise InputDataError("kinds must be a long tensor of ComparisonKind values")
     if kinds.shape != rows:
-        raise InputDataError(
-            f"kinds must have shape {tuple(rows)}, got {tuple(kinds.shape)}"
-        )
+        raise InputDataError(f"kinds must have shape {tuple(rows)}, got {tuple(kinds.shape)}")
     if kinds.numel() and (int(kinds.min()) < 0 or int(kinds.max()) >= NUM_KINDS):
         raise InputDataError(f"kinds must be ComparisonKind values in [0, {NUM_KINDS})")
     if not (isinstance(max_iter, int) and max_iter >= 1):
@@ -369,10 +356,15 @@ def bayesian_logistic_regression(
         v = torch.zeros((*batch, p), dtype=torch.float64, device=X.device)
     else:
         init = _check_features(init.unsqueeze(-2), "init").squeeze(-2)
-        if init.shape[-1] != p:
+        try:
+            torch.broadcast_shapes(init.shape[:-1], batch)
+        except RuntimeError as err:
             raise InputDataError(
-                f"init must be `batch_shape x {p}`, got {tuple(init.shape)}"
-            )
+                f"init must be `batch_shape x p` with batch_shape {tuple(batch)}, got "
+                f"{tuple(init.shape)}"
+            ) from err
+        if init.shape[-1] != p:
+            raise InputDataError(f"init must be `batch_shape x {p}`, got {tuple(init.shape)}")
         L0b = L0.expand((*batch, p, p))
         v = torch.linalg.solve_triangular(
             L0b, init.expand((*batch, p)).unsqueeze(-1), upper=False

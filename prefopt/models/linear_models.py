@@ -117,11 +117,11 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         if kinds is None:
             kinds = torch.zeros(shape, dtype=torch.long, device=X.device)
         if not isinstance(weights, Tensor) or not weights.is_floating_point():
-            raise InputDataError(
-                "weights must be a floating tensor, one per comparison"
-            )
-        comparisons = validate_comparisons(comparisons, X.shape[-2], weights)
+            raise InputDataError("weights must be a floating tensor, one per comparison")
+        if comparisons.dim() < 2 or comparisons.shape[-1] != 2:
+            validate_comparisons(comparisons, X.shape[-2])  # raises the shape error
         check_weights_and_kinds(weights, kinds, comparisons.shape[:-1])
+        comparisons = validate_comparisons(comparisons, X.shape[-2], weights)
         batch = torch.broadcast_shapes(X.shape[:-2], comparisons.shape[:-2])
         self.feature_map = _identity if feature_map is None else feature_map
         self.register_buffer("datapoints", X.expand(*batch, *X.shape[-2:]))
@@ -140,8 +140,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         """`... x q x p` features of `... x q x d` inputs."""
         if X.shape[-1] != self.datapoints.shape[-1]:
             raise InputDataError(
-                f"X must be `batch_shape x q x {self.datapoints.shape[-1]}`, got "
-                f"{tuple(X.shape)}"
+                f"X must be `batch_shape x q x {self.datapoints.shape[-1]}`, got {tuple(X.shape)}"
             )
         Phi = self.feature_map(X.to(self.datapoints))
         if Phi.shape[:-1] != X.shape[:-1]:
@@ -154,9 +153,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
     def _pair_features(self) -> tuple[Tensor, Tensor]:
         """`batch_shape x m x p` features of each comparison's winner and loser."""
         Phi = self.features(self.datapoints)  # batch x n x p
-        idx = self.comparisons.unsqueeze(-1).expand(
-            *self.comparisons.shape, Phi.shape[-1]
-        )
+        idx = self.comparisons.unsqueeze(-1).expand(*self.comparisons.shape, Phi.shape[-1])
         # batch x m x 2 x p, via batch x (2m) x p
         flat = idx.reshape(*idx.shape[:-3], -1, idx.shape[-1])
         both = Phi.gather(-2, flat).reshape(idx.shape)
@@ -210,9 +207,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
             covariance is ``RootLinearOperator(Phi(X) @ scale_tril)``.
         """
         if output_indices is not None and list(output_indices) != [0]:
-            raise UnsupportedError(
-                f"one output only; got output_indices={output_indices}"
-            )
+            raise UnsupportedError(f"one output only; got output_indices={output_indices}")
         Phi = self.features(X)  # batch x q x p
         mean = (Phi @ self.weight_mean.unsqueeze(-1)).squeeze(-1)  # batch x q
         root = Phi @ self.weight_scale_tril  # batch x q x p
@@ -325,16 +320,12 @@ class BayesianLinearRegressionUtility(BayesianLinearUtility):
             noise_std: Regression noise :math:`\sigma` (DPS: 0.5).
             prior_precision: Prior precision :math:`\lambda` (DPS: 0.1).
         """
-        super().__init__(
-            datapoints, comparisons, weights, kinds, feature_map=feature_map
-        )
+        super().__init__(datapoints, comparisons, weights, kinds, feature_map=feature_map)
         self._fit_kwargs = {"noise_std": noise_std, "prior_precision": prior_precision}
         win, lose = self._pair_features()
         rows = win - lose  # batch x m x p
         y = torch.full(rows.shape[:-1], 0.5, dtype=rows.dtype, device=rows.device)
-        self._set_posterior(
-            bayesian_linear_regression(rows, y, self.weights, **self._fit_kwargs)
-        )
+        self._set_posterior(bayesian_linear_regression(rows, y, self.weights, **self._fit_kwargs))
 
 
 class BayesianLogisticUtility(BayesianLinearUtility):
@@ -368,9 +359,7 @@ class BayesianLogisticUtility(BayesianLinearUtility):
             tol: Newton gradient tolerance.
             max_iter: Newton iteration limit.
         """
-        super().__init__(
-            datapoints, comparisons, weights, kinds, feature_map=feature_map
-        )
+        super().__init__(datapoints, comparisons, weights, kinds, feature_map=feature_map)
         likelihood = LogisticLikelihood(noise=1.0) if likelihood is None else likelihood
         self.likelihood = likelihood
         self._fit_kwargs = {
@@ -428,9 +417,7 @@ class GPRegressionCreditUtility(BayesianLinearUtility):
             jitter: Added to the posterior covariance diagonal (DPS: 1e-7).
             label: Winner label ``+label``, loser ``-label`` (DPS: 0.5).
         """
-        super().__init__(
-            datapoints, comparisons, weights, kinds, feature_map=feature_map
-        )
+        super().__init__(datapoints, comparisons, weights, kinds, feature_map=feature_map)
         self._fit_kwargs = {
             "prior_cov": prior_cov,
             "noise_var": noise_var,
@@ -439,9 +426,7 @@ class GPRegressionCreditUtility(BayesianLinearUtility):
         }
         win, lose = self._pair_features()
         rows = torch.cat([win, lose], -2)  # batch x 2m x p
-        y = torch.cat(
-            [torch.ones_like(self.weights), -torch.ones_like(self.weights)], -1
-        )
+        y = torch.cat([torch.ones_like(self.weights), -torch.ones_like(self.weights)], -1)
         post = gp_regression_credit(
             rows,
             label * y,

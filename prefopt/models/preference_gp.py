@@ -174,7 +174,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._state: laplace.LaplaceState | None = None
         self._warm_beta: Tensor | None = warm_start
         self._prior_gram = prior_gram
-        self._candidate_prior = None
+        self._candidate_prior: Any = None
         self._candidate_index: Tensor | None = None
         if candidate_prior is not None:
             self.attach_candidate_prior(candidate_prior, candidate_index)
@@ -357,7 +357,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         # lazy covariance: no Cholesky unless someone samples (then with jitter)
         return MultivariateNormal(mean, to_linear_operator(cov))
 
-    def posterior(
+    def posterior(  # type: ignore[override]
         self,
         X: Tensor,
         output_indices: list[int] | None = None,
@@ -428,13 +428,18 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             dim=-2,
         )  # batch x (m + m') x 2
         w = torch.cat(
-            [self._weights.expand(*batch, -1), ones if weights is None else weights.expand_as(ones)],
+            [
+                self._weights.expand(*batch, -1),
+                ones if weights is None else weights.expand_as(ones),
+            ],
             dim=-1,
         )
         k = torch.cat(
             [
                 self._kinds.expand(*batch, -1),
-                torch.zeros_like(ones, dtype=torch.long) if kinds is None else kinds.expand(*batch, m_new),
+                torch.zeros_like(ones, dtype=torch.long)
+                if kinds is None
+                else kinds.expand(*batch, m_new),
             ],
             dim=-1,
         )
@@ -466,7 +471,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         """Identity: PreferenceGP applies its input transform inside ``posterior``."""
         return X
 
-    def fantasize(self, X: Tensor, sampler: Any, observation_noise: Any = None, **kwargs: Any) -> PreferenceGP:
+    def fantasize(
+        self, X: Tensor, sampler: Any, observation_noise: Any = None, **kwargs: Any
+    ) -> PreferenceGP:
         """Fantasy model from a BoTorch pairwise sampler (e.g. ``PairwiseSobolQMCNormalSampler``).
 
         Only pairwise samplers (which return comparisons) are supported.

@@ -100,27 +100,53 @@ class LinearPreset:
 
 
 COSPAR_2D = GPPreset(
-    "cospar-2d", 1e-4, 0.15, 1e-5, 0.01, "probit",
+    "cospar-2d",
+    1e-4,
+    0.15,
+    1e-5,
+    0.01,
+    "probit",
     source="CoSpar 2-D synthetic functions, 30x30 grid of [0,1]^2",
 )
 COSPAR_COMPASS_GAIT = GPPreset(
-    "cospar-compass-gait", 1e-4, 0.025, 1e-8, 0.01, "probit",
+    "cospar-compass-gait",
+    1e-4,
+    0.025,
+    1e-8,
+    0.01,
+    "probit",
     source="CoSpar compass-gait simulation, step length in metres",
 )
 LINECOSPAR = GPPreset(
-    "linecospar", 1e-4, 0.15, 1e-5, 0.005, "logistic",
+    "linecospar",
+    1e-4,
+    0.15,
+    1e-5,
+    0.005,
+    "logistic",
     source="LineCoSpar synthetic (Hartmann 3/6) on [0,1]^d",
 )
 LINECOSPAR_EXOSKELETON = GPPreset(
-    "linecospar-exoskeleton", 1e-4, 0.15, 1e-5, 0.005, "logistic",
+    "linecospar-exoskeleton",
+    1e-4,
+    0.15,
+    1e-5,
+    0.005,
+    "logistic",
     source="deployed LineCoSpar, here on gait parameters normalized to [0,1]^6",
 )
 DPS_GP_PREFERENCE = GPPreset(
-    "dps-gp-preference", 1.0, 0.0, 1e-3, 2.0, "logistic",
+    "dps-gp-preference",
+    1.0,
+    0.0,
+    1e-3,
+    2.0,
+    "logistic",
     source="DPS GP-preference credit assignment (lengthscale 0 = Kronecker delta)",
 )
 DPS_BLR = LinearPreset(
-    "dps-blr", {"noise_std": 0.5, "prior_precision": 0.1},
+    "dps-blr",
+    {"noise_std": 0.5, "prior_precision": 0.1},
     source="DPS Bayesian linear regression",
 )
 DPS_LOGISTIC = LinearPreset(

@@ -177,6 +177,7 @@ def _pathwise(
         obs = model._observations()
         X = model.datapoints  # batch x n x d
         K_all: Tensor | None = None
+        idx: Tensor | None
         if candidates.dim() == 2:
             attached = model._candidate_prior
             if prior is None and attached is not None and attached.candidates is candidates:
@@ -190,6 +191,7 @@ def _pathwise(
                 idx = locate(X, candidates)  # batch x n
         else:  # batched candidates: factor their prior now
             cand_all, idx, root = candidates, locate(X, candidates), None
+        assert idx is not None
         if bool((idx < 0).any()):  # some datapoints are not candidates: draw them too
             cand_all = torch.cat([cand_all.expand(*batch, *cand_all.shape[-2:]), X], dim=-2)
             idx, root, K_all = None, None, None

@@ -73,9 +73,7 @@ class CoactiveFeedback:
     @property
     def kinds(self) -> Tensor:
         """`batch_shape x k` long, all :attr:`ComparisonKind.COACTIVE`."""
-        return torch.full(
-            self.mask.shape, int(ComparisonKind.COACTIVE), dtype=torch.long
-        )
+        return torch.full(self.mask.shape, int(ComparisonKind.COACTIVE), dtype=torch.long)
 
     def local_comparisons(self) -> Tensor:
         """`batch_shape x k x 2` rows ``[k + i, i]``: suggested ≻ executed.
@@ -98,9 +96,7 @@ class CoactiveFeedback:
         return torch.stack([self.suggested, self.executed], dim=-1)
 
 
-def gradient_thresholds(
-    gradients: Tensor, percentiles: Sequence[float] = (50.0, 75.0)
-) -> Tensor:
+def gradient_thresholds(gradients: Tensor, percentiles: Sequence[float] = (50.0, 75.0)) -> Tensor:
     """Per-function, per-dimension percentiles of ``|df/dx_d|`` over the grid.
 
     Args:
@@ -151,14 +147,10 @@ class CoSparGradientFeedback:
             [[math.ceil(f * n) for n in self.grid_shape] for f in fractions],
             dtype=torch.long,
         )
-        strides = [
-            math.prod(self.grid_shape[j + 1 :]) for j in range(len(self.grid_shape))
-        ]
+        strides = [math.prod(self.grid_shape[j + 1 :]) for j in range(len(self.grid_shape))]
         self.strides = torch.tensor(strides, dtype=torch.long)  # d
 
-    def __call__(
-        self, executed: Tensor, *, generator: GeneratorLike = None
-    ) -> CoactiveFeedback:
+    def __call__(self, executed: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         r"""Suggest improvements of executed grid points.
 
         Args:
@@ -177,25 +169,20 @@ class CoSparGradientFeedback:
             raise InputDataError("executed must be a long tensor of grid indices")
         if executed.dim() < 1:
             raise InputDataError("executed must be `batch_shape x k` grid indices")
-        if executed.numel() and (
-            int(executed.min()) < 0 or int(executed.max()) >= obj.num_points
-        ):
+        if executed.numel() and (int(executed.min()) < 0 or int(executed.max()) >= obj.num_points):
             raise InputDataError(f"executed indices must lie in [0, {obj.num_points})")
         executed = executed.long()
         batch = executed.shape[:-1]
         nb = len(obj.batch_shape)
         if nb and batch != obj.batch_shape:
             raise InputDataError(
-                f"executed must be `{tuple(obj.batch_shape)} x k`, got "
-                f"{tuple(executed.shape)}"
+                f"executed must be `{tuple(obj.batch_shape)} x k`, got {tuple(executed.shape)}"
             )
         d, N = len(self.grid_shape), obj.num_points
         assert obj.gradients is not None
         grads = obj.gradients.expand(*batch, d, N)  # batch x d x N
         thr = self.thresholds.expand(*batch, 2, d)  # batch x 2 x d
-        idx = executed.unsqueeze(-2).expand(
-            *batch, d, executed.shape[-1]
-        )  # batch x d x k
+        idx = executed.unsqueeze(-2).expand(*batch, d, executed.shape[-1])  # batch x d x k
         g = grads.gather(-1, idx).transpose(-1, -2)  # batch x k x d
         absg = g.abs()
         r = prand(absg.shape, generator)
@@ -272,9 +259,7 @@ class GradientFeedback:
             (grad,) = torch.autograd.grad(self.utility(Xr).sum(), Xr)
         return grad
 
-    def __call__(
-        self, X: Tensor, *, generator: GeneratorLike = None
-    ) -> CoactiveFeedback:
+    def __call__(self, X: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         r"""Suggest improvements of executed points.
 
         Args:
@@ -330,9 +315,7 @@ class BoxFeedback:
     ) -> None:
         normalizer = normalizer or getattr(utility, "normalize", None)
         if normalizer is None:
-            raise InputDataError(
-                "BoxFeedback needs a normalizer (or an Objective utility)"
-            )
+            raise InputDataError("BoxFeedback needs a normalizer (or an Objective utility)")
         self.utility, self.normalizer = utility, normalizer
         self.bounds = torch.as_tensor(bounds, dtype=_DTYPE)
         if candidates is not None:
@@ -350,9 +333,7 @@ class BoxFeedback:
             out = torch.where(normalized < threshold, torch.full_like(out, width), out)
         return out
 
-    def __call__(
-        self, X: Tensor, *, generator: GeneratorLike = None
-    ) -> CoactiveFeedback:
+    def __call__(self, X: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         r"""Suggest improvements of executed points.
 
         Args:
@@ -364,9 +345,7 @@ class BoxFeedback:
         """
         X = check_points(X, self.bounds.shape[-1])
         if X.dim() < 2:
-            raise InputDataError(
-                f"X must be `batch_shape x k x d`, got {tuple(X.shape)}"
-            )
+            raise InputDataError(f"X must be `batch_shape x k x d`, got {tuple(X.shape)}")
         lb, ub = self.bounds[0], self.bounds[1]
         with torch.no_grad():
             v = self.utility(X)  # batch x k
@@ -379,25 +358,17 @@ class BoxFeedback:
                 C = lo + (hi - lo) * prand(shape, generator)
                 cv = self.utility(C)  # batch x k x S
                 best_v, best_i = cv.max(-1)  # batch x k
-                best = C.gather(
-                    -2, best_i[..., None, None].expand(*X.shape[:-1], 1, X.shape[-1])
-                )
+                best = C.gather(-2, best_i[..., None, None].expand(*X.shape[:-1], 1, X.shape[-1]))
                 best = best.squeeze(-2)  # batch x k x d
             else:
                 C = self.candidates
                 batch = X.shape[:-2]
                 Cb = C.expand(*batch, *C.shape[-2:])  # batch x N x d
                 cv = self.utility(Cb)  # batch x N
-                inside = (
-                    (Cb.unsqueeze(-3) - X.unsqueeze(-2)).abs() <= hw.unsqueeze(-2)
-                ).all(-1)
-                masked = torch.where(
-                    inside, cv.unsqueeze(-2), -math.inf
-                )  # batch x k x N
+                inside = ((Cb.unsqueeze(-3) - X.unsqueeze(-2)).abs() <= hw.unsqueeze(-2)).all(-1)
+                masked = torch.where(inside, cv.unsqueeze(-2), -math.inf)  # batch x k x N
                 best_v, best_i = masked.max(-1)  # batch x k
-                best = Cb.gather(
-                    -2, best_i.unsqueeze(-1).expand(*best_i.shape, X.shape[-1])
-                )
+                best = Cb.gather(-2, best_i.unsqueeze(-1).expand(*best_i.shape, X.shape[-1]))
         mask = (h > 0) & (best_v > v)
         return CoactiveFeedback(X, torch.where(mask.unsqueeze(-1), best, X), mask)
 
@@ -433,9 +404,7 @@ class RandomStepFeedback:
         self.step = torch.as_tensor(step, dtype=_DTYPE).expand(self.bounds.shape[-1])
         self.threshold, self.num_tries = threshold, num_tries
 
-    def __call__(
-        self, X: Tensor, *, generator: GeneratorLike = None
-    ) -> CoactiveFeedback:
+    def __call__(self, X: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         """Suggest for `batch x k x d` executed actions."""
         if not isinstance(X, Tensor) or X.dim() < 2 or not torch.isfinite(X).all():
             raise InputDataError("X must be a finite `batch x k x d` tensor")
@@ -443,7 +412,9 @@ class RandomStepFeedback:
         T = self.num_tries
         dims = prandint(0, d, (*batch, k, T), generator)
         signs = prandint(0, 2, (*batch, k, T), generator) * 2 - 1
-        move = torch.nn.functional.one_hot(dims, d).to(_DTYPE) * (signs.to(_DTYPE) * self.step[dims]).unsqueeze(-1)
+        move = torch.nn.functional.one_hot(dims, d).to(_DTYPE) * (
+            signs.to(_DTYPE) * self.step[dims]
+        ).unsqueeze(-1)
         prop = X.unsqueeze(-2) + move  # batch x k x T x d
         inside = ((prop >= self.bounds[0]) & (prop <= self.bounds[1])).all(-1)
         u_x = self.utility(X)  # batch x k
@@ -451,6 +422,8 @@ class RandomStepFeedback:
         good = inside & (u_p - u_x.unsqueeze(-1) > self.threshold)  # batch x k x T
         first = good.to(torch.int8).argmax(-1)  # batch x k
         mask = good.any(-1)
-        chosen = prop.gather(-2, first.unsqueeze(-1).unsqueeze(-1).expand(*batch, k, 1, d)).squeeze(-2)
+        chosen = prop.gather(-2, first.unsqueeze(-1).unsqueeze(-1).expand(*batch, k, 1, d)).squeeze(
+            -2
+        )
         suggested = torch.where(mask.unsqueeze(-1), chosen, X)
         return CoactiveFeedback(X, suggested, mask)

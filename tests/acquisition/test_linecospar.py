@@ -16,7 +16,9 @@ def test_lines_stay_in_the_box_and_pass_through_the_anchor(aligned):
     g = torch.Generator().manual_seed(0)
     anchor = torch.rand(50, 4, generator=g, dtype=DT)
     step = torch.tensor([0.1, 0.05, 0.2, 0.1], dtype=DT)
-    pts, mask, u = random_line_candidates(anchor, BOX, step, coordinate_aligned=aligned, generator=g)
+    pts, mask, u = random_line_candidates(
+        anchor, BOX, step, coordinate_aligned=aligned, generator=g
+    )
     L = pts.shape[1]
     assert torch.equal(pts[:, L // 2], anchor) and mask[:, L // 2].all()
     assert ((pts >= 0) & (pts <= 1)).all()

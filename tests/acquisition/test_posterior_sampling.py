@@ -11,7 +11,6 @@ from prefopt.acquisition import (
     select_argmax,
 )
 from prefopt.exceptions import InputDataError
-from prefopt.models import PreferenceGP
 from prefopt.models.presets import COSPAR_2D
 from prefopt.models.sampling import CandidatePrior, joint_samples
 from prefopt.random import RunGenerators

@@ -27,12 +27,22 @@ def _grid(idx):
 
 def test_grid_batch_equals_loop_of_single_runs():
     batched = run_preference_loop(
-        _grid([0, 1, 2]), COSPAR_2D, USER, num_trials=24, num_samples=2, buffer_size=1,
+        _grid([0, 1, 2]),
+        COSPAR_2D,
+        USER,
+        num_trials=24,
+        num_samples=2,
+        buffer_size=1,
         generator=RunGenerators.from_seeds(SEEDS),
     )
     for r in range(3):
         single = run_preference_loop(
-            _grid([r]), COSPAR_2D, USER, num_trials=24, num_samples=2, buffer_size=1,
+            _grid([r]),
+            COSPAR_2D,
+            USER,
+            num_trials=24,
+            num_samples=2,
+            buffer_size=1,
             generator=[torch.Generator().manual_seed(SEEDS[r])],
         )
         assert torch.equal(single.points[0], batched.points[r])
@@ -48,12 +58,24 @@ def _box(R):
 
 def test_box_batch_equals_loop_of_single_runs():
     batched = run_preference_loop(
-        _box(3), LINECOSPAR, USER, num_trials=15, num_samples=1, buffer_size=1, runs=3,
+        _box(3),
+        LINECOSPAR,
+        USER,
+        num_trials=15,
+        num_samples=1,
+        buffer_size=1,
+        runs=3,
         generator=RunGenerators.from_seeds(SEEDS),
     )
     for r in range(3):
         single = run_preference_loop(
-            _box(1), LINECOSPAR, USER, num_trials=15, num_samples=1, buffer_size=1, runs=1,
+            _box(1),
+            LINECOSPAR,
+            USER,
+            num_trials=15,
+            num_samples=1,
+            buffer_size=1,
+            runs=1,
             generator=[torch.Generator().manual_seed(SEEDS[r])],
         )
         assert torch.allclose(single.points[0], batched.points[r], atol=1e-12)
@@ -61,7 +83,12 @@ def test_box_batch_equals_loop_of_single_runs():
 
 def test_history_bookkeeping_and_tidy_frame():
     h = run_preference_loop(
-        _grid([0, 1]), COSPAR_2D, USER, num_trials=10, num_samples=1, buffer_size=1,
+        _grid([0, 1]),
+        COSPAR_2D,
+        USER,
+        num_trials=10,
+        num_samples=1,
+        buffer_size=1,
         generator=torch.Generator().manual_seed(0),
     )
     assert h.values.shape == (2, 10) and h.points.shape == (2, 10, 2)
@@ -77,7 +104,12 @@ def test_cospar_beats_random_querying_on_held_out_functions():
     funcs = sample_cospar_2d_functions(6, generator=torch.Generator().manual_seed(123))
     dom = GridDomain(funcs.points, funcs.values, coactive=CoSparGradientFeedback(funcs))
     h = run_preference_loop(
-        dom, COSPAR_2D, USER, num_trials=40, num_samples=1, buffer_size=1,
+        dom,
+        COSPAR_2D,
+        USER,
+        num_trials=40,
+        num_samples=1,
+        buffer_size=1,
         generator=torch.Generator().manual_seed(0),
     )
     late = h.normalized[:, -10:].mean()

@@ -22,9 +22,7 @@ def _dense_A(comps, n, scale):
     m = comps.shape[-2]
     A = torch.zeros(*comps.shape[:-1], n, dtype=torch.float64)
     A.scatter_(-1, comps[..., :1], 1.0)
-    A.scatter_add_(
-        -1, comps[..., 1:], -torch.ones(*comps.shape[:-1], 1, dtype=torch.float64)
-    )
+    A.scatter_add_(-1, comps[..., 1:], -torch.ones(*comps.shape[:-1], 1, dtype=torch.float64))
     assert A.shape[-2] == m
     return A / scale.unsqueeze(-1)
 
@@ -46,9 +44,7 @@ def _dense_solution(K, A, lik, w):
     return f, cov
 
 
-@pytest.mark.parametrize(
-    "lik", [ProbitLikelihood(noise=0.5), LogisticLikelihood(noise=0.3)]
-)
+@pytest.mark.parametrize("lik", [ProbitLikelihood(noise=0.5), LogisticLikelihood(noise=0.3)])
 def test_mode_and_moments_match_dense_newton(lik):
     K, comps = _problem()
     n, m = K.shape[-1], comps.shape[-2]
@@ -88,9 +84,7 @@ def test_dense_and_pair_observations_agree():
         _dense_A(comps, K.shape[-1], torch.ones(m, dtype=torch.float64)), scale
     )
     assert torch.allclose(pair.gram(K), dense.gram(K), atol=1e-12)
-    f = torch.randn(
-        K.shape[-1], dtype=torch.float64, generator=torch.Generator().manual_seed(1)
-    )
+    f = torch.randn(K.shape[-1], dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     assert torch.allclose(pair.apply(f), dense.apply(f), atol=1e-12)
     s1 = laplace.find_mode(pair.gram(K), lik, w)
     s2 = laplace.find_mode(dense.gram(K), lik, w)

@@ -34,7 +34,7 @@ def test_probit_log_space_matches_scipy_and_stays_finite():
 
 
 def test_logistic_matches_closed_form():
-    log_g, g1, g2 = LogisticLikelihood().link_terms(Z)
+    log_g, _g1, g2 = LogisticLikelihood().link_terms(Z)
     assert np.allclose(log_g.exp().numpy(), expit(Z.numpy()), rtol=1e-12, atol=1e-300)
     assert torch.isfinite(log_g).all() and (g2 >= 0).all()
 
@@ -42,12 +42,8 @@ def test_logistic_matches_closed_form():
 def test_scales_per_kind():
     lik = ProbitLikelihood(noise=0.01, coactive_noise=0.02)
     s = lik.scale(torch.tensor([0, 1, 0]))
-    assert torch.allclose(
-        s, torch.tensor([0.01, 0.02, 0.01], dtype=torch.float64) * math.sqrt(2)
-    )
-    assert LogisticLikelihood(0.005).scale(torch.tensor([0])).item() == pytest.approx(
-        0.005
-    )
+    assert torch.allclose(s, torch.tensor([0.01, 0.02, 0.01], dtype=torch.float64) * math.sqrt(2))
+    assert LogisticLikelihood(0.005).scale(torch.tensor([0])).item() == pytest.approx(0.005)
     assert ProbitLikelihood(1.0, sqrt2=False).scale(torch.tensor([1])).item() == 1.0
 
 

@@ -16,7 +16,9 @@ def _branin_data(n, m, seed):
     util = -(branin + 10 * (1 - 1 / (8 * torch.pi)) * torch.cos(x1) + 10) / 50
     noisy = util + 0.1 * torch.randn(n, generator=g, dtype=DT)
     pairs = torch.randperm(n, generator=g)[: 2 * m].view(m, 2)
-    comps = torch.where((noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1))
+    comps = torch.where(
+        (noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1)
+    )
     return X, comps, util
 
 
@@ -49,7 +51,10 @@ def test_fit_is_robust_and_meaningful():
     g = torch.Generator().manual_seed(5)
     Xt = torch.rand(500, 2, generator=g, dtype=DT)
     x1, x2 = 15 * Xt[:, 0] - 5, 15 * Xt[:, 1]
-    truth = -((x2 - 5.1 / (4 * torch.pi**2) * x1**2 + 5 / torch.pi * x1 - 6) ** 2 + 10 * (1 - 1 / (8 * torch.pi)) * torch.cos(x1))
+    truth = -(
+        (x2 - 5.1 / (4 * torch.pi**2) * x1**2 + 5 / torch.pi * x1 - 6) ** 2
+        + 10 * (1 - 1 / (8 * torch.pi)) * torch.cos(x1)
+    )
     with torch.no_grad():
         mean = model.posterior(Xt).mean.squeeze(-1)
     i, j = torch.randint(0, 500, (2, 2000), generator=g)
@@ -65,10 +70,14 @@ def test_batched_fit_equals_separate_fits():
     from prefopt.models import default_covar_module
 
     batched = PreferenceGP(X, comps, covar_module=default_covar_module(2, torch.Size([3])))
-    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(batched), optimizer_kwargs={"options": {"maxiter": 200}})
+    fit_gpytorch_mll(
+        LaplaceMarginalLogLikelihood(batched), optimizer_kwargs={"options": {"maxiter": 200}}
+    )
     for b in range(3):
         single = PreferenceGP(X[b], comps[b])
-        fit_gpytorch_mll(LaplaceMarginalLogLikelihood(single), optimizer_kwargs={"options": {"maxiter": 200}})
+        fit_gpytorch_mll(
+            LaplaceMarginalLogLikelihood(single), optimizer_kwargs={"options": {"maxiter": 200}}
+        )
         ev_b = batched.log_marginal_likelihood()[b].item()
         ev_s = single.log_marginal_likelihood().item()
         # the summed objective is separable, so each batch member reaches its own optimum

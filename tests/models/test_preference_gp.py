@@ -49,7 +49,10 @@ def test_agrees_with_botorch_pairwise_gp(d):
     kernel = _kernel(d, ls=0.25 if d == 1 else 0.5, scale=0.5)
     ref = PairwiseGP(X, comps, covar_module=copy.deepcopy(kernel)).eval()
     ours = PreferenceGP(
-        X, comps, covar_module=copy.deepcopy(kernel), nugget=0.0,
+        X,
+        comps,
+        covar_module=copy.deepcopy(kernel),
+        nugget=0.0,
         likelihood=ProbitLikelihood(noise=1.0),
     ).eval()
     Xt = torch.cat([X, torch.rand(15, d, generator=torch.Generator().manual_seed(9), dtype=DT)])
@@ -69,13 +72,17 @@ def test_cospar_preset_matches_dense_grid_computation():
     a = torch.randint(0, 60, (100,), generator=g)
     b = (a + torch.randint(1, 60, (100,), generator=g)) % 60
     pairs = torch.stack([a, b], -1)
-    comps = torch.where((f_true[visited[a]] > f_true[visited[b]]).unsqueeze(-1), pairs, pairs.flip(-1))
+    comps = torch.where(
+        (f_true[visited[a]] > f_true[visited[b]]).unsqueeze(-1), pairs, pairs.flip(-1)
+    )
     model = COSPAR_2D.make_model(grid[visited], comps)
     with torch.no_grad():
         post = model.posterior(grid)
         mean, cov = post.mean.squeeze(-1), post.covariance_matrix
     # independent dense computation over all 900 grid points (the reference model)
-    K = 1e-4 * torch.exp(-0.5 * torch.cdist(grid, grid) ** 2 / 0.15**2) + 1e-5 * torch.eye(900, dtype=DT)
+    K = 1e-4 * torch.exp(-0.5 * torch.cdist(grid, grid) ** 2 / 0.15**2) + 1e-5 * torch.eye(
+        900, dtype=DT
+    )
     Kinv = torch.linalg.inv(K)
     A = torch.zeros(100, 900, dtype=DT)
     A[torch.arange(100), visited[comps[:, 0]]] = 1.0
@@ -134,7 +141,9 @@ def test_condition_on_observations_is_a_new_warm_started_model():
     assert cond is not model and model.comparisons.shape == (15, 2)
     with torch.no_grad():
         assert torch.equal(model.posterior(Xt).mean, before)
-        full = PreferenceGP(torch.cat([X, X_new]), torch.cat([comps, Y_new + 12]), covar_module=_kernel(2)).eval()
+        full = PreferenceGP(
+            torch.cat([X, X_new]), torch.cat([comps, Y_new + 12]), covar_module=_kernel(2)
+        ).eval()
         assert torch.allclose(cond.posterior(Xt).mean, full.posterior(Xt).mean, atol=1e-9)
     assert cond.laplace_state().num_iter <= full.laplace_state().num_iter
     with pytest.raises(UnsupportedError, match="long"):
@@ -173,10 +182,14 @@ def test_input_transform_normalize_equals_unit_inputs():
     Xs = lo + (hi - lo) * X
     bounds = torch.stack([lo, hi])
     a = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
-    b = PreferenceGP(Xs, comps, covar_module=_kernel(2), input_transform=Normalize(2, bounds=bounds)).eval()
+    b = PreferenceGP(
+        Xs, comps, covar_module=_kernel(2), input_transform=Normalize(2, bounds=bounds)
+    ).eval()
     Xt = torch.rand(6, 2, dtype=DT)
     with torch.no_grad():
-        assert torch.allclose(a.posterior(Xt).mean, b.posterior(lo + (hi - lo) * Xt).mean, atol=1e-10)
+        assert torch.allclose(
+            a.posterior(Xt).mean, b.posterior(lo + (hi - lo) * Xt).mean, atol=1e-10
+        )
 
 
 def test_posterior_is_differentiable_in_X():
