@@ -363,7 +363,7 @@ class _GridLoop(_LoopBase):
             candidate_prior=self.prior,
             candidate_index=self.index.expand(self.R, self.N),
             warm_start=warm,
-            newton_tol=1e-8,
+            newton_tol=1e-6,
             prior_gram=self.data.gram,
         ).eval()
 
@@ -416,7 +416,7 @@ class _BoxLoop(_LoopBase):
             likelihood=self.likelihood,
             nugget=self.preset.nugget,
             warm_start=warm,
-            newton_tol=1e-8,
+            newton_tol=1e-6,
         ).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
