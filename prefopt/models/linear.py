@@ -287,6 +287,17 @@ def _logistic_objective(
     return f, grad, w * curv
 
 
+def _gradient_done(
+    grad: Tensor, v: Tensor, Xs: Tensor, w: Tensor, likelihood: ComparisonLikelihood, tol: float
+) -> bool:
+    """Below ``tol``, or at the rounding floor of the gradient's own terms (huge scales)."""
+    z = (Xs @ v.unsqueeze(-1)).squeeze(-1)
+    d1 = likelihood.link_terms(z)[1]
+    terms = v.abs() + (Xs.abs().transpose(-1, -2) @ (w * d1.abs()).unsqueeze(-1)).squeeze(-1)
+    floor = 64 * torch.finfo(torch.float64).eps * terms
+    return bool(((grad.abs() < tol) | (grad.abs() <= floor)).all())
+
+
 def bayesian_logistic_regression(
     X: Tensor,
     weights: Tensor | None = None,
@@ -318,7 +329,9 @@ def bayesian_logistic_regression(
         prior_cov: Prior covariance :math:`\Sigma_0`: a float (times ``I``) or
             `(batch_shape) x p x p`.
         init: `batch_shape x p` starting weights (warm start; default 0).
-        tol: Stop when the largest absolute gradient entry (whitened) is below it.
+        tol: Stop when every gradient entry (whitened) is below it in absolute
+            value, or at the rounding floor of its terms (64 eps times the sum of
+            their absolute values; reached only for extreme scales).
         max_iter: Newton iteration limit (a ``ConvergenceWarning`` if reached).
 
     Returns:
@@ -357,12 +370,14 @@ def bayesian_logistic_regression(
     else:
         init = _check_features(init.unsqueeze(-2), "init").squeeze(-2)
         try:
-            torch.broadcast_shapes(init.shape[:-1], batch)
-        except RuntimeError as err:
+            fits = torch.broadcast_shapes(init.shape[:-1], batch) == batch
+        except RuntimeError:
+            fits = False
+        if not fits:
             raise InputDataError(
                 f"init must be `batch_shape x p` with batch_shape {tuple(batch)}, got "
                 f"{tuple(init.shape)}"
-            ) from err
+            )
         if init.shape[-1] != p:
             raise InputDataError(f"init must be `batch_shape x {p}`, got {tuple(init.shape)}")
         L0b = L0.expand((*batch, p, p))
@@ -375,7 +390,7 @@ def bayesian_logistic_regression(
     f, grad, curv = _logistic_objective(v, Xs, w, likelihood)
     converged = False
     for _ in range(max_iter):
-        if grad.abs().amax() < tol:
+        if _gradient_done(grad, v, Xs, w, likelihood, tol):
             converged = True
             break
         H = eye + Xs.transpose(-1, -2) @ (curv.unsqueeze(-1) * Xs)  # batch x p x p
@@ -395,7 +410,7 @@ def bayesian_logistic_regression(
         if not torch.isfinite(v_new).all():
             raise ModelFittingError("Newton produced non-finite weights")
         v, f, grad, curv = v_new, f_new, grad_new, curv_new
-    if not converged and grad.abs().amax() >= tol:
+    if not converged and not _gradient_done(grad, v, Xs, w, likelihood, tol):
         warnings.warn(
             f"bayesian_logistic_regression: Newton stopped after {max_iter} iterations "
             f"with max |gradient| {float(grad.abs().amax()):.2e} > tol {tol:.1e}",

@@ -215,9 +215,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         post = GPyTorchPosterior(MultivariateNormal(mean, RootLinearOperator(root)))
         return post if posterior_transform is None else posterior_transform(post)
 
-    def sample_utility(
-        self, *, generator: torch.Generator | None = None
-    ) -> GenericDeterministicModel:
+    def sample_utility(self, generator: torch.Generator | None = None) -> GenericDeterministicModel:
         r"""One posterior draw of the utility as a deterministic BoTorch model.
 
         Args:

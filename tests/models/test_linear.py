@@ -36,9 +36,7 @@ def test_root_of_inverse_is_lower_and_inverts():
     H = A @ A.mT + torch.eye(5, dtype=D)
     R = _root_of_inverse(H)
     assert torch.equal(R, R.tril())
-    assert torch.allclose(
-        R @ R.mT @ H, torch.eye(5, dtype=D).expand(2, 5, 5), atol=1e-10
-    )
+    assert torch.allclose(R @ R.mT @ H, torch.eye(5, dtype=D).expand(2, 5, 5), atol=1e-10)
 
 
 def test_blr_matches_dense_numpy_solve():
@@ -50,16 +48,12 @@ def test_blr_matches_dense_numpy_solve():
         A = Xn.T @ (wn[:, None] * Xn) + 0.25 * 0.1 * np.eye(4)
         mu = np.linalg.solve(A, Xn.T @ (wn * yn))
         np.testing.assert_allclose(post.mean[b].numpy(), mu, atol=1e-10)
-        np.testing.assert_allclose(
-            post.covariance[b].numpy(), 0.25 * np.linalg.inv(A), atol=1e-12
-        )
+        np.testing.assert_allclose(post.covariance[b].numpy(), 0.25 * np.linalg.inv(A), atol=1e-12)
     assert torch.equal(post.scale_tril, post.scale_tril.tril())
 
 
 def test_blr_empty_data_is_prior():
-    post = bayesian_linear_regression(
-        torch.zeros(0, 3, dtype=D), torch.zeros(0, dtype=D)
-    )
+    post = bayesian_linear_regression(torch.zeros(0, 3, dtype=D), torch.zeros(0, dtype=D))
     assert torch.allclose(post.mean, torch.zeros(3, dtype=D))
     assert torch.allclose(post.covariance, 10.0 * torch.eye(3, dtype=D))
 
@@ -86,9 +80,7 @@ def test_gpr_with_matrix_prior_equals_formula():
     assert torch.allclose(post.covariance, S, atol=1e-10)
 
 
-@pytest.mark.parametrize(
-    "lik", [LogisticLikelihood(noise=1.0), ProbitLikelihood(noise=0.7)]
-)
+@pytest.mark.parametrize("lik", [LogisticLikelihood(noise=1.0), ProbitLikelihood(noise=0.7)])
 def test_logistic_laplace_mode_and_hessian(lik):
     X, _ = _data(batch=(), m=30, p=4)
     w = torch.rand(30, generator=torch.Generator().manual_seed(4), dtype=D) + 0.5
@@ -98,9 +90,7 @@ def test_logistic_laplace_mode_and_hessian(lik):
     r = post.mean.clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(_neg_log_post(r, X, w, lik, S0), r)
     assert grad.abs().max() < 1e-8
-    H = torch.autograd.functional.hessian(
-        lambda t: _neg_log_post(t, X, w, lik, S0), post.mean
-    )
+    H = torch.autograd.functional.hessian(lambda t: _neg_log_post(t, X, w, lik, S0), post.mean)
     assert torch.allclose(post.covariance @ H, torch.eye(4, dtype=D), atol=1e-8)
 
 
@@ -123,14 +113,10 @@ def test_logistic_matches_scipy_minimize():
 def test_logistic_separable_large_scale_converges():
     # all rows agree and are large: the likelihood alone has no mode
     X = 50.0 * torch.ones(10, 2, dtype=D)
-    post = bayesian_logistic_regression(
-        X, prior_cov=100.0, likelihood=ProbitLikelihood()
-    )
+    post = bayesian_logistic_regression(X, prior_cov=100.0, likelihood=ProbitLikelihood())
     r = post.mean.clone().requires_grad_(True)
     lik = ProbitLikelihood()
-    loss = _neg_log_post(
-        r, X, torch.ones(10, dtype=D), lik, 100.0 * torch.eye(2, dtype=D)
-    )
+    loss = _neg_log_post(r, X, torch.ones(10, dtype=D), lik, 100.0 * torch.eye(2, dtype=D))
     (grad,) = torch.autograd.grad(loss, r)
     assert torch.isfinite(post.covariance).all() and grad.abs().max() < 1e-8
 
@@ -156,9 +142,7 @@ def _fits():
     return [
         lambda X, y, w: bayesian_linear_regression(X, y, w),
         lambda X, y, w: bayesian_logistic_regression(X, w),
-        lambda X, y, w: bayesian_logistic_regression(
-            X, w, likelihood=ProbitLikelihood()
-        ),
+        lambda X, y, w: bayesian_logistic_regression(X, w, likelihood=ProbitLikelihood()),
         lambda X, y, w: gp_regression_credit(X, y, w),
     ]
 
@@ -215,9 +199,7 @@ def test_sample_moments_and_reproducibility():
 
 def test_utility_mean_and_root():
     X, y = _data(batch=(), m=5, p=3)
-    post = LinearPosterior(
-        *(lambda q: (q.mean, q.scale_tril))(bayesian_linear_regression(X, y))
-    )
+    post = LinearPosterior(*(lambda q: (q.mean, q.scale_tril))(bayesian_linear_regression(X, y)))
     Z = torch.randn(4, 3, generator=torch.Generator().manual_seed(1), dtype=D)
     mean, root = post.utility(Z)
     assert torch.allclose(mean, Z @ post.mean)
@@ -257,6 +239,7 @@ def test_blr_bad_input(kwargs, match):
         ({"kinds": torch.zeros(3, dtype=D)}, "kinds"),
         ({"likelihood": "logistic"}, "ComparisonLikelihood"),
         ({"init": torch.ones(3, dtype=D)}, "init"),
+        ({"init": torch.ones(4, 2, dtype=D)}, "init"),
         ({"max_iter": 0}, "max_iter"),
     ],
 )
@@ -281,3 +264,17 @@ def test_float32_warns_and_computes_in_float64():
     with pytest.warns(InputDataWarning, match="float32"):
         post = bayesian_logistic_regression(X.float())
     assert post.mean.dtype == D
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e4])
+@pytest.mark.parametrize(
+    "lik", [LogisticLikelihood(1e-3), LogisticLikelihood(10.0), ProbitLikelihood(1e-3)]
+)
+def test_logistic_newton_converges_at_extreme_scales(scale, lik):
+    # 1000 rows, half of them one duplicated row; no ConvergenceWarning (an error in
+    # the test configuration) and a finite posterior
+    X = torch.randn(1000, 5, generator=torch.Generator().manual_seed(11), dtype=D) * scale
+    X[500:] = X[0]
+    post = bayesian_logistic_regression(X, likelihood=lik)
+    assert torch.isfinite(post.mean).all() and torch.isfinite(post.scale_tril).all()
+    assert (post.scale_tril.diagonal() > 0).all()

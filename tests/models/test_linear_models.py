@@ -63,9 +63,7 @@ def test_models_match_their_kernels():
     for cls, post in expected.items():
         m = cls(X, c)
         assert torch.allclose(m.weight_posterior.mean, post.mean, atol=1e-10)
-        assert torch.allclose(
-            m.weight_posterior.covariance, post.covariance, atol=1e-12
-        )
+        assert torch.allclose(m.weight_posterior.covariance, post.covariance, atol=1e-12)
 
 
 @pytest.mark.parametrize("cls", CLASSES)
@@ -125,9 +123,7 @@ def test_batch_equals_loop_and_padding(cls):
         for j in range(3):
             one = cls(X[i, j], c[i, j]).posterior(Z)
             assert torch.allclose(post.mean[i, j], one.mean, atol=1e-10)
-            assert torch.allclose(
-                post.covariance_matrix[i, j], one.covariance_matrix, atol=1e-12
-            )
+            assert torch.allclose(post.covariance_matrix[i, j], one.covariance_matrix, atol=1e-12)
 
 
 def test_feature_map_module():
@@ -178,9 +174,7 @@ def test_botorch_acquisitions_run(cls):
         raw_samples=32,
     )
     assert cand.shape == (2, 3) and torch.isfinite(val)
-    chosen = MaxPosteriorSampling(m, replacement=False)(
-        torch.rand(40, 3, dtype=D), num_samples=2
-    )
+    chosen = MaxPosteriorSampling(m, replacement=False)(torch.rand(40, 3, dtype=D), num_samples=2)
     assert chosen.shape == (2, 3)
 
 
@@ -195,9 +189,7 @@ def test_sample_utility_is_a_reproducible_deterministic_model(cls):
     r = m.weight_posterior.sample(1, generator=torch.Generator().manual_seed(7))[0]
     assert torch.allclose(s1(Z), (Z @ r).unsqueeze(-1))
     assert torch.equal(s1(Z), s2(Z))
-    cand, _ = optimize_acqf(
-        PosteriorMean(s1), BOUNDS, q=1, num_restarts=2, raw_samples=32
-    )
+    cand, _ = optimize_acqf(PosteriorMean(s1), BOUNDS, q=1, num_restarts=2, raw_samples=32)
     # a linear function is maximized at the box corner given by the signs of r
     assert torch.allclose(cand[0], (r > 0).to(D), atol=1e-6)
 
@@ -216,9 +208,7 @@ def test_condition_on_observations(cls):
         m.condition_on_observations(X[6:], torch.rand(3, 1, dtype=D))
 
 
-@pytest.mark.filterwarnings(
-    "ignore::DeprecationWarning"
-)  # numpy use in BoTorch's sampler
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # numpy use in BoTorch's sampler
 @pytest.mark.parametrize("cls", CLASSES)
 def test_fantasize_with_pairwise_sampler(cls):
     X, c = _data()
@@ -248,6 +238,15 @@ def test_fantasize_with_pairwise_sampler(cls):
             (torch.rand(4, 3, dtype=D), torch.tensor([[0, 1]]), torch.ones(2, dtype=D)),
             "shape",
         ),
+        (
+            (
+                torch.rand(4, 3, dtype=D),
+                torch.tensor([[0, 1], [1, 2], [2, 3]]),
+                torch.ones(2, dtype=D),
+            ),
+            "shape",
+        ),
+        ((torch.rand(4, 3, dtype=D), torch.tensor([0, 1])), "m x 2"),
     ],
 )
 @pytest.mark.parametrize("cls", CLASSES)
