@@ -62,6 +62,22 @@ class RunGenerators:
         """`runs x *shape` standard normal draws (float64)."""
         return randn((len(self), *shape), self)
 
+    def standard_gamma(self, concentration: Tensor) -> Tensor:
+        """Gamma(concentration, rate 1) draws, run ``r`` from generator ``r``.
+
+        Args:
+            concentration: `runs x ...` positive float64 shapes.
+        """
+        if concentration.shape[0] != len(self):
+            raise InputDataError(
+                f"concentration must be `runs x ...` with runs={len(self)}, got shape "
+                f"{tuple(concentration.shape)}"
+            )
+        # torch.distributions.Gamma takes no generator; the kernel it calls does
+        return torch.stack(
+            [torch._standard_gamma(c, generator=g) for c, g in zip(concentration, self.generators)]
+        )
+
 
 GeneratorLike = torch.Generator | RunGenerators | None
 
