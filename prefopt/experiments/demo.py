@@ -6,6 +6,7 @@ from pathlib import Path
 
 import torch
 
+from prefopt.experiments.exo_demo import run_exoskeleton_demo as run_exoskeleton_demo
 from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP
 
 __all__ = ["run_gp_demo"]
@@ -19,6 +20,10 @@ def _branin_utility(X: torch.Tensor) -> torch.Tensor:
     return -b / 50
 
 
+def _lengthscales(model: PreferenceGP) -> list[float]:
+    return model.covar_module.base_kernel.lengthscale.detach().reshape(-1).tolist()
+
+
 def run_gp_demo(out: Path, *, seed: int = 0, num_points: int = 200) -> str:
     """Fit a PreferenceGP to noisy preferences on Branin, plot mean and sd, report the argmax."""
     from botorch.fit import fit_gpytorch_mll
@@ -28,7 +33,9 @@ def run_gp_demo(out: Path, *, seed: int = 0, num_points: int = 200) -> str:
     X = torch.rand(num_points, 2, generator=g, dtype=torch.float64)
     noisy = _branin_utility(X) + 0.1 * torch.randn(num_points, generator=g, dtype=torch.float64)
     pairs = torch.randperm(num_points, generator=g).view(-1, 2)
-    comps = torch.where((noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1))
+    comps = torch.where(
+        (noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1)
+    )
     model = PreferenceGP(X, comps)
     fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
     axis = torch.linspace(0, 1, 60, dtype=torch.float64)
@@ -53,7 +60,7 @@ def run_gp_demo(out: Path, *, seed: int = 0, num_points: int = 200) -> str:
     fig.savefig(out / "posterior.png", dpi=110)
     summary = (
         f"PreferenceGP on {num_points // 2} noisy Branin preferences\n"
-        f"  fitted lengthscales {model.covar_module.base_kernel.lengthscale.detach().squeeze().tolist()}, "
+        f"  fitted lengthscales {_lengthscales(model)}, "
         f"outputscale {float(model.covar_module.outputscale.detach()):.3g}\n"
         f"  posterior argmax {best.tolist()} (true utility {float(_branin_utility(best)):.4f})\n"
         f"  true argmax      {true_best.tolist()} (true utility {float(truth.max()):.4f})\n"
