@@ -2,6 +2,8 @@ r"""Utility models with posteriors, as BoTorch models.
 
 - :class:`PreferenceGP`: Laplace preference GP (CoSpar, LineCoSpar, BoTorch use).
 - :class:`LaplaceMarginalLogLikelihood`: for ``fit_gpytorch_mll``.
+- Bayesian linear utilities (DPS credit assignment): :class:`BayesianLinearRegressionUtility`,
+  :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
 - Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood`.
 - :mod:`prefopt.models.laplace`: the pure batched Laplace kernels.
 - :mod:`prefopt.models.presets`: the reference hyperparameters.
@@ -14,14 +16,34 @@ from prefopt.models.likelihoods import (
     LogisticLikelihood,
     ProbitLikelihood,
 )
+from prefopt.models.linear import (
+    LinearPosterior,
+    bayesian_linear_regression,
+    bayesian_logistic_regression,
+    gp_regression_credit,
+)
+from prefopt.models.linear_models import (
+    BayesianLinearRegressionUtility,
+    BayesianLinearUtility,
+    BayesianLogisticUtility,
+    GPRegressionCreditUtility,
+)
 from prefopt.models.mll import LaplaceMarginalLogLikelihood
 from prefopt.models.preference_gp import PreferenceGP, default_covar_module
 
 __all__ = [
+    "BayesianLinearRegressionUtility",
+    "BayesianLinearUtility",
+    "BayesianLogisticUtility",
     "ComparisonLikelihood",
+    "GPRegressionCreditUtility",
     "LaplaceMarginalLogLikelihood",
+    "LinearPosterior",
     "LogisticLikelihood",
     "PreferenceGP",
     "ProbitLikelihood",
+    "bayesian_linear_regression",
+    "bayesian_logistic_regression",
     "default_covar_module",
+    "gp_regression_credit",
 ]
