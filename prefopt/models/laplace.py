@@ -130,6 +130,26 @@ class PairObservations:
         out = vs.new_zeros(*vs.shape[:-1], size)
         return out.scatter_add_(-1, w, vs).scatter_add_(-1, l, -vs)
 
+    def adjoint_times(self, v: Tensor, K: Tensor, num_cols: int | None = None) -> Tensor:
+        r""":math:`(\tilde A^\top v)^\top K` for a shared symmetric `n x n` ``K``.
+
+        Args:
+            v: `... x batch x m`.
+            K: `n x n` shared covariance.
+            num_cols: Keep the first ``num_cols`` columns of ``K`` (default all).
+
+        Returns:
+            `... x batch x num_cols`. Uses the ``m`` rows of ``K`` the comparisons
+            touch when that is cheaper than a dense product with all ``n`` rows.
+        """
+        Kc = K if num_cols is None else K[:, :num_cols]
+        batch_m = self.winners.numel()
+        if batch_m <= K.shape[0]:  # few comparisons: gather their rows
+            rows = Kc[self.winners] - Kc[self.losers]  # batch x m x q
+            vs = v * self.inv_scale  # ... x batch x m
+            return (vs.unsqueeze(-2) @ rows).squeeze(-2)  # ... x batch x q
+        return self.adjoint(v, K.shape[0]) @ Kc  # ... x batch x q
+
     def apply(self, f: Tensor) -> Tensor:
         r""":math:`\tilde A f`: `batch x n` -> `batch x m`."""
         w, f_b = _bcast(self.winners, f, core=(1, 1))

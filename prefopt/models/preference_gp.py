@@ -296,8 +296,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         beta = self.laplace_state().beta
         obs_c = self._observations().remap(self._candidate_index)
         Kc = self._candidate_prior.covariance
+        if Kc.dim() == 2:
+            return obs_c.adjoint_times(beta, Kc)  # batch x N
         u = obs_c.adjoint(beta, Kc.shape[-1])  # batch x N
-        return (Kc @ u.unsqueeze(-1)).squeeze(-1) if Kc.dim() > 2 else u @ Kc
+        return (Kc @ u.unsqueeze(-1)).squeeze(-1)
 
     def _key(self) -> tuple:
         tensors = [*self.parameters(), *self.buffers()]

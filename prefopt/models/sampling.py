@@ -224,9 +224,9 @@ def _pathwise(
         rhs = state.sqrt_lam * Af + xi  # s x batch x m
         sol = torch.cholesky_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
         w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
-        u = obs_c.adjoint(w, K_all.shape[-1])  # s x batch x N'
-        if K_all.dim() == 2:  # shared prior: one GEMM for every run and sample
-            update = u @ K_all[:, :N]  # s x batch x N
+        if K_all.dim() == 2:  # shared prior: K rows of the comparisons, or one GEMM
+            update = obs_c.adjoint_times(w, K_all, N)  # s x batch x N
         else:
+            u = obs_c.adjoint(w, K_all.shape[-1])  # s x batch x N'
             update = (K_all[..., :N, :] @ u.unsqueeze(-1)).squeeze(-1)  # s x batch x N
         return f_prior[..., :N] + update
