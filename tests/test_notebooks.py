@@ -17,9 +17,7 @@ TIMEOUT_S = 300
 
 @pytest.mark.notebook
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs_in_smoke_mode(
-    path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_notebook_runs_in_smoke_mode(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Every cell runs without error; a failing cell fails the test."""
     monkeypatch.setenv("PREFOPT_SMOKE_TEST", "1")
     monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
@@ -51,6 +49,4 @@ def test_notebooks_are_committed_without_outputs() -> None:
         for cell in nb.cells:
             if cell.cell_type == "code":
                 assert not cell.get("outputs"), f"{path.name} has stored outputs"
-                assert cell.get("execution_count") is None, (
-                    f"{path.name} has execution counts"
-                )
+                assert cell.get("execution_count") is None, f"{path.name} has execution counts"

@@ -1,0 +1,485 @@
+r"""Benchmark: prefopt's PreferenceGP against BoTorch's PairwiseGP on identical data.
+
+Replicates the setup of ``shared/reference/peers.md`` §4 in one process:
+``n`` points uniform in ``[0, 1]^d``, ``m = n / 2`` disjoint pairs, utility
+noisy Branin (``d = 2``: rescaled to the unit square, divided by 50, negated)
+or negated Hartmann-6 (``d = 6``), comparison noise ``N(0, 0.1^2)`` on each
+utility, float64, one thread. Both models get deep copies of the same kernel
+(BoTorch's ``PairwiseGP`` default: ``ScaleKernel(RBFKernel(ard))`` with
+Gamma(2.4, 2.7) lengthscale and SmoothedBox(0.01, 100) outputscale priors and
+BoTorch's constraints) and the same probit link (``PreferenceGP`` uses
+``ProbitLikelihood(noise=2**-0.5)``, i.e. ``s = 1``, and ``nugget=0``).
+
+Measured per size: construction (incl. the first MAP), ``fit_gpytorch_mll``,
+posterior mean + variance at 1,000 test points, analytic EUBO on a
+``64 x 2 x d`` t-batch (after one warm-up call), peak memory, held-out pair
+accuracy on 4,000 random test pairs and the fitted outputscale; and 100
+independent models fitted as one batch vs one by one.
+
+Peak memory is the peak resident set size (``/proc/self/statm``, sampled every
+2 ms by a thread) above the RSS at the start of the measured call, i.e. the
+extra memory the call needed; ``ru_maxrss`` deltas are useless after the first
+big call in one process.
+
+Usage (a few minutes without the large PairwiseGP fits)::
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_preference_gp.py \
+        --sizes 100 400 2000 --skip-botorch-fit-above 400 --out bench.md
+"""
+
+# ruff: noqa: E402, E501  (threads pinned before importing torch; markdown table rows)
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse
+import copy
+import gc
+import math
+import platform
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+torch.set_num_threads(1)
+
+import botorch
+import gpytorch
+from botorch.acquisition.preference import AnalyticExpectedUtilityOfBestOption
+from botorch.fit import fit_gpytorch_mll
+from botorch.models.pairwise_gp import PairwiseGP, PairwiseLaplaceMarginalLogLikelihood
+from botorch.test_functions import Branin, Hartmann
+from gpytorch.constraints import GreaterThan, Interval
+from gpytorch.kernels import RBFKernel, ScaleKernel
+from gpytorch.priors import GammaPrior, SmoothedBoxPrior
+from torch import Tensor
+
+from prefopt.models import (
+    LaplaceMarginalLogLikelihood,
+    PreferenceGP,
+    ProbitLikelihood,
+)
+
+DTYPE = torch.float64
+NUM_TEST_POINTS = 1000
+NUM_EUBO_PAIRS = 64
+NUM_TEST_PAIRS = 4000
+PAGE = os.sysconf("SC_PAGE_SIZE")
+NO_BATCH = torch.Size()
+
+
+# ------------------------------------------------------------------ utilities
+def _rss() -> int:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * PAGE
+
+
+class PeakRSS:
+    """Context manager: peak RSS above the starting RSS (bytes), sampled by a thread."""
+
+    def __enter__(self) -> PeakRSS:
+        gc.collect()
+        self.base = _rss()
+        self.peak = self.base
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.002):
+            self.peak = max(self.peak, _rss())
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss())
+
+    @property
+    def mb(self) -> float:
+        return (self.peak - self.base) / 2**20
+
+
+def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
+    """``(result, seconds, peak extra MB)`` of ``fn()``."""
+    with PeakRSS() as mem:
+        t0 = time.perf_counter()
+        out = fn()
+        dt = time.perf_counter() - t0
+    return out, dt, mem.mb
+
+
+def botorch_default_kernel(d: int, batch_shape: torch.Size = NO_BATCH) -> ScaleKernel:
+    """BoTorch's ``PairwiseGP`` default kernel, priors and constraints (v0.18)."""
+    ls_prior = GammaPrior(concentration=2.4, rate=2.7)
+    ls_mode = (2.4 - 1.0) / 2.7
+    kernel = ScaleKernel(
+        RBFKernel(
+            batch_shape=batch_shape,
+            ard_num_dims=d,
+            lengthscale_prior=ls_prior,
+            lengthscale_constraint=GreaterThan(1e-4, transform=None, initial_value=ls_mode),
+        ),
+        batch_shape=batch_shape,
+        outputscale_prior=SmoothedBoxPrior(a=1e-2, b=1e2),
+        outputscale_constraint=Interval(0.5e-2, 2e2, initial_value=1.0),
+    )
+    return kernel.to(DTYPE)
+
+
+def utility(d: int) -> Callable[[Tensor], Tensor]:
+    """Noise-free utility on ``[0, 1]^d``: ``-Branin/50`` (d=2) or ``-Hartmann6``."""
+    if d == 2:
+        f = Branin().to(DTYPE)
+        lo, hi = f.bounds[0], f.bounds[1]
+        return lambda X: -f(lo + (hi - lo) * X) / 50.0
+    if d == 6:
+        h = Hartmann(dim=6).to(DTYPE)
+        return lambda X: -h(X)
+    raise ValueError(f"d must be 2 or 6, got {d}")
+
+
+def make_data(
+    n: int, d: int, batch: tuple[int, ...] = (), *, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
+    """``batch x n x d`` uniform points and ``batch x n/2 x 2`` disjoint noisy pairs."""
+    u = utility(d)
+    X = torch.rand(*batch, n, d, dtype=DTYPE, generator=generator)
+    y = u(X) + 0.1 * torch.randn(*batch, n, dtype=DTYPE, generator=generator)
+    first = torch.arange(0, n, 2)
+    second = first + 1
+    first_wins = y[..., first] >= y[..., second]  # batch x m
+    w = torch.where(first_wins, first, second)
+    l_ = torch.where(first_wins, second, first)
+    return X, torch.stack([w, l_], dim=-1)
+
+
+def posterior_mean(model: Any, X: Tensor, chunk: int = NUM_TEST_POINTS) -> Tensor:
+    with torch.no_grad():
+        parts = [
+            model.posterior(X[i : i + chunk]).mean.squeeze(-1) for i in range(0, len(X), chunk)
+        ]
+    return torch.cat(parts)
+
+
+def pair_accuracy(model: Any, d: int, *, generator: torch.Generator) -> float:
+    """Fraction of random test pairs ordered correctly by the posterior mean."""
+    X = torch.rand(2 * NUM_TEST_PAIRS, d, dtype=DTYPE, generator=generator)
+    u = utility(d)(X)
+    mu = posterior_mean(model, X)
+    ok = torch.sign(mu[0::2] - mu[1::2]) == torch.sign(u[0::2] - u[1::2])
+    return float(ok.double().mean())
+
+
+def outputscale(model: Any) -> float:
+    return float(model.covar_module.outputscale.detach().mean())
+
+
+def fit(mll: Any) -> int:
+    """Fit and return the number of warnings raised (retries, non-convergence)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fit_gpytorch_mll(mll)
+    for w in caught:
+        print(f"  fit warning: {w.category.__name__}: {str(w.message)[:160]}", flush=True)
+    return len(caught)
+
+
+# ----------------------------------------------------------- model adapters
+def build_prefopt(X: Tensor, comps: Tensor, kernel: ScaleKernel) -> PreferenceGP:
+    model = PreferenceGP(
+        X,
+        comps,
+        likelihood=ProbitLikelihood(noise=2**-0.5),
+        covar_module=copy.deepcopy(kernel),
+        nugget=0.0,
+    )
+    model.laplace_state()  # the first MAP solve (PreferenceGP is lazy)
+    return model
+
+
+def build_botorch(X: Tensor, comps: Tensor, kernel: ScaleKernel) -> PairwiseGP:
+    return PairwiseGP(X, comps, covar_module=copy.deepcopy(kernel))
+
+
+def mll_of(model: Any) -> Any:
+    if isinstance(model, PairwiseGP):
+        return PairwiseLaplaceMarginalLogLikelihood(model.likelihood, model)
+    return LaplaceMarginalLogLikelihood(model)
+
+
+@dataclass
+class Result:
+    """Measurements of one model on one data set (seconds, MB)."""
+
+    construct: float = math.nan
+    fit: float = math.nan
+    fitted: bool = False
+    posterior: float = math.nan
+    eubo: float = math.nan
+    mem: float = 0.0
+    accuracy: float = math.nan
+    outputscale: float = math.nan
+    warnings: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+def run_model(
+    build: Callable[[Tensor, Tensor, ScaleKernel], Any],
+    X: Tensor,
+    comps: Tensor,
+    kernel: ScaleKernel,
+    Xtest: Tensor,
+    Xeubo: Tensor,
+    Xwarm: Tensor,
+    *,
+    do_fit: bool,
+    seed: int,
+) -> Result:
+    r = Result()
+    model, r.construct, mem = timed(lambda: build(X, comps, kernel))
+    r.mem = max(r.mem, mem)
+    if do_fit:
+        r.warnings, r.fit, mem = timed(lambda: fit(mll_of(model)))
+        r.mem, r.fitted = max(r.mem, mem), True
+    model.eval()
+
+    def post() -> tuple[Tensor, Tensor]:
+        p = model.posterior(Xtest)
+        return p.mean, p.variance
+
+    (mean, var), r.posterior, mem = timed(post)
+    r.mem = max(r.mem, mem)
+    if not (torch.isfinite(mean).all() and torch.isfinite(var).all()):
+        r.notes.append("non-finite posterior")
+    acqf = AnalyticExpectedUtilityOfBestOption(pref_model=model)
+    acqf(Xwarm)
+    _, r.eubo, mem = timed(lambda: acqf(Xeubo))
+    r.mem = max(r.mem, mem)
+    gen = torch.Generator().manual_seed(seed + 7)
+    r.accuracy = pair_accuracy(model, X.shape[-1], generator=gen)
+    r.outputscale = outputscale(model)
+    return r
+
+
+# ------------------------------------------------------------------- batches
+@dataclass
+class BatchResult:
+    """100 models fitted as one batch vs one by one."""
+
+    n: int
+    num_models: int
+    batch: float = math.nan
+    batch_mem: float = 0.0
+    loop: float = math.nan
+    botorch_each: float = math.nan
+    botorch_k: int = 0
+    os_rel_diff: float = math.nan
+
+
+def run_batch(d: int, n: int, num_models: int, botorch_k: int, seed: int) -> BatchResult:
+    gen = torch.Generator().manual_seed(seed)
+    X, comps = make_data(n, d, (num_models,), generator=gen)
+    res = BatchResult(n=n, num_models=num_models, botorch_k=botorch_k)
+
+    def batch_fit() -> PreferenceGP:
+        kernel = botorch_default_kernel(d, torch.Size([num_models]))
+        model = build_prefopt(X, comps, kernel)
+        fit(mll_of(model))
+        return model
+
+    model, res.batch, res.batch_mem = timed(batch_fit)
+
+    def loop_fit() -> list[float]:
+        out = []
+        for i in range(num_models):
+            mi = build_prefopt(X[i], comps[i], botorch_default_kernel(d))
+            fit(mll_of(mi))
+            out.append(outputscale(mi))
+        return out
+
+    os_loop, res.loop, _ = timed(loop_fit)
+    os_batch = model.covar_module.outputscale.detach()
+    rel = (os_batch - torch.tensor(os_loop, dtype=DTYPE)).abs() / torch.tensor(os_loop, dtype=DTYPE)
+    res.os_rel_diff = float(rel.median())
+    if botorch_k > 0:
+
+        def botorch_loop() -> None:
+            for i in range(botorch_k):
+                mi = build_botorch(X[i], comps[i], botorch_default_kernel(d))
+                fit(mll_of(mi))
+
+        _, total, _ = timed(botorch_loop)
+        res.botorch_each = total / botorch_k
+    return res
+
+
+# -------------------------------------------------------------------- report
+def _f(x: float, digits: int = 3) -> str:
+    if math.isnan(x):
+        return "—"
+    if x >= 100:
+        return f"{x:.0f}"
+    if x >= 1:
+        return f"{x:.{max(digits - 1, 1)}f}" if x < 10 else f"{x:.1f}"
+    return f"{x:.{digits}f}" if x >= 0.01 else f"{x:.2e}"
+
+
+def _ratio(a: float, b: float) -> str:
+    if math.isnan(a) or math.isnan(b) or b <= 0:
+        return "—"
+    return f"{a / b:.1f}x"
+
+
+TARGETS = {("fit", 400): "≥ 50x", ("fit", 2000): "≥ 200x", ("posterior", 2000): "≥ 20x"}
+
+
+def report(
+    rows: list[tuple[int, int, Result, Result | None]],
+    batches: list[tuple[int, BatchResult]],
+) -> str:
+    lines = [
+        "### Time (s): PairwiseGP / prefopt ratio (> 1 means prefopt is faster)",
+        "",
+        "| d | n / m | measurement | prefopt s | PairwiseGP s | ratio | target |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for d, n, p, b in rows:
+        for key in ("construct", "fit", "posterior", "eubo"):
+            pt = getattr(p, key)
+            bt = math.nan if b is None else getattr(b, key)
+            label = {
+                "construct": "construct (incl. first MAP)",
+                "fit": "fit_gpytorch_mll",
+                "posterior": f"posterior mean+var at {NUM_TEST_POINTS} pts",
+                "eubo": f"EUBO on {NUM_EUBO_PAIRS} x 2 x d",
+            }[key]
+            if key in ("posterior", "eubo") and b is not None and not b.fitted:
+                label += " (PairwiseGP unfitted: default hypers)"
+            target = TARGETS.get((key, n), "no slower (≥ 1x)")
+            lines.append(
+                f"| {d} | {n} / {n // 2} | {label} | {_f(pt)} | {_f(bt)} | {_ratio(bt, pt)} | {target} |"
+            )
+    lines += [
+        "",
+        "### Sanity and memory (peak RSS above the call's starting RSS, max over the calls above)",
+        "",
+        "| d | n / m | model | peak extra MB | held-out pair acc. (4000) | fitted outputscale | fit warnings |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for d, n, p, b in rows:
+        for name, r in (("prefopt", p), ("PairwiseGP", b)):
+            if r is None:
+                continue
+            fitted = "" if r.fitted else " (unfitted)"
+            lines.append(
+                f"| {d} | {n} / {n // 2} | {name}{fitted} | {r.mem:.0f} | {r.accuracy:.3f} | "
+                f"{r.outputscale:.3g} | {r.warnings}{' ' + '; '.join(r.notes) if r.notes else ''} |"
+            )
+    if batches:
+        lines += [
+            "",
+            "### Independent models: one batch vs one by one (construct + fit)",
+            "",
+            "| d | n / m | models | prefopt batch s | prefopt one-by-one s | one-by-one / batch | "
+            "PairwiseGP one-by-one s | PairwiseGP / prefopt batch | prefopt batch peak extra MB | "
+            "median rel. diff. outputscale batch vs loop |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for d, r in batches:
+            if r.botorch_k:
+                bt = r.botorch_each * r.num_models
+                bcell = f"{_f(bt)} (extrapolated: {r.botorch_k} fits measured, {_f(r.botorch_each)} s each, x{r.num_models})"
+            else:
+                bt, bcell = math.nan, "—"
+            lines.append(
+                f"| {d} | {r.n} / {r.n // 2} | {r.num_models} | {_f(r.batch)} | {_f(r.loop)} | "
+                f"{_ratio(r.loop, r.batch)} | {bcell} | {_ratio(bt, r.batch)} | {r.batch_mem:.0f} | "
+                f"{r.os_rel_diff:.2g} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--sizes",
+        type=int,
+        nargs="+",
+        default=[100, 400, 2000],
+        help="numbers of points n (m = n/2)",
+    )
+    ap.add_argument("--dims", type=int, nargs="+", default=[2, 6], choices=[2, 6])
+    ap.add_argument("--skip-botorch-above", type=int, default=None, help="no PairwiseGP for n > N")
+    ap.add_argument(
+        "--skip-botorch-fit-above",
+        type=int,
+        default=None,
+        help="PairwiseGP for n > N without fit_gpytorch_mll (posterior/EUBO at default hypers)",
+    )
+    ap.add_argument("--batch-models", type=int, default=100, help="0 = skip the batch benchmark")
+    ap.add_argument("--batch-points", type=int, default=100)
+    ap.add_argument(
+        "--botorch-batch-k",
+        type=int,
+        default=3,
+        help="PairwiseGP one-by-one fits to time",
+    )
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
+    args = ap.parse_args(argv)
+
+    header = (
+        f"prefopt PreferenceGP vs BoTorch PairwiseGP — python {platform.python_version()}, "
+        f"torch {torch.__version__}, gpytorch {gpytorch.__version__}, botorch {botorch.__version__}, "
+        f"threads {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, "
+        f"seed {args.seed}, {platform.processor() or platform.machine()}"
+    )
+    print(header, flush=True)
+    rows: list[tuple[int, int, Result, Result | None]] = []
+    for d in args.dims:
+        for n in args.sizes:
+            gen = torch.Generator().manual_seed(args.seed + 1000 * d + n)
+            X, comps = make_data(n, d, generator=gen)
+            Xtest = torch.rand(NUM_TEST_POINTS, d, dtype=DTYPE, generator=gen)
+            Xeubo = torch.rand(NUM_EUBO_PAIRS, 2, d, dtype=DTYPE, generator=gen)
+            Xwarm = torch.rand(NUM_EUBO_PAIRS, 2, d, dtype=DTYPE, generator=gen)
+            kernel = botorch_default_kernel(d)
+            common = dict(Xtest=Xtest, Xeubo=Xeubo, Xwarm=Xwarm, seed=args.seed)
+            p = run_model(build_prefopt, X, comps, kernel, do_fit=True, **common)
+            print(f"d={d} n={n} prefopt: {p}", flush=True)
+            b = None
+            if args.skip_botorch_above is None or n <= args.skip_botorch_above:
+                do_fit = args.skip_botorch_fit_above is None or n <= args.skip_botorch_fit_above
+                b = run_model(build_botorch, X, comps, kernel, do_fit=do_fit, **common)
+                print(f"d={d} n={n} PairwiseGP: {b}", flush=True)
+            rows.append((d, n, p, b))
+    batches = []
+    if args.batch_models > 0:
+        for d in args.dims:
+            r = run_batch(
+                d,
+                args.batch_points,
+                args.batch_models,
+                args.botorch_batch_k,
+                args.seed + d,
+            )
+            print(f"d={d} batch: {r}", flush=True)
+            batches.append((d, r))
+    table = header + "\n\n" + report(rows, batches)
+    print("\n" + table, flush=True)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(table + "\n")
+
+
+if __name__ == "__main__":
+    main()
