@@ -389,9 +389,19 @@ def posterior_moments(
     mean = (cross.transpose(-1, -2) @ state.beta.unsqueeze(-1)).squeeze(-1)  # batch x q
     if prior_mean is not None:
         mean = mean + prior_mean
-    V = torch.linalg.solve_triangular(
-        state.chol, state.sqrt_lam.unsqueeze(-1) * cross, upper=False
-    )  # batch x m x q
+    rhs = state.sqrt_lam.unsqueeze(-1) * cross  # t x batch x m x q
+    extra = rhs.dim() - state.chol.dim()
+    if extra > 0 and rhs.shape[extra:-2] == state.chol.shape[:-2]:
+        # t-batches (e.g. EUBO's candidate pairs) share the factor: fold them into
+        # the right-hand side's columns instead of broadcasting the factor
+        t_shape, q = rhs.shape[:extra], rhs.shape[-1]
+        folded = rhs.movedim(tuple(range(extra)), tuple(range(-extra - 1, -1)))
+        folded = folded.reshape(*state.chol.shape[:-1], -1)  # batch x m x (t q)
+        V = torch.linalg.solve_triangular(state.chol, folded, upper=False)
+        V = V.reshape(*state.chol.shape[:-1], *t_shape, q)  # batch x m x t x q
+        V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m x q
+    else:
+        V = torch.linalg.solve_triangular(state.chol, rhs, upper=False)  # batch x m x q
     cov = prior_cov - V.transpose(-1, -2) @ V  # batch x q x q
     return mean, cov
 

@@ -170,7 +170,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             self.input_transform = input_transform
         self.newton_tol = newton_tol
         self.max_newton_iter = max_newton_iter
-        self._cache_key: tuple | None = None
+        self._cache_key: Tensor | None = None
         self._state: laplace.LaplaceState | None = None
         self._warm_beta: Tensor | None = warm_start
         self._prior_gram = prior_gram
@@ -301,9 +301,23 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         u = obs_c.adjoint(beta, Kc.shape[-1])  # batch x N
         return (Kc @ u.unsqueeze(-1)).squeeze(-1)
 
-    def _key(self) -> tuple:
+    def _key(self) -> Tensor:
+        """The values of every parameter and buffer (small), to detect any change.
+
+        Values, not version counters: writes through ``.data`` (GPyTorch setters,
+        BoTorch's ``sample_all_priors``) do not bump a parameter's version.
+        """
         tensors = [*self.parameters(), *self.buffers()]
-        return tuple((t.data_ptr(), t._version) for t in tensors) + (self.nugget,)
+        flat = [t.detach().reshape(-1).to(torch.float64) for t in tensors]
+        return torch.cat(flat + [torch.tensor([self.nugget], dtype=torch.float64)]).cpu()
+
+    def _cache_valid(self, key: Tensor) -> bool:
+        return (
+            self._state is not None
+            and self._cache_key is not None
+            and self._cache_key.shape == key.shape
+            and torch.equal(self._cache_key, key)
+        )
 
     def laplace_state(self, differentiable: bool = False) -> laplace.LaplaceState:
         """The Laplace mode, warm-started and cached while hyperparameters are unchanged.
@@ -313,9 +327,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 one Newton step (for evidence gradients).
         """
         key = self._key()
-        if self._state is None or key != self._cache_key or differentiable:
+        valid = self._cache_valid(key)
+        if not valid or differentiable:
             _, M, _ = self._gram()
-            if self._state is None or key != self._cache_key:
+            if not valid:
                 self._state = laplace.find_mode(
                     M,
                     self.likelihood,

@@ -240,3 +240,16 @@ def test_bad_posterior_input_raises():
 def test_float32_warns():
     with pytest.warns(InputDataWarning, match="float32"):
         PreferenceGP(torch.rand(4, 2), torch.tensor([[0, 1]]))
+
+
+def test_cache_notices_hyperparameters_written_through_data():
+    X, comps = _data(10, 2, 8)
+    model = PreferenceGP(X, comps).eval()
+    with torch.no_grad():
+        model.posterior(X[:3])
+        model.covar_module.outputscale = 40.0  # GPyTorch writes through .data
+        after = model.posterior(X[:3]).mean
+    fresh = PreferenceGP(X, comps)
+    fresh.covar_module.outputscale = 40.0
+    with torch.no_grad():
+        assert torch.allclose(after, fresh.eval().posterior(X[:3]).mean, atol=1e-8)
