@@ -47,6 +47,7 @@ __all__ = [
     "LaplaceState",
     "PairObservations",
     "find_mode",
+    "laplace_evidence",
     "log_evidence",
     "newton_step",
     "posterior_moments",
@@ -214,6 +215,11 @@ class LaplaceState:
         )
 
 
+def _safe_sqrt(x: Tensor) -> Tensor:
+    """sqrt with a finite gradient at 0 (weight-0 rows)."""
+    return torch.where(x > 0, x.clamp_min(1e-300).sqrt(), torch.zeros_like(x))
+
+
 def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
     B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))  # batch x m x m
@@ -261,7 +267,7 @@ def newton_step(
     z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
     _, g1, g2 = likelihood.link_terms(z)
     lam = weights * g2
-    sqrt_lam = lam.sqrt()
+    sqrt_lam = _safe_sqrt(lam)
     L = _cholesky_B(M, sqrt_lam)
     c = lam * z + weights * g1  # batch x m
     Mc = M @ c.unsqueeze(-1)  # batch x m x 1
@@ -367,7 +373,7 @@ def differentiable_state(
     """
     beta, _, _ = newton_step(M, state.beta.detach(), likelihood, weights)
     z = (M @ beta.unsqueeze(-1)).squeeze(-1)
-    sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
+    sqrt_lam = _safe_sqrt(weights * likelihood.link_terms(z)[2])
     L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged)
 
@@ -415,3 +421,62 @@ def log_evidence(
     """
     psi, _ = _objective(M, state.beta, likelihood, weights)
     return psi - state.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+class _Evidence(torch.autograd.Function):
+    r"""Laplace evidence as a function of :math:`M` with its analytic gradient.
+
+    With :math:`\hat\beta` the mode, :math:`S = \Lambda^{1/2}` and
+    :math:`\nu = (I + \Lambda M)^{-1}\gamma`,
+    :math:`\gamma_k = (1 - (B^{-1})_{kk})\, \lambda'_k / (2 \lambda_k)`, the
+    gradient is :math:`\tfrac12 \hat\beta\hat\beta^\top - \tfrac12 S B^{-1} S
+    - \mathrm{sym}(\hat\beta \nu^\top)` (envelope theorem for :math:`\Psi`; the
+    implicit function theorem for the mode inside :math:`\log|B|`). It reuses the
+    mode's Cholesky factor: one ``cholesky_inverse`` instead of differentiating
+    through factorizations.
+    """
+
+    @staticmethod
+    def forward(ctx, M, beta, chol, sqrt_lam, z, weights, likelihood):  # type: ignore[override]
+        psi = -0.5 * (beta * z).sum(-1) + (weights * likelihood.link_terms(z)[0]).sum(-1)
+        ctx.save_for_backward(beta, chol, sqrt_lam, z, weights)
+        ctx.likelihood = likelihood
+        return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        beta, chol, s, z, weights = ctx.saved_tensors
+        lik = ctx.likelihood
+        B_inv = torch.cholesky_inverse(chol)  # batch x m x m
+        curv = lik.link_terms(z)[2]
+        active = (weights > 0) & (s > 0)
+        ratio = torch.where(active, lik.curvature_derivative(z) / curv.clamp_min(1e-300), 0.0)
+        gamma = (1.0 - B_inv.diagonal(dim1=-2, dim2=-1)) * 0.5 * ratio  # batch x m
+        q = torch.where(active, gamma / s.clamp_min(1e-300), 0.0)  # S^-1 gamma
+        nu = s * (B_inv @ q.unsqueeze(-1)).squeeze(-1)  # (I + Lam M)^-1 gamma
+        outer = beta.unsqueeze(-1) * beta.unsqueeze(-2)
+        cross = beta.unsqueeze(-1) * nu.unsqueeze(-2)
+        G = 0.5 * outer - 0.5 * s.unsqueeze(-1) * B_inv * s.unsqueeze(-2)
+        G = G - 0.5 * (cross + cross.transpose(-1, -2))
+        return grad.unsqueeze(-1).unsqueeze(-1) * G, None, None, None, None, None, None
+
+
+def laplace_evidence(
+    M: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    *,
+    init: Tensor | None = None,
+    tol: float = 1e-10,
+    max_iter: int = 100,
+) -> tuple[Tensor, LaplaceState]:
+    r"""Laplace log evidence (`batch`) with an analytic gradient with respect to ``M``.
+
+    The mode is found without autograd (warm-started from ``init``); the gradient
+    flows into ``M`` (and through it into the kernel hyperparameters) by
+    :class:`_Evidence`. Returns the evidence and the (detached) state.
+    """
+    state = find_mode(M, likelihood, weights, init=init, tol=tol, max_iter=max_iter)
+    w = weights.detach().to(M).expand_as(state.beta)
+    value = _Evidence.apply(M, state.beta, state.chol, state.sqrt_lam, state.z, w, likelihood)
+    return value, state

@@ -85,6 +85,10 @@ class ComparisonLikelihood(Module):
         """
         raise NotImplementedError
 
+    def curvature_derivative(self, z: Tensor) -> Tensor:
+        r""":math:`\frac{d}{dz}\left(-\frac{d^2}{dz^2} \log g(z)\right)` (for evidence gradients)."""
+        raise NotImplementedError
+
     def probability(self, z: Tensor) -> Tensor:
         """:math:`g(z)`, the probability that the first item wins."""
         return self.link_terms(z)[0].exp()
@@ -120,6 +124,10 @@ class ProbitLikelihood(ComparisonLikelihood):
         curv = (mills * (z + mills)).clamp(0.0, 1.0)
         return log_cdf, mills, curv
 
+    def curvature_derivative(self, z: Tensor) -> Tensor:
+        _, r, curv = self.link_terms(z)
+        return -curv * (z + r) + r * (1.0 - curv)  # r' = -curv
+
 
 class LogisticLikelihood(ComparisonLikelihood):
     r"""Logistic link :math:`P(w \succ l) = \sigma((f_w - f_l) / c)`."""
@@ -130,3 +138,7 @@ class LogisticLikelihood(ComparisonLikelihood):
         log_cdf = torch.nn.functional.logsigmoid(z)
         p_neg = torch.sigmoid(-z)
         return log_cdf, p_neg, torch.sigmoid(z) * p_neg
+
+    def curvature_derivative(self, z: Tensor) -> Tensor:
+        p, q = torch.sigmoid(z), torch.sigmoid(-z)
+        return p * q * (q - p)

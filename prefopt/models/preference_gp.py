@@ -346,10 +346,24 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         return self._state
 
     def log_marginal_likelihood(self) -> Tensor:
-        """Laplace log evidence (`batch_shape`), differentiable in the hyperparameters."""
+        """Laplace log evidence (`batch_shape`), differentiable in the hyperparameters.
+
+        Newton is warm-started from the last mode; the gradient is analytic
+        (:func:`~prefopt.models.laplace.laplace_evidence`).
+        """
         _, M, _ = self._gram()
-        state = self.laplace_state(differentiable=True)
-        return laplace.log_evidence(M, state, self.likelihood, self._weights)
+        key = self._key()
+        warm = self._state.beta if self._state is not None else self._warm_beta
+        value, state = laplace.laplace_evidence(
+            M,
+            self.likelihood,
+            self._weights,
+            init=warm,
+            tol=self.newton_tol,
+            max_iter=self.max_newton_iter,
+        )
+        self._state, self._cache_key, self._warm_beta = state, key, state.beta
+        return value
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PreferenceGP:
         self = super()._apply(fn, *args, **kwargs)

@@ -159,3 +159,38 @@ def test_warm_start_reaches_the_same_mode_in_fewer_steps():
     cold = laplace.find_mode(M, lik, w)
     warm = laplace.find_mode(M, lik, w, init=cold.beta)
     assert warm.num_iter <= 2 and torch.allclose(warm.beta, cold.beta, atol=1e-10)
+
+
+@pytest.mark.parametrize("lik", [ProbitLikelihood(noise=0.3), LogisticLikelihood(noise=0.2)])
+def test_analytic_evidence_gradient_matches_autograd_and_finite_differences(lik):
+    g = torch.Generator().manual_seed(0)
+    n, m = 25, 30
+    X = torch.rand(n, 2, generator=g, dtype=torch.float64)
+    first = torch.randint(0, n, (m,), generator=g)
+    comps = torch.stack([first, (first + torch.randint(1, n, (m,), generator=g)) % n], -1)
+    w = torch.ones(m, dtype=torch.float64)
+    w[::6] = 0.0  # padding rows
+
+    def gram(theta):
+        K = theta[1] * torch.exp(-0.5 * torch.cdist(X, X) ** 2 / theta[0] ** 2)
+        K = K + 1e-6 * torch.eye(n, dtype=torch.float64)
+        obs = laplace.PairObservations(comps, lik.scale(torch.zeros(m, dtype=torch.long)))
+        return obs.gram(K)
+
+    theta = torch.tensor([0.3, 1.5], dtype=torch.float64, requires_grad=True)
+    value, state = laplace.laplace_evidence(gram(theta), lik, w)
+    (analytic,) = torch.autograd.grad(value, theta)
+    M = gram(theta)
+    auto_state = laplace.differentiable_state(M, state, lik, w)
+    (auto,) = torch.autograd.grad(laplace.log_evidence(M, auto_state, lik, w), theta)
+    assert torch.allclose(analytic, auto, rtol=1e-8, atol=1e-10)
+    eps = 1e-6
+    for i in range(2):
+        up, down = theta.detach().clone(), theta.detach().clone()
+        up[i] += eps
+        down[i] -= eps
+        fd = (
+            laplace.laplace_evidence(gram(up), lik, w)[0]
+            - laplace.laplace_evidence(gram(down), lik, w)[0]
+        ) / (2 * eps)
+        assert abs(fd.item() - analytic[i].item()) < 1e-5 * max(1.0, abs(fd.item()))
