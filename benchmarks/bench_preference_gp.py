@@ -8,7 +8,7 @@ utility, float64, one thread. Both models get deep copies of the same kernel
 (BoTorch's ``PairwiseGP`` default: ``ScaleKernel(RBFKernel(ard))`` with
 Gamma(2.4, 2.7) lengthscale and SmoothedBox(0.01, 100) outputscale priors and
 BoTorch's constraints) and the same probit link (``PreferenceGP`` uses
-``ProbitLikelihood(noise=2**-0.5)``, i.e. ``s = 1``, and ``nugget=0``).
+``ProbitLikelihood(noise=1)``, i.e. BoTorch's link Phi(delta / sqrt 2), and ``nugget=0``).
 
 Measured per size: construction (incl. the first MAP), ``fit_gpytorch_mll``,
 posterior mean + variance at 1,000 test points, analytic EUBO on a
@@ -198,7 +198,7 @@ def build_prefopt(X: Tensor, comps: Tensor, kernel: ScaleKernel) -> PreferenceGP
     model = PreferenceGP(
         X,
         comps,
-        likelihood=ProbitLikelihood(noise=2**-0.5),
+        likelihood=ProbitLikelihood(noise=1.0),
         covar_module=copy.deepcopy(kernel),
         nugget=0.0,
     )

@@ -86,7 +86,7 @@ class ComparisonLikelihood(Module):
         raise NotImplementedError
 
     def curvature_derivative(self, z: Tensor) -> Tensor:
-        r""":math:`\frac{d}{dz}\left(-\frac{d^2}{dz^2} \log g(z)\right)` (for evidence gradients)."""
+        r"""Derivative of the curvature :math:`-\frac{d^2}{dz^2} \log g(z)` (evidence gradients)."""
         raise NotImplementedError
 
     def probability(self, z: Tensor) -> Tensor:
