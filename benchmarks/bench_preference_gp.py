@@ -117,6 +117,22 @@ def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
     return out, dt, mem.mb
 
 
+KERNEL = "prefopt"  # set by --kernel
+
+
+def shared_kernel(d: int, batch_shape: torch.Size = NO_BATCH) -> ScaleKernel:
+    """The kernel both models get (deep-copied): ``--kernel prefopt`` (default) is
+    prefopt's default (Gamma lengthscale and outputscale priors); ``--kernel botorch``
+    is PairwiseGP's default, whose SmoothedBox(0.01, 100) outputscale prior has a steep
+    edge where, on nearly noise-free data, the optimum sits and L-BFGS-B's line search
+    can fail (``ABNORMAL``), which ``fit_gpytorch_mll`` treats as a failed attempt."""
+    if KERNEL == "prefopt":
+        from prefopt.models import default_covar_module
+
+        return default_covar_module(d, batch_shape)
+    return botorch_default_kernel(d, batch_shape)
+
+
 def botorch_default_kernel(d: int, batch_shape: torch.Size = NO_BATCH) -> ScaleKernel:
     """BoTorch's ``PairwiseGP`` default kernel, priors and constraints (v0.18)."""
     ls_prior = GammaPrior(concentration=2.4, rate=2.7)
@@ -291,7 +307,7 @@ def run_batch(d: int, n: int, num_models: int, botorch_k: int, seed: int) -> Bat
     res = BatchResult(n=n, num_models=num_models, botorch_k=botorch_k)
 
     def batch_fit() -> PreferenceGP:
-        kernel = botorch_default_kernel(d, torch.Size([num_models]))
+        kernel = shared_kernel(d, torch.Size([num_models]))
         model = build_prefopt(X, comps, kernel)
         fit(mll_of(model))
         return model
@@ -301,7 +317,7 @@ def run_batch(d: int, n: int, num_models: int, botorch_k: int, seed: int) -> Bat
     def loop_fit() -> list[float]:
         out = []
         for i in range(num_models):
-            mi = build_prefopt(X[i], comps[i], botorch_default_kernel(d))
+            mi = build_prefopt(X[i], comps[i], shared_kernel(d))
             fit(mll_of(mi))
             out.append(outputscale(mi))
         return out
@@ -314,7 +330,7 @@ def run_batch(d: int, n: int, num_models: int, botorch_k: int, seed: int) -> Bat
 
         def botorch_loop() -> None:
             for i in range(botorch_k):
-                mi = build_botorch(X[i], comps[i], botorch_default_kernel(d))
+                mi = build_botorch(X[i], comps[i], shared_kernel(d))
                 fit(mll_of(mi))
 
         _, total, _ = timed(botorch_loop)
@@ -418,6 +434,12 @@ def main(argv: list[str] | None = None) -> None:
         help="numbers of points n (m = n/2)",
     )
     ap.add_argument("--dims", type=int, nargs="+", default=[2, 6], choices=[2, 6])
+    ap.add_argument(
+        "--kernel",
+        choices=["prefopt", "botorch"],
+        default="prefopt",
+        help="the kernel and priors both models share (see shared_kernel)",
+    )
     ap.add_argument("--skip-botorch-above", type=int, default=None, help="no PairwiseGP for n > N")
     ap.add_argument(
         "--skip-botorch-fit-above",
@@ -436,6 +458,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
     args = ap.parse_args(argv)
+    global KERNEL
+    KERNEL = args.kernel
 
     header = (
         f"prefopt PreferenceGP vs BoTorch PairwiseGP — python {platform.python_version()}, "
@@ -452,7 +476,7 @@ def main(argv: list[str] | None = None) -> None:
             Xtest = torch.rand(NUM_TEST_POINTS, d, dtype=DTYPE, generator=gen)
             Xeubo = torch.rand(NUM_EUBO_PAIRS, 2, d, dtype=DTYPE, generator=gen)
             Xwarm = torch.rand(NUM_EUBO_PAIRS, 2, d, dtype=DTYPE, generator=gen)
-            kernel = botorch_default_kernel(d)
+            kernel = shared_kernel(d)
             common = dict(Xtest=Xtest, Xeubo=Xeubo, Xwarm=Xwarm, seed=args.seed)
             p = run_model(build_prefopt, X, comps, kernel, do_fit=True, **common)
             print(f"d={d} n={n} prefopt: {p}", flush=True)
