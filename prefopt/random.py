@@ -111,6 +111,13 @@ def _per_run(draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: in
     return torch.stack([draw(inner, g) for g in generator.generators], dim=run_dim)
 
 
+def _floats(fn, shape: Sequence[int], generator: GeneratorLike, run_dim: int, dtype) -> Tensor:
+    shape = tuple(shape)
+    if isinstance(generator, RunGenerators):
+        return _per_run(lambda s, g: fn(s, generator=g, dtype=dtype), shape, generator, run_dim)
+    return fn(shape, generator=generator, dtype=dtype)
+
+
 def randn(
     shape: Sequence[int],
     generator: GeneratorLike,
@@ -119,12 +126,7 @@ def randn(
     dtype: torch.dtype = torch.float64,
 ) -> Tensor:
     """Standard normals of ``shape``; with :class:`RunGenerators`, ``shape[run_dim]`` is runs."""
-    shape = tuple(shape)
-    if isinstance(generator, RunGenerators):
-        return _per_run(
-            lambda s, g: torch.randn(s, generator=g, dtype=dtype), shape, generator, run_dim
-        )
-    return torch.randn(shape, generator=generator, dtype=dtype)
+    return _floats(torch.randn, shape, generator, run_dim, dtype)
 
 
 def rand(
@@ -135,12 +137,7 @@ def rand(
     dtype: torch.dtype = torch.float64,
 ) -> Tensor:
     """Uniforms on [0, 1) of ``shape`` (see :func:`randn`)."""
-    shape = tuple(shape)
-    if isinstance(generator, RunGenerators):
-        return _per_run(
-            lambda s, g: torch.rand(s, generator=g, dtype=dtype), shape, generator, run_dim
-        )
-    return torch.rand(shape, generator=generator, dtype=dtype)
+    return _floats(torch.rand, shape, generator, run_dim, dtype)
 
 
 def randint(
