@@ -29,7 +29,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from prefopt.acquisition import CoSpar, LineCoSpar
+from prefopt.acquisition import CoSpar, LineCoSpar, Query
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
 from prefopt.models import PreferenceGP
@@ -257,7 +257,7 @@ class _LoopBase:
         model = self.make_model(None)
         for it in range(iters):
             query, inc_v, inc_vn = self.ask(model, generator)
-            new_idx = self.register(query.points)  # R x n
+            new_idx = self.executed_indices(query)  # R x n
             buf_idx = self.buffer_indices()  # R x b'
             items_idx = torch.cat([new_idx, buf_idx], dim=1)  # R x (n + b')
             values = self.values(items_idx)
@@ -314,7 +314,7 @@ class _LoopBase:
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         raise NotImplementedError
 
-    def register(self, points: Tensor) -> Tensor:
+    def executed_indices(self, query: Query) -> Tensor:
         raise NotImplementedError
 
     def values(self, idx: Tensor) -> Tensor:
@@ -376,9 +376,9 @@ class _GridLoop(_LoopBase):
         inc_v = self.domain.values.gather(-1, inc).squeeze(-1)
         return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
 
-    def register(self, points: Tensor) -> Tensor:
-        eq = (points.unsqueeze(-2) == self.domain.points).all(-1)  # R x n x N
-        return eq.to(torch.int8).argmax(-1)
+    def executed_indices(self, query: Query) -> Tensor:
+        assert query.candidate_indices is not None  # CoSpar picks grid rows
+        return query.candidate_indices
 
     def values(self, idx: Tensor) -> Tensor:
         return self.domain.values.gather(-1, idx)
@@ -436,6 +436,9 @@ class _BoxLoop(_LoopBase):
         assert query.incumbent is not None
         inc_v = self.domain.utility(query.incumbent.unsqueeze(-2)).squeeze(-1)
         return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
+
+    def executed_indices(self, query: Query) -> Tensor:
+        return self.register(query.points)
 
     def register(self, points: Tensor, mask: Tensor | None = None) -> Tensor:
         """Registry indices of `R x k x d` points, appending new ones (one index space).

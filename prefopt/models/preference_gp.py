@@ -341,8 +341,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 )
                 self._warm_beta = self._state.beta
                 self._cache_key = key
-            if differentiable:
-                return laplace.differentiable_state(M, self._state, self.likelihood, self._weights)
+        assert self._state is not None
+        if differentiable:
+            return laplace.differentiable_state(M, self._state, self.likelihood, self._weights)
         return self._state
 
     def log_marginal_likelihood(self) -> Tensor:
