@@ -165,6 +165,8 @@ def randn_where(
         num_samples: ``s``.
         generator: One generator or per-run generators.
     """
+    if bool(mask.all()):  # nothing to skip: one draw per run, in the same order
+        return randn((num_samples, *mask.shape), generator, run_dim=1, dtype=dtype)
     out = torch.zeros(num_samples, *mask.shape, dtype=dtype)
     if mask.numel() == 0:
         return out

@@ -176,6 +176,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._prior_gram = prior_gram
         self._candidate_prior: Any = None
         self._candidate_index: Tensor | None = None
+        self._rows_cache: Tensor | None = None
         if candidate_prior is not None:
             self.attach_candidate_prior(candidate_prior, candidate_index)
 
@@ -200,6 +201,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 f"{self._datapoints.shape[-2]} datapoints"
             )
         self._candidate_prior, self._candidate_index = prior, index
+        self._rows_cache = None
 
     # ----------------------------------------------------------------- data API
     @property
@@ -293,12 +295,24 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         r"""Posterior mean on the attached candidate set (`batch x N`)."""
         if self._candidate_index is None:
             raise InputDataError("no candidate prior is attached to this model")
-        beta = self.laplace_state().beta
+        return self.candidate_adjoint_times(self.laplace_state().beta)
+
+    def candidate_adjoint_times(self, v: Tensor) -> Tensor:
+        r""":math:`K(X_*, X) \tilde A^\top v` on the attached candidates (`... x batch x N`).
+
+        With few comparisons the ``m`` rows of the candidate covariance they touch
+        are gathered once per model and reused (posterior mean and every sample).
+        """
         obs_c = self._observations().remap(self._candidate_index)
         Kc = self._candidate_prior.covariance
+        if Kc.dim() == 2 and obs_c.winners.numel() <= Kc.shape[0]:
+            if self._rows_cache is None:
+                rows = Kc[obs_c.winners] - Kc[obs_c.losers]  # batch x m x N
+                self._rows_cache = rows * obs_c.inv_scale.unsqueeze(-1)
+            return (v.unsqueeze(-2) @ self._rows_cache).squeeze(-2)
         if Kc.dim() == 2:
-            return obs_c.adjoint_times(beta, Kc)  # batch x N
-        u = obs_c.adjoint(beta, Kc.shape[-1])  # batch x N
+            return obs_c.adjoint(v, Kc.shape[-1]) @ Kc
+        u = obs_c.adjoint(v, Kc.shape[-1])  # ... x batch x N
         return (Kc @ u.unsqueeze(-1)).squeeze(-1)
 
     def _key(self) -> Tensor:
@@ -375,6 +389,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._state, self._cache_key, self._warm_beta = None, None, None
         self._prior_gram = None
         self._candidate_prior, self._candidate_index = None, None
+        self._rows_cache = None
         return self
 
     # -------------------------------------------------------------- prediction

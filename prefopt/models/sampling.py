@@ -211,7 +211,7 @@ def _pathwise(
             z = randn((s, *batch, Np), generator, run_dim=1, dtype=dtype)
         z = z.to(device)
         if root.dim() == 2:
-            f_prior = z @ root.transpose(-1, -2)  # s x batch x N'
+            f_prior = (z.reshape(-1, Np) @ root.transpose(-1, -2)).view(z.shape)  # s x batch x N'
         else:
             f_prior = (root @ z.unsqueeze(-1)).squeeze(-1)  # s x batch x N'
         # only answered comparisons (weight > 0) draw noise: padding rows are inert
@@ -224,7 +224,9 @@ def _pathwise(
         rhs = state.sqrt_lam * Af + xi  # s x batch x m
         sol = torch.cholesky_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
         w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
-        if K_all.dim() == 2:  # shared prior: K rows of the comparisons, or one GEMM
+        if K_all.dim() == 2 and prior is not None and model._candidate_prior is prior:
+            update = model.candidate_adjoint_times(w)  # s x batch x N (cached K rows)
+        elif K_all.dim() == 2:  # shared prior: K rows of the comparisons, or one GEMM
             update = obs_c.adjoint_times(w, K_all, N)  # s x batch x N
         else:
             u = obs_c.adjoint(w, K_all.shape[-1])  # s x batch x N'
