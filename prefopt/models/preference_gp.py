@@ -303,6 +303,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         With few comparisons the ``m`` rows of the candidate covariance they touch
         are gathered once per model and reused (posterior mean and every sample).
         """
+        if self._candidate_index is None:
+            raise InputDataError("no candidate prior is attached to this model")
         obs_c = self._observations().remap(self._candidate_index)
         Kc = self._candidate_prior.covariance
         if Kc.dim() == 2 and obs_c.winners.numel() <= Kc.shape[0]:
