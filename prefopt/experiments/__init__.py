@@ -1,11 +1,19 @@
 r"""Running simulated studies: tidy results, aggregation, reference tables, plots.
 
-The batched preference-learning loop and the named studies live in
-``prefopt.experiments.loop`` and ``prefopt.experiments.studies``.
+The batched preference-learning loop (:func:`run_preference_loop`) and the named
+studies (:func:`run_study`) are here too; the exoskeleton demo is in
+``prefopt.experiments.exo_demo`` (needs the ``robots`` extra).
 """
 
 from __future__ import annotations
 
+from prefopt.experiments.loop import (
+    BoxDomain,
+    GridDomain,
+    History,
+    history_frame,
+    run_preference_loop,
+)
 from prefopt.experiments.results import (
     DEFAULT_TRIALS,
     aggregate,
@@ -16,14 +24,23 @@ from prefopt.experiments.results import (
     results_frame,
     runs_by_trials,
 )
+from prefopt.experiments.studies import STUDIES, StudyResult, run_study
 
 __all__ = [
     "DEFAULT_TRIALS",
+    "STUDIES",
+    "BoxDomain",
+    "GridDomain",
+    "History",
+    "StudyResult",
     "aggregate",
     "compare_to_reference",
     "cospar_2d_reference_results_frame",
     "cospar_2d_reference_table",
+    "history_frame",
     "plot_learning_curves",
     "results_frame",
+    "run_preference_loop",
+    "run_study",
     "runs_by_trials",
 ]
