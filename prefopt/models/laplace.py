@@ -103,12 +103,9 @@ class PairObservations:
         diff = K_b.gather(-2, idx_w) - K_b.gather(-2, idx_l)  # batch x m x q
         return diff * self.inv_scale.unsqueeze(-1)
 
-    def gram(self, K: Tensor, cross: Tensor | None = None) -> Tensor:
-        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`.
-
-        ``cross`` may pass a precomputed ``self.cross(K)``.
-        """
-        C = self.cross(K) if cross is None else cross  # batch x m x n
+    def gram(self, K: Tensor) -> Tensor:
+        r""":math:`M = \tilde A K \tilde A^\top`: `batch x n x n` -> `batch x m x m`."""
+        C = self.cross(K)  # batch x m x n
         w, C = _bcast(self.winners, C, core=(1, 2))
         l, _ = _bcast(self.losers, C, core=(1, 2))
         m = w.shape[-1]
@@ -202,17 +199,6 @@ class LaplaceState:
     chol: Tensor
     num_iter: int = 0
     converged: bool = True
-
-    def detach(self) -> LaplaceState:
-        """A copy with every tensor detached from the autograd graph."""
-        return LaplaceState(
-            self.beta.detach(),
-            self.z.detach(),
-            self.sqrt_lam.detach(),
-            self.chol.detach(),
-            self.num_iter,
-            self.converged,
-        )
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
