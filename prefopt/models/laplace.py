@@ -191,6 +191,9 @@ class LaplaceState:
         chol: `batch x m x m` lower Cholesky factor of :math:`B`.
         num_iter: Newton iterations taken.
         converged: Whether the tolerance was met for every batch element.
+        gram: `batch x m x m` the (detached) ``M`` the mode was found for; with
+            ``sqrt_lam`` and ``chol`` it lets the next solve for nearby
+            hyperparameters start with cheap chord steps (see :func:`find_mode`).
     """
 
     beta: Tensor
@@ -199,6 +202,7 @@ class LaplaceState:
     chol: Tensor
     num_iter: int = 0
     converged: bool = True
+    gram: Tensor | None = None
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -262,6 +266,51 @@ def newton_step(
     return beta_new, weights * g1 - beta, L
 
 
+def _chord_steps(
+    M: Tensor,
+    previous: LaplaceState,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    beta: Tensor,
+    tol: float,
+    max_steps: int = 15,
+    rate: float = 0.5,
+) -> Tensor:
+    r"""Chord iterations for the stationarity condition, with a previous mode's factor.
+
+    Solves :math:`F(\beta) = w \odot (\log g)'(M\beta) - \beta = 0` with the
+    Newton step of the *previous* problem,
+    :math:`\Delta\beta = (I + \tilde\Lambda \tilde M)^{-1} F
+    = F - \tilde S \tilde B^{-1} \tilde S \tilde M F`, which costs two
+    triangular solves instead of a Cholesky factorization. Near the previous
+    hyperparameters (the late iterations of a fit) it contracts by 10-100x per
+    step; it stops as soon as a step contracts the residual by less than ``rate``
+    (the caller's Newton iterations then take over from the best point).
+
+    Returns:
+        `batch x m` the best iterate (smallest residual).
+    """
+    M_old, s, L = previous.gram, previous.sqrt_lam, previous.chol
+    assert M_old is not None
+
+    def residual(b: Tensor) -> tuple[Tensor, Tensor]:
+        g1 = likelihood.link_terms((M @ b.unsqueeze(-1)).squeeze(-1))[1]
+        F = weights * g1 - b
+        return F, F.abs().amax(-1) / (1.0 + b.abs().amax(-1))
+
+    F, r = residual(beta)
+    for _ in range(max_steps):
+        if bool((r <= tol).all()):
+            break
+        v = (s * (M_old @ F.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)
+        trial = beta + F - s * torch.cholesky_solve(v, L).squeeze(-1)
+        F_t, r_t = residual(trial)
+        if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
+            break  # not contracting fast enough (or not finite): leave it to Newton
+        beta, F, r = trial, F_t, r_t
+    return beta
+
+
 def find_mode(
     M: Tensor,
     likelihood: ComparisonLikelihood,
@@ -270,6 +319,7 @@ def find_mode(
     init: Tensor | None = None,
     tol: float = 1e-10,
     max_iter: int = 100,
+    previous: LaplaceState | None = None,
 ) -> LaplaceState:
     r"""Find the Laplace mode by damped Newton in the dual variable (no autograd).
 
@@ -281,6 +331,10 @@ def find_mode(
         tol: Stop when :math:`\max |w (\log g)'(z) - \beta| \le tol (1 + \max|\beta|)`.
         max_iter: Newton iteration limit (a :class:`ConvergenceWarning` is issued
             if it is reached).
+        previous: The state of the same comparisons under other (nearby)
+            hyperparameters, e.g. the last evaluation of a fit. Its factor drives
+            cheap chord steps from ``init`` before any Newton step; the mode found
+            is the same (to ``tol``), only the work differs.
 
     Returns:
         The :class:`LaplaceState` at the mode (detached).
@@ -297,6 +351,14 @@ def find_mode(
     converged = m == 0
     num_iter = num_flat = 0
     with torch.no_grad():
+        if (
+            previous is not None
+            and previous.gram is not None
+            and init is not None
+            and previous.chol.shape == M.shape
+            and previous.sqrt_lam.shape == beta.shape
+        ):
+            beta = _chord_steps(M, previous, likelihood, weights, beta, tol)
         z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
         log_g, g1, g2 = likelihood.link_terms(z)
         psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
@@ -346,7 +408,7 @@ def find_mode(
         z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # exact z at the returned beta
         sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
         L = _cholesky_B(M, sqrt_lam)
-    return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged)
+    return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged, M)
 
 
 def differentiable_state(
@@ -361,7 +423,7 @@ def differentiable_state(
     z = (M @ beta.unsqueeze(-1)).squeeze(-1)
     sqrt_lam = _safe_sqrt(weights * likelihood.link_terms(z)[2])
     L = _cholesky_B(M, sqrt_lam)
-    return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged)
+    return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged, state.gram)
 
 
 def posterior_moments(
@@ -440,11 +502,15 @@ class _Evidence(torch.autograd.Function):
         gamma = (1.0 - B_inv.diagonal(dim1=-2, dim2=-1)) * 0.5 * ratio  # batch x m
         q = torch.where(active, gamma / s.clamp_min(1e-300), 0.0)  # S^-1 gamma
         nu = s * (B_inv @ q.unsqueeze(-1)).squeeze(-1)  # (I + Lam M)^-1 gamma
-        outer = beta.unsqueeze(-1) * beta.unsqueeze(-2)
-        cross = beta.unsqueeze(-1) * nu.unsqueeze(-2)
-        G = 0.5 * outer - 0.5 * s.unsqueeze(-1) * B_inv * s.unsqueeze(-2)
-        G = G - 0.5 * (cross + cross.transpose(-1, -2))
-        return grad.unsqueeze(-1).unsqueeze(-1) * G, None, None, None, None, None, None
+        # G = -1/2 S B^-1 S + 1/2 [(beta - nu)(beta - nu)^T - nu nu^T], scaled by grad,
+        # in place on B^-1 plus one rank-2 product
+        g = grad.unsqueeze(-1)  # batch x 1
+        G = B_inv.mul_((-0.5 * g * s).unsqueeze(-1)).mul_(s.unsqueeze(-2))
+        U = torch.stack([beta - nu, nu], -1)  # batch x m x 2
+        V = torch.stack([0.5 * g * (beta - nu), -0.5 * g * nu], -1)
+        m = G.shape[-1]
+        G = torch.baddbmm(G.reshape(-1, m, m), U.reshape(-1, m, 2), V.reshape(-1, m, 2).mT)
+        return G.reshape(B_inv.shape), None, None, None, None, None, None
 
 
 def laplace_evidence(
@@ -455,6 +521,7 @@ def laplace_evidence(
     init: Tensor | None = None,
     tol: float = 1e-10,
     max_iter: int = 100,
+    previous: LaplaceState | None = None,
 ) -> tuple[Tensor, LaplaceState]:
     r"""Laplace log evidence (`batch`) with an analytic gradient with respect to ``M``.
 
@@ -462,7 +529,9 @@ def laplace_evidence(
     flows into ``M`` (and through it into the kernel hyperparameters) by
     :class:`_Evidence`. Returns the evidence and the (detached) state.
     """
-    state = find_mode(M, likelihood, weights, init=init, tol=tol, max_iter=max_iter)
+    state = find_mode(
+        M, likelihood, weights, init=init, tol=tol, max_iter=max_iter, previous=previous
+    )
     w = weights.detach().to(M).expand_as(state.beta)
     value = _Evidence.apply(M, state.beta, state.chol, state.sqrt_lam, state.z, w, likelihood)
     return value, state

@@ -41,6 +41,7 @@ from prefopt.data import check_weights_and_kinds, validate_comparisons, validate
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
+from prefopt.models.rbf_gram import fused_pair_gram
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -288,8 +289,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             if Kc.dim() == 2:
                 return X, obs_c.gram_from_shared(Kc), obs
             return X, obs_c.gram(Kc), obs
-        K = self.prior_covariance(X, X)  # batch x n x n
-        return X, obs.gram(K), obs
+        M = fused_pair_gram(self.covar_module, X, obs, self.nugget)
+        if M is None:  # any kernel: GPyTorch and autograd
+            M = obs.gram(self.prior_covariance(X, X))  # batch x m x m
+        return X, M, obs
 
     def candidate_mean(self) -> Tensor:
         r"""Posterior mean on the attached candidate set (`batch x N`)."""
@@ -354,6 +357,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                     init=self._warm_beta,
                     tol=self.newton_tol,
                     max_iter=self.max_newton_iter,
+                    previous=self._state,
                 )
                 self._warm_beta = self._state.beta
                 self._cache_key = key
@@ -378,6 +382,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             init=warm,
             tol=self.newton_tol,
             max_iter=self.max_newton_iter,
+            previous=self._state,
         )
         self._state, self._cache_key, self._warm_beta = state, key, state.beta
         return value

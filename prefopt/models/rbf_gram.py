@@ -1,0 +1,166 @@
+r"""A fused Gram matrix of pair observations under a scaled RBF kernel.
+
+Fitting hyperparameters spends most of its time on the kernel: every evidence
+evaluation forms :math:`K = s \exp(-\tfrac12 \|(x_i - x_j) / \ell\|^2)` over all
+`n x n` training pairs, gathers :math:`M = \tilde A K \tilde A^\top` from it and
+back-propagates through both. Done by GPyTorch modules and autograd this is about
+twenty passes over `n x n` memory. :func:`rbf_pair_gram` computes the same
+:math:`M` with an analytic backward pass:
+
+.. math::
+
+    G_K = \tilde A^\top G \tilde A, \quad H = G_K \odot E, \quad
+    \frac{\partial L}{\partial s} = \textstyle\sum_{ij} H_{ij}, \quad
+    \frac{\partial L}{\partial \ell_d} = \frac{s}{\ell_d}
+      \textstyle\sum_{ij} H_{ij} (z_{id} - z_{jd})^2
+
+with :math:`E = K / s` and :math:`z = x / \ell`; the last sum is
+:math:`z_d^{2\top}(H\mathbf 1 + H^\top \mathbf 1) - 2 z_d^\top H z_d`, one
+`n x n x d` matrix product. :func:`fused_pair_gram` uses it for the exact kernel
+type ``ScaleKernel(RBFKernel)`` (the default) and returns ``None`` for any other
+kernel, which then goes through GPyTorch and autograd.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from gpytorch.kernels import RBFKernel, ScaleKernel
+from torch import Tensor
+
+from prefopt.models.laplace import PairObservations
+
+__all__ = ["fused_pair_gram", "rbf_pair_gram"]
+
+
+def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
+    r""":math:`\exp(-\tfrac12 \|z_a - z_b\|^2)` (`batch x m x m`) of two `batch x m x d` sets.
+
+    One matrix product of the augmented inputs :math:`[z_a, -\tfrac12|z_a|^2, 1]`
+    and :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent; ``same`` marks the
+    diagonal as exact zeros (an item with itself).
+    """
+    na = -0.5 * (Za * Za).sum(-1, keepdim=True)  # batch x m x 1
+    nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)
+    ones = torch.ones_like(na)
+    E = torch.cat([Za, na, ones], -1) @ torch.cat([Zb, ones, nb], -1).transpose(-1, -2)
+    if same:
+        E.diagonal(dim1=-2, dim2=-1).zero_()
+    return E.clamp_max_(0.0).exp_()
+
+
+class _RBFPairGram(torch.autograd.Function):
+    """``M`` from ``(Z_w, Z_l)`` and the scales; gradients for the hyperparameters only.
+
+    The three distinct blocks :math:`E_{ww}, E_{wl}, E_{ll}` of the kernel between
+    winners and losers are formed directly (:math:`E_{lw} = E_{wl}^\top`), without
+    the `n x n` kernel matrix or gathers from it.
+    """
+
+    @staticmethod
+    def forward(ctx, X, lengthscale, outputscale, obs, nugget):  # type: ignore[override]
+        Z = X / lengthscale  # batch x n x d
+        Z = Z - Z.mean(-2, keepdim=True)  # as GPyTorch: better conditioned distances
+        batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
+        w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+        l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+        Zw, Zl = Z.gather(-2, w), Z.gather(-2, l_)  # batch x m x d
+        E_ww, E_wl, E_ll = _rbf_block(Zw, Zw, True), _rbf_block(Zw, Zl), _rbf_block(Zl, Zl, True)
+        C = E_ww - E_wl
+        C.sub_(E_wl.transpose(-1, -2)).add_(E_ll)  # A E A^T, unscaled
+        inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
+        M = C.mul_(outputscale.unsqueeze(-1).unsqueeze(-1)).mul_(inv)
+        if nugget > 0:
+            Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
+            same = [
+                (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
+                for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))
+            ]
+            delta = same[0].to(M) - same[1].to(M) - same[2].to(M) + same[3].to(M)
+            M = M + nugget * delta * inv
+        ctx.save_for_backward(Zw, Zl, E_ww, E_wl, E_ll, inv, lengthscale, outputscale)
+        return M
+
+    @staticmethod
+    def backward(ctx, G):  # type: ignore[override]
+        Zw, Zl, E_ww, E_wl, E_ll, inv, lengthscale, outputscale = ctx.saved_tensors
+        Gs = G * inv  # batch x m x m
+        grad_s = torch.zeros_like(Gs[..., 0, 0])
+        quad = torch.zeros_like(Zw[..., 0, :])  # batch x d
+        d = Zw.shape[-1]
+        aug_w = torch.cat([Zw, Zw * Zw, torch.ones_like(Zw[..., :1])], -1)  # batch x m x (2d+1)
+        aug_l = torch.cat([Zl, Zl * Zl, torch.ones_like(Zl[..., :1])], -1)
+        for E, Za, aug_b, sign in (
+            (E_ww, Zw, aug_w, 1.0),
+            (E_wl, Zw, aug_l, -1.0),
+            (E_wl.transpose(-1, -2), Zl, aug_w, -1.0),
+            (E_ll, Zl, aug_l, 1.0),
+        ):
+            # sum_kl B_kl (za_k - zb_l)^2 per dimension, B = Gs * E, from one product:
+            # B [zb, zb^2, 1] = [B zb, B zb^2, B 1]
+            P = (Gs * E) @ aug_b  # batch x m x (2d+1)
+            Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
+            grad_s = grad_s + sign * B1.sum((-2, -1))
+            q = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)
+            quad = quad + sign * q
+        s = outputscale.unsqueeze(-1)
+        grad_ls = (s * quad).unsqueeze(-2) / lengthscale  # batch x 1 x d
+        grad_ls = _reduce_to(grad_ls, lengthscale.shape)
+        return None, grad_ls, _reduce_to(grad_s, outputscale.shape), None, None
+
+
+def _reduce_to(grad: Tensor, shape: torch.Size) -> Tensor:
+    """Sum a broadcast gradient back to ``shape``."""
+    while grad.dim() > len(shape):
+        grad = grad.sum(0)
+    for i, (g, s) in enumerate(zip(grad.shape, shape)):
+        if s == 1 and g != 1:
+            grad = grad.sum(i, keepdim=True)
+    return grad
+
+
+def rbf_pair_gram(
+    X: Tensor,
+    lengthscale: Tensor,
+    outputscale: Tensor,
+    obs: PairObservations,
+    nugget: float = 0.0,
+) -> Tensor:
+    r""":math:`\tilde A K \tilde A^\top` for :math:`K = s\,\mathrm{RBF}_\ell + \sigma_n^2 \delta`.
+
+    Args:
+        X: `batch x n x d` training inputs (no gradient is returned for them).
+        lengthscale: `batch x 1 x d` (or `batch x 1 x 1`) lengthscales.
+        outputscale: `batch` outputscales.
+        obs: The pair observations (winners, losers, scales).
+        nugget: Constant added where two inputs are equal.
+
+    Returns:
+        `batch x m x m` Gram matrix, differentiable in ``lengthscale`` and
+        ``outputscale``.
+    """
+    batch = torch.broadcast_shapes(X.shape[:-2], lengthscale.shape[:-2], outputscale.shape)
+    X = X.expand(*batch, *X.shape[-2:])
+    return _RBFPairGram.apply(X, lengthscale, outputscale, obs, nugget)
+
+
+def fused_pair_gram(
+    covar_module: Any, X: Tensor, obs: PairObservations, nugget: float
+) -> Tensor | None:
+    """:func:`rbf_pair_gram` when ``covar_module`` is exactly ``ScaleKernel(RBFKernel)``.
+
+    Returns ``None`` (use the generic path) for any other kernel, for kernels with
+    ``active_dims``, and when ``X`` needs a gradient.
+    """
+    if type(covar_module) is not ScaleKernel or X.requires_grad:
+        return None
+    base = covar_module.base_kernel
+    if type(base) is not RBFKernel or covar_module.active_dims is not None:
+        return None
+    if base.active_dims is not None:
+        return None
+    ls = base.lengthscale  # kbatch x 1 x (d or 1)
+    if ls.shape[-1] not in (1, X.shape[-1]):
+        return None
+    return rbf_pair_gram(X, ls, covar_module.outputscale, obs, nugget)
