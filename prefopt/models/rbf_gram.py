@@ -1,23 +1,25 @@
 r"""A fused Gram matrix of pair observations under a scaled RBF kernel.
 
-Fitting hyperparameters spends most of its time on the kernel: every evidence
+Fitting hyperparameters spends much of its time on the kernel: every evidence
 evaluation forms :math:`K = s \exp(-\tfrac12 \|(x_i - x_j) / \ell\|^2)` over all
 `n x n` training pairs, gathers :math:`M = \tilde A K \tilde A^\top` from it and
-back-propagates through both. Done by GPyTorch modules and autograd this is about
-twenty passes over `n x n` memory. :func:`rbf_pair_gram` computes the same
-:math:`M` with an analytic backward pass:
+back-propagates through both; through GPyTorch modules and autograd that is
+about twenty passes over `n x n` memory plus scatters. :func:`rbf_pair_gram`
+computes the same :math:`M` from the three distinct winner/loser blocks
 
 .. math::
 
-    G_K = \tilde A^\top G \tilde A, \quad H = G_K \odot E, \quad
-    \frac{\partial L}{\partial s} = \textstyle\sum_{ij} H_{ij}, \quad
-    \frac{\partial L}{\partial \ell_d} = \frac{s}{\ell_d}
-      \textstyle\sum_{ij} H_{ij} (z_{id} - z_{jd})^2
+    M = s\,(E_{ww} - E_{wl} - E_{wl}^\top + E_{ll}) \oslash (s_k s_l), \qquad
+    (E_{ab})_{kl} = \exp(-\tfrac12 \|z_{a_k} - z_{b_l}\|^2), \quad z = x / \ell,
 
-with :math:`E = K / s` and :math:`z = x / \ell`; the last sum is
-:math:`z_d^{2\top}(H\mathbf 1 + H^\top \mathbf 1) - 2 z_d^\top H z_d`, one
-`n x n x d` matrix product. :func:`fused_pair_gram` uses it for the exact kernel
-type ``ScaleKernel(RBFKernel)`` (the default) and returns ``None`` for any other
+each one matrix product of augmented inputs and one ``exp``, and returns the
+gradients analytically: with :math:`B = (G \oslash (s_k s_l)) \odot E_{ab}` for
+each block,
+:math:`\partial L / \partial s = \pm\sum_{kl} B_{kl}` and
+:math:`\partial L / \partial \ell_d = \pm\frac{s}{\ell_d}\sum_{kl} B_{kl}
+(z_{a_k d} - z_{b_l d})^2`, all from one product :math:`B\,[z_b, z_b^2, 1]`.
+:func:`fused_pair_gram` uses it for the exact kernel type
+``ScaleKernel(RBFKernel)`` (the default) and returns ``None`` for any other
 kernel, which then goes through GPyTorch and autograd.
 """
 

@@ -194,3 +194,28 @@ def test_analytic_evidence_gradient_matches_autograd_and_finite_differences(lik)
             - laplace.laplace_evidence(gram(down), lik, w)[0]
         ) / (2 * eps)
         assert abs(fd.item() - analytic[i].item()) < 1e-5 * max(1.0, abs(fd.item()))
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
+    K, comps = _problem(n=30, m=40, batch=batch)
+    lik = ProbitLikelihood(noise=0.05)
+    w = torch.ones(*batch, 40, dtype=torch.float64)
+    w[..., ::7] = 0.0  # padding rows
+    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(40, dtype=torch.long)))
+    M = obs.gram(K)
+    old = laplace.find_mode(M, lik, w)
+    assert old.gram is not None
+    for factor in (1.02, 1.5, 20.0):  # nearby (chord converges) to far (Newton takes over)
+        M_new = factor * M
+        plain = laplace.find_mode(M_new, lik, w, init=old.beta)
+        chord = laplace.find_mode(M_new, lik, w, init=old.beta, previous=old)
+        assert chord.converged
+        assert torch.allclose(chord.beta, plain.beta, rtol=1e-9, atol=1e-11)
+        assert torch.allclose(chord.chol, plain.chol, rtol=1e-9, atol=1e-11)
+    nearby = laplace.find_mode(1.02 * M, lik, w, init=old.beta, previous=old)
+    assert nearby.num_iter == 1  # converged by chord steps alone: no Newton step
+    # a previous state of another shape is ignored
+    other = laplace.find_mode(M[..., :20, :20], lik, w[..., :20])
+    same = laplace.find_mode(M, lik, w, init=old.beta, previous=other)
+    assert torch.allclose(same.beta, old.beta, atol=1e-10)

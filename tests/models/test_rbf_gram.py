@@ -1,0 +1,96 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
+
+from prefopt.models import PreferenceGP, default_covar_module, laplace
+from prefopt.models.rbf_gram import fused_pair_gram, rbf_pair_gram
+
+
+def _data(batch=(), n=30, m=45, d=3, seed=0, duplicates=False):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(*batch, n, d, dtype=torch.float64, generator=g)
+    if duplicates:
+        X[..., -5:, :] = X[..., :5, :]
+    first = torch.randint(0, n, (*batch, m), generator=g)
+    comps = torch.stack([first, (first + torch.randint(1, n, (*batch, m), generator=g)) % n], -1)
+    scale = 0.5 + torch.rand(*batch, m, dtype=torch.float64, generator=g)
+    return X, comps, scale, g
+
+
+def _kernel(d, batch=(), ard=True, seed=0):
+    g = torch.Generator().manual_seed(seed + 1)
+    k = ScaleKernel(
+        RBFKernel(ard_num_dims=d if ard else None, batch_shape=torch.Size(batch)),
+        batch_shape=torch.Size(batch),
+    ).double()
+    ls = k.base_kernel.lengthscale
+    k.base_kernel.lengthscale = 0.2 + torch.rand(ls.shape, dtype=torch.float64, generator=g)
+    k.outputscale = 0.5 + torch.rand(k.outputscale.shape, dtype=torch.float64, generator=g)
+    return k
+
+
+@pytest.mark.parametrize(
+    "batch, ard, nugget, duplicates",
+    [
+        ((), True, 0.0, False),
+        ((3,), True, 1e-3, True),
+        ((), False, 1e-6, True),
+        ((2,), False, 0.0, False),
+    ],
+)
+def test_fused_gram_and_gradients_equal_gpytorch_and_autograd(batch, ard, nugget, duplicates):
+    X, comps, scale, g = _data(batch, duplicates=duplicates)
+    k = _kernel(X.shape[-1], batch, ard)
+    obs = laplace.PairObservations(comps, scale)
+    W = torch.randn(*batch, comps.shape[-2], comps.shape[-2], dtype=torch.float64, generator=g)
+    params = [k.raw_outputscale, k.base_kernel.raw_lengthscale]
+
+    K = k(X, X).to_dense()
+    K = K + nugget * (X.unsqueeze(-2) == X.unsqueeze(-3)).all(-1).to(K)
+    M_ref = obs.gram(K)
+    grads_ref = torch.autograd.grad((M_ref * W).sum(), params)
+
+    M = fused_pair_gram(k, X, obs, nugget)
+    assert M is not None
+    grads = torch.autograd.grad((M * W).sum(), params)
+    assert torch.allclose(M, M_ref, rtol=1e-12, atol=1e-13)
+    for a, b in zip(grads, grads_ref):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_fused_gram_falls_back_for_other_kernels_and_input_gradients():
+    X, comps, scale, _ = _data()
+    obs = laplace.PairObservations(comps, scale)
+    matern = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=3)).double()
+    assert fused_pair_gram(matern, X, obs, 0.0) is None
+    assert fused_pair_gram(_kernel(3).base_kernel, X, obs, 0.0) is None  # unscaled RBF
+    assert fused_pair_gram(_kernel(3), X.clone().requires_grad_(True), obs, 0.0) is None
+    with_dims = ScaleKernel(RBFKernel(active_dims=torch.tensor([0, 1]))).double()
+    assert fused_pair_gram(with_dims, X, obs, 0.0) is None
+
+
+def test_rbf_pair_gram_broadcasts_a_shared_kernel_over_batched_points():
+    X, comps, scale, _ = _data(batch=(4,))
+    k = _kernel(3)  # one kernel for every batch element
+    obs = laplace.PairObservations(comps, scale)
+    M = rbf_pair_gram(X, k.base_kernel.lengthscale, k.outputscale, obs)
+    assert M.shape == (4, 45, 45)
+    assert torch.allclose(M, obs.gram(k(X, X).to_dense()), rtol=1e-12, atol=1e-13)
+
+
+def test_preference_gp_evidence_gradient_is_the_same_with_the_fused_gram(monkeypatch):
+    X, comps, _, _ = _data(n=40, m=60, d=2, seed=3)
+    model = PreferenceGP(X, comps, covar_module=default_covar_module(2))
+    value = model.log_marginal_likelihood()
+    grads = torch.autograd.grad(value, list(model.parameters()))
+    import prefopt.models.preference_gp as module
+
+    monkeypatch.setattr(module, "fused_pair_gram", lambda *args: None)
+    slow = PreferenceGP(X, comps, covar_module=default_covar_module(2))
+    slow_value = slow.log_marginal_likelihood()
+    slow_grads = torch.autograd.grad(slow_value, list(slow.parameters()))
+    assert torch.allclose(value, slow_value, rtol=1e-12)
+    for a, b in zip(grads, slow_grads):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
