@@ -51,6 +51,7 @@ __all__ = [
     "log_evidence",
     "newton_step",
     "posterior_moments",
+    "posterior_root",
 ]
 
 
@@ -426,23 +427,21 @@ def differentiable_state(
     return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged, state.gram)
 
 
-def posterior_moments(
-    state: LaplaceState, cross: Tensor, prior_cov: Tensor, prior_mean: Tensor | None = None
-) -> tuple[Tensor, Tensor]:
-    r"""Laplace predictive mean and covariance at test points.
+def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
+    r"""Laplace predictive mean and the whitened cross-covariance at test points.
+
+    The predictive covariance is :math:`K_{**} - V^\top V` with
+    :math:`V = L^{-1} \Lambda^{1/2} \tilde A K(X, X_*)`.
 
     Args:
         state: The mode (from :func:`find_mode` or :func:`differentiable_state`).
-        cross: `batch x m x q` ``obs.cross(K(X, X*))``.
-        prior_cov: `batch x q x q` prior covariance :math:`K(X_*, X_*)`.
-        prior_mean: `batch x q` prior mean at the test points (default 0).
+        cross: `... x batch x m x q` ``obs.cross(K(X, X*))`` (leading t-batches share
+            the factor and are folded into the columns of one triangular solve).
 
     Returns:
-        ``(mean, cov)`` of shapes `batch x q` and `batch x q x q`.
+        ``(mean, V)`` of shapes `... x batch x q` and `... x batch x m x q`.
     """
     mean = (cross.transpose(-1, -2) @ state.beta.unsqueeze(-1)).squeeze(-1)  # batch x q
-    if prior_mean is not None:
-        mean = mean + prior_mean
     rhs = state.sqrt_lam.unsqueeze(-1) * cross  # t x batch x m x q
     extra = rhs.dim() - state.chol.dim()
     if extra > 0 and rhs.shape[extra:-2] == state.chol.shape[:-2]:
@@ -456,8 +455,27 @@ def posterior_moments(
         V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m x q
     else:
         V = torch.linalg.solve_triangular(state.chol, rhs, upper=False)  # batch x m x q
-    cov = prior_cov - V.transpose(-1, -2) @ V  # batch x q x q
-    return mean, cov
+    return mean, V
+
+
+def posterior_moments(
+    state: LaplaceState, cross: Tensor, prior_cov: Tensor, prior_mean: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    r"""Laplace predictive mean and (dense) covariance at test points.
+
+    Args:
+        state: The mode (from :func:`find_mode` or :func:`differentiable_state`).
+        cross: `batch x m x q` ``obs.cross(K(X, X*))``.
+        prior_cov: `batch x q x q` prior covariance :math:`K(X_*, X_*)`.
+        prior_mean: `batch x q` prior mean at the test points (default 0).
+
+    Returns:
+        ``(mean, cov)`` of shapes `batch x q` and `batch x q x q`.
+    """
+    mean, V = posterior_root(state, cross)
+    if prior_mean is not None:
+        mean = mean + prior_mean
+    return mean, prior_cov - V.transpose(-1, -2) @ V
 
 
 def log_evidence(

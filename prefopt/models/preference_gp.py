@@ -34,14 +34,14 @@ from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.models import GP
 from gpytorch.priors import GammaPrior
-from linear_operator import to_linear_operator
 from torch import Tensor
 
 from prefopt.data import check_weights_and_kinds, validate_comparisons, validate_points
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
-from prefopt.models.rbf_gram import fused_pair_gram
+from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
+from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -406,10 +406,13 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Xtrain = self._transform(self._datapoints)
         state = self.laplace_state(differentiable=self.training)
         obs = self._observations()
-        cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
-        mean, cov = laplace.posterior_moments(state, cross, self.prior_covariance(Xt, Xt))
-        # lazy covariance: no Cholesky unless someone samples (then with jitter)
-        return MultivariateNormal(mean, to_linear_operator(cov))
+        cross = fused_pair_cross(self.covar_module, Xtrain, Xt, obs, self.nugget)
+        if cross is None:  # any kernel: GPyTorch
+            cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
+        mean, V = laplace.posterior_root(state, cross)
+        # lazy K** - V^T V: the variance costs O(mq); samples use its exact Cholesky
+        cov = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
+        return MultivariateNormal(mean, cov)
 
     def posterior(  # type: ignore[override]
         self,

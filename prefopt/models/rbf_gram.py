@@ -33,7 +33,7 @@ from torch import Tensor
 
 from prefopt.models.laplace import PairObservations
 
-__all__ = ["fused_pair_gram", "rbf_pair_gram"]
+__all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_pair_gram"]
 
 
 def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
@@ -44,11 +44,14 @@ def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
     diagonal as exact zeros (an item with itself).
     """
     na = -0.5 * (Za * Za).sum(-1, keepdim=True)  # batch x m x 1
-    nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)
-    ones = torch.ones_like(na)
-    E = torch.cat([Za, na, ones], -1) @ torch.cat([Zb, ones, nb], -1).transpose(-1, -2)
+    nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
+    left = torch.cat([Za, na, torch.ones_like(na)], -1)
+    right = torch.cat([Zb, torch.ones_like(nb), nb], -1)
+    E = left @ right.transpose(-1, -2)
     if same:
         E.diagonal(dim1=-2, dim2=-1).zero_()
+    if E.requires_grad:  # e.g. posterior at test points that need gradients
+        return E.clamp_max(0.0).exp()
     return E.clamp_max_(0.0).exp_()
 
 
@@ -147,6 +150,58 @@ def rbf_pair_gram(
     return _RBFPairGram.apply(X, lengthscale, outputscale, obs, nugget)
 
 
+def _scaled_rbf(covar_module: Any, X: Tensor) -> tuple[Tensor, Tensor] | None:
+    """``(lengthscale, outputscale)`` if the kernel is exactly ``ScaleKernel(RBFKernel)``."""
+    if type(covar_module) is not ScaleKernel or covar_module.active_dims is not None:
+        return None
+    base = covar_module.base_kernel
+    if type(base) is not RBFKernel or base.active_dims is not None:
+        return None
+    ls = base.lengthscale  # kbatch x 1 x (d or 1)
+    if ls.shape[-1] not in (1, X.shape[-1]):
+        return None
+    return ls, covar_module.outputscale
+
+
+def fused_pair_cross(
+    covar_module: Any, X: Tensor, Xt: Tensor, obs: PairObservations, nugget: float
+) -> Tensor | None:
+    r""":math:`\tilde A K(X, X_*)` (`batch x m x q`) for ``ScaleKernel(RBFKernel)``, else ``None``.
+
+    Two `m x q` kernel blocks (winners and losers against the test points) instead
+    of the `n x q` kernel and gathers from it; differentiable by autograd in
+    ``Xt`` and the hyperparameters.
+
+    Args:
+        covar_module: The kernel.
+        X: `batch x n x d` training inputs.
+        Xt: `batch' x q x d` test inputs (batch dims broadcast).
+        obs: The pair observations.
+        nugget: Constant added where a training and a test input are equal.
+    """
+    hyper = _scaled_rbf(covar_module, X)
+    if hyper is None or X.requires_grad:
+        return None
+    ls, s = hyper
+    Z, Zt = X / ls, Xt / ls
+    shift = Z.mean(-2, keepdim=True)  # same shift for both sides: better conditioned
+    Z, Zt = Z - shift, Zt - shift
+    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
+    batch = torch.broadcast_shapes(batch, obs.winners.shape[:-1])
+    Z = Z.expand(*batch, *Z.shape[-2:])
+    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    C = _rbf_block(Z.gather(-2, w), Zt) - _rbf_block(Z.gather(-2, l_), Zt)  # batch x m x q
+    C = C * (s.unsqueeze(-1).unsqueeze(-1) * obs.inv_scale.unsqueeze(-1))
+    if nugget > 0:
+        Xb = X.expand(*batch, *X.shape[-2:])
+        Xw, Xl = Xb.gather(-2, w), Xb.gather(-2, l_)
+        Xq = Xt.unsqueeze(-3)  # batch' x 1 x q x d
+        delta = (Xw.unsqueeze(-2) == Xq).all(-1).to(C) - (Xl.unsqueeze(-2) == Xq).all(-1).to(C)
+        C = C + nugget * delta * obs.inv_scale.unsqueeze(-1)
+    return C
+
+
 def fused_pair_gram(
     covar_module: Any, X: Tensor, obs: PairObservations, nugget: float
 ) -> Tensor | None:
@@ -155,14 +210,7 @@ def fused_pair_gram(
     Returns ``None`` (use the generic path) for any other kernel, for kernels with
     ``active_dims``, and when ``X`` needs a gradient.
     """
-    if type(covar_module) is not ScaleKernel or X.requires_grad:
+    hyper = _scaled_rbf(covar_module, X)
+    if hyper is None or X.requires_grad:
         return None
-    base = covar_module.base_kernel
-    if type(base) is not RBFKernel or covar_module.active_dims is not None:
-        return None
-    if base.active_dims is not None:
-        return None
-    ls = base.lengthscale  # kbatch x 1 x (d or 1)
-    if ls.shape[-1] not in (1, X.shape[-1]):
-        return None
-    return rbf_pair_gram(X, ls, covar_module.outputscale, obs, nugget)
+    return rbf_pair_gram(X, *hyper, obs, nugget)

@@ -1,0 +1,120 @@
+r"""The Laplace posterior covariance :math:`K_{**} - V^\top V` as a lazy operator.
+
+``PreferenceGP.posterior(X)`` at `q` points needs :math:`V = L^{-1} \Lambda^{1/2}
+\tilde A K(X, X_*)` (`m x q`, one triangular solve) for every posterior
+quantity, but the dense `q x q` covariance costs another :math:`m q^2`
+multiply-adds and the prior block :math:`K_{**}` another kernel evaluation.
+Most callers only want the variance (plots, UCB-type acquisitions) or a
+sample. :class:`LaplacePosteriorCovariance` keeps the two factors:
+
+- ``diagonal()`` (hence ``MultivariateNormal.variance``) is
+  :math:`\mathrm{diag}\,K_{**} - \sum_k V_{k\cdot}^2`: `O(m q)`;
+- matrix products are :math:`K_{**} r - V^\top (V r)`;
+- everything else (``to_dense``, indexing, batch reshapes) materializes the
+  exact dense matrix, and root decompositions always use its Cholesky
+  factorization (with GPyTorch's jitter fallback) instead of switching to
+  Lanczos above ``max_cholesky_size``: samples stay exact for any `q`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from linear_operator import to_linear_operator
+from linear_operator.operators import LinearOperator, TriangularLinearOperator
+from linear_operator.utils.cholesky import psd_safe_cholesky
+from torch import Tensor
+
+__all__ = ["LaplacePosteriorCovariance"]
+
+
+class LaplacePosteriorCovariance(LinearOperator):
+    r"""Lazy :math:`K_{**} - V^\top V` (`batch x q x q`).
+
+    Args:
+        prior: `batch x q x q` prior covariance at the test points, a tensor or a
+            (lazy) linear operator whose ``diagonal()`` is cheap (e.g. a GPyTorch
+            kernel evaluated lazily).
+        V: `batch x m x q` whitened cross-covariance.
+        X: `batch x q x d` the test points, for the nugget term.
+        nugget: :math:`\sigma_n^2` added where two test points are equal.
+    """
+
+    def __init__(
+        self,
+        prior: LinearOperator | Tensor,
+        V: Tensor,
+        X: Tensor | None = None,
+        nugget: float = 0.0,
+    ) -> None:
+        prior = to_linear_operator(prior)
+        if nugget > 0 and X is None:
+            raise ValueError("the nugget term needs the test points X")
+        args = (prior, V) if X is None else (prior, V, X)
+        super().__init__(*args, nugget=nugget)
+        self.prior = prior
+        self.V = V
+        self.X = X
+        self.nugget = float(nugget)
+
+    def _nugget_dense(self) -> Tensor | None:
+        if self.nugget <= 0 or self.X is None:
+            return None
+        same = (self.X.unsqueeze(-2) == self.X.unsqueeze(-3)).all(-1)  # batch x q x q
+        return self.nugget * same.to(self.V)
+
+    # ----------------------------------------------------------- required API
+    def _size(self) -> torch.Size:
+        q = self.V.shape[-1]
+        batch = torch.broadcast_shapes(self.prior.shape[:-2], self.V.shape[:-2])
+        return torch.Size((*batch, q, q))
+
+    def _matmul(self, rhs: Tensor) -> Tensor:
+        out = self.prior._matmul(rhs) - self.V.mT @ (self.V @ rhs)
+        nug = self._nugget_dense()
+        return out if nug is None else out + nug @ rhs
+
+    def _transpose_nonbatch(self) -> LaplacePosteriorCovariance:
+        return self  # symmetric
+
+    # -------------------------------------------------------------- fast paths
+    def _diagonal(self) -> Tensor:
+        diag = self.prior._diagonal() - (self.V * self.V).sum(-2)
+        return diag + self.nugget if self.nugget > 0 else diag
+
+    def to_dense(self) -> Tensor:
+        dense = self.prior.to_dense() - self.V.mT @ self.V
+        nug = self._nugget_dense()
+        return dense if nug is None else dense + nug
+
+    def _choose_root_method(self) -> str:
+        return "cholesky"
+
+    def _cholesky(self, upper: bool | None = False) -> LinearOperator:
+        dense = self.to_dense()
+        if dense.shape[-1] == 1:
+            return TriangularLinearOperator(dense.clamp_min(0.0).sqrt())
+        return TriangularLinearOperator(psd_safe_cholesky(dense, upper=upper).contiguous(), upper)
+
+    def evaluate_kernel(self) -> LinearOperator:
+        return self
+
+    # ---------------------------------------------- everything else: dense, exact
+    def _dense_op(self) -> LinearOperator:
+        return to_linear_operator(self.to_dense())
+
+    def _getitem(self, row_index: Any, col_index: Any, *batch_indices: Any) -> LinearOperator:
+        return self._dense_op()._getitem(row_index, col_index, *batch_indices)
+
+    def _get_indices(self, row_index: Any, col_index: Any, *batch_indices: Any) -> Tensor:
+        return self._dense_op()._get_indices(row_index, col_index, *batch_indices)
+
+    def _expand_batch(self, batch_shape: torch.Size | list[int]) -> LinearOperator:
+        return self._dense_op()._expand_batch(batch_shape)
+
+    def _permute_batch(self, *dims: int) -> LinearOperator:
+        return self._dense_op()._permute_batch(*dims)
+
+    def _unsqueeze_batch(self, dim: int) -> LinearOperator:
+        return self._dense_op()._unsqueeze_batch(dim)

@@ -1,0 +1,85 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from gpytorch.kernels import MaternKernel, ScaleKernel
+
+from prefopt.models import PreferenceGP, default_covar_module, laplace
+from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
+from prefopt.models.rbf_gram import fused_pair_cross
+
+
+def _model(n=40, m=60, d=2, seed=0, nugget=1e-6, covar_module=None, batch=()):
+    g = torch.Generator().manual_seed(seed)
+    X = torch.rand(*batch, n, d, dtype=torch.float64, generator=g)
+    first = torch.randint(0, n, (*batch, m), generator=g)
+    comps = torch.stack([first, (first + torch.randint(1, n, (*batch, m), generator=g)) % n], -1)
+    kernel = covar_module or default_covar_module(d)
+    model = PreferenceGP(X, comps, covar_module=kernel, nugget=nugget).eval()
+    return model, X, g
+
+
+def _dense_reference(model, Xt):
+    """The textbook path: dense kernels, gathers, dense moments."""
+    state = model.laplace_state()
+    obs = model._observations()
+    cross = obs.cross(model.prior_covariance(model.datapoints, Xt))
+    return laplace.posterior_moments(state, cross, model.prior_covariance(Xt, Xt))
+
+
+@pytest.mark.parametrize("nugget", [0.0, 1e-3])
+def test_lazy_posterior_equals_the_dense_computation(nugget):
+    model, X, g = _model(nugget=nugget)
+    Xt = torch.cat([torch.rand(30, 2, dtype=torch.float64, generator=g), X[:5], X[:2]])
+    mean, cov = _dense_reference(model, Xt)
+    with torch.no_grad():
+        post = model.posterior(Xt)
+    lazy = post.distribution.lazy_covariance_matrix
+    assert isinstance(lazy, LaplacePosteriorCovariance)
+    assert torch.allclose(post.mean.squeeze(-1), mean, atol=1e-12)
+    assert torch.allclose(post.variance.squeeze(-1), cov.diagonal(), atol=1e-12)
+    assert torch.allclose(lazy.to_dense(), cov, atol=1e-12)
+    rhs = torch.randn(Xt.shape[0], 3, dtype=torch.float64, generator=g)
+    assert torch.allclose(lazy @ rhs, cov @ rhs, atol=1e-12)
+    assert torch.allclose(lazy[3:7, 3:7].to_dense(), cov[3:7, 3:7], atol=1e-12)
+    assert torch.allclose(lazy.expand(2, *cov.shape).to_dense(), cov.expand(2, *cov.shape))
+
+
+def test_samples_use_the_exact_cholesky_beyond_max_cholesky_size():
+    model, _, g = _model(n=30, m=40)
+    Xt = torch.rand(900, 2, dtype=torch.float64, generator=g)  # > max_cholesky_size (800)
+    with torch.no_grad():
+        post = model.posterior(Xt)
+        lazy = post.distribution.lazy_covariance_matrix
+        root = lazy.root_decomposition().root.to_dense()
+        dense = lazy.to_dense()
+    assert torch.allclose(root @ root.mT, dense, atol=1e-8)
+    assert torch.allclose(root, torch.tril(root))  # a Cholesky factor, not Lanczos
+
+
+def test_fused_cross_equals_gpytorch_with_batches_nuggets_and_gradients():
+    model, X, g = _model(nugget=1e-3, batch=(3,))
+    Xt = torch.cat(
+        [torch.rand(5, 3, 7, 2, dtype=torch.float64, generator=g), X[:, :4].expand(5, 3, 4, 2)], -2
+    )
+    Xt.requires_grad_(True)
+    obs = model._observations()
+    fused = fused_pair_cross(model.covar_module, X, Xt, obs, model.nugget)
+    dense = obs.cross(model.prior_covariance(X.expand(5, 3, *X.shape[-2:]), Xt))
+    assert fused is not None and fused.shape == (5, 3, 60, 11)
+    assert torch.allclose(fused, dense, atol=1e-13)
+    w = torch.randn(fused.shape, dtype=torch.float64, generator=g)
+    (g1,) = torch.autograd.grad((fused * w).sum(), Xt)
+    (g2,) = torch.autograd.grad((dense * w).sum(), Xt)
+    assert torch.allclose(g1, g2, atol=1e-11)
+
+
+def test_other_kernels_take_the_generic_path_with_the_same_answer():
+    kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=2)).double()
+    model, _, g = _model(covar_module=kernel)
+    Xt = torch.rand(12, 2, dtype=torch.float64, generator=g)
+    mean, cov = _dense_reference(model, Xt)
+    with torch.no_grad():
+        post = model.posterior(Xt)
+    assert torch.allclose(post.mean.squeeze(-1), mean, atol=1e-12)
+    assert torch.allclose(post.distribution.covariance_matrix, cov, atol=1e-12)
