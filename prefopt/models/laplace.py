@@ -195,6 +195,9 @@ class LaplaceState:
         gram: `batch x m x m` the (detached) ``M`` the mode was found for; with
             ``sqrt_lam`` and ``chol`` it lets the next solve for nearby
             hyperparameters start with cheap chord steps (see :func:`find_mode`).
+        dual_cov: `batch x m x m` :math:`S B^{-1} S`, filled in by the evidence's
+            backward pass (which computes :math:`B^{-1}` anyway); it turns each
+            chord step into two matrix-vector products.
     """
 
     beta: Tensor
@@ -204,6 +207,7 @@ class LaplaceState:
     num_iter: int = 0
     converged: bool = True
     gram: Tensor | None = None
+    dual_cov: Tensor | None = None
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -291,7 +295,7 @@ def _chord_steps(
     Returns:
         `batch x m` the best iterate (smallest residual).
     """
-    M_old, s, L = previous.gram, previous.sqrt_lam, previous.chol
+    M_old, s, L, Q = previous.gram, previous.sqrt_lam, previous.chol, previous.dual_cov
     assert M_old is not None
 
     def residual(b: Tensor) -> tuple[Tensor, Tensor]:
@@ -303,8 +307,11 @@ def _chord_steps(
     for _ in range(max_steps):
         if bool((r <= tol).all()):
             break
-        v = (s * (M_old @ F.unsqueeze(-1)).squeeze(-1)).unsqueeze(-1)
-        trial = beta + F - s * torch.cholesky_solve(v, L).squeeze(-1)
+        MF = M_old @ F.unsqueeze(-1)  # batch x m x 1
+        if Q is not None:
+            trial = beta + F - (Q @ MF).squeeze(-1)
+        else:
+            trial = beta + F - s * torch.cholesky_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
         F_t, r_t = residual(trial)
         if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
             break  # not contracting fast enough (or not finite): leave it to Newton
@@ -503,10 +510,10 @@ class _Evidence(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, M, beta, chol, sqrt_lam, z, weights, likelihood):  # type: ignore[override]
+    def forward(ctx, M, beta, chol, sqrt_lam, z, weights, likelihood, state):  # type: ignore[override]
         psi = -0.5 * (beta * z).sum(-1) + (weights * likelihood.link_terms(z)[0]).sum(-1)
         ctx.save_for_backward(beta, chol, sqrt_lam, z, weights)
-        ctx.likelihood = likelihood
+        ctx.likelihood, ctx.state = likelihood, state
         return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
     @staticmethod
@@ -523,12 +530,15 @@ class _Evidence(torch.autograd.Function):
         # G = -1/2 S B^-1 S + 1/2 [(beta - nu)(beta - nu)^T - nu nu^T], scaled by grad,
         # in place on B^-1 plus one rank-2 product
         g = grad.unsqueeze(-1)  # batch x 1
-        G = B_inv.mul_((-0.5 * g * s).unsqueeze(-1)).mul_(s.unsqueeze(-2))
+        Q = B_inv.mul_(s.unsqueeze(-1)).mul_(s.unsqueeze(-2))  # S B^-1 S
+        if ctx.state is not None:
+            ctx.state.dual_cov = Q.detach()  # for the next solve's chord steps
+        G = Q * (-0.5 * g).unsqueeze(-1)
         U = torch.stack([beta - nu, nu], -1)  # batch x m x 2
         V = torch.stack([0.5 * g * (beta - nu), -0.5 * g * nu], -1)
         m = G.shape[-1]
         G = torch.baddbmm(G.reshape(-1, m, m), U.reshape(-1, m, 2), V.reshape(-1, m, 2).mT)
-        return G.reshape(B_inv.shape), None, None, None, None, None, None
+        return G.reshape(B_inv.shape), None, None, None, None, None, None, None
 
 
 def laplace_evidence(
@@ -551,5 +561,7 @@ def laplace_evidence(
         M, likelihood, weights, init=init, tol=tol, max_iter=max_iter, previous=previous
     )
     w = weights.detach().to(M).expand_as(state.beta)
-    value = _Evidence.apply(M, state.beta, state.chol, state.sqrt_lam, state.z, w, likelihood)
+    value = _Evidence.apply(
+        M, state.beta, state.chol, state.sqrt_lam, state.z, w, likelihood, state
+    )
     return value, state
