@@ -147,6 +147,10 @@ class _Data:
         self.weights = torch.zeros(R, 0, dtype=torch.float64)
         self.kinds = torch.zeros(R, 0, dtype=torch.long)
         self.gram = torch.zeros(R, 0, 0, dtype=torch.float64) if K is not None else None
+        # K rows of the comparisons (R x m x N), kept while R m <= N: then the model
+        # reads posterior means and samples from them instead of the full K
+        self.rows = torch.zeros(R, 0, K.shape[-1], dtype=torch.float64) if K is not None else None
+        self.version = 0  # bumped whenever a slot is written
 
     def add(self, comps: Tensor, weights: Tensor, kind: ComparisonKind) -> None:
         """Write the rows with positive weight into free slots (`R x k` new rows)."""
@@ -167,6 +171,7 @@ class _Data:
         self.comps[rows, cols] = comps[active]
         self.weights[rows, cols] = weights[active].to(torch.float64)
         self.kinds[rows, cols] = int(kind)
+        self.version += 1
         if self.gram is not None:
             self._update_gram(rows, cols)
 
@@ -180,6 +185,12 @@ class _Data:
             g = torch.zeros(R, m + extra, m + extra, dtype=torch.float64)
             g[:, :m, :m] = self.gram
             self.gram = g
+        if self.rows is not None:
+            if R * (self.rows.shape[1] + extra) > self.rows.shape[2]:
+                self.rows = None  # too many comparisons: the model uses K itself
+            else:
+                pad = self.rows.new_zeros(R, extra, self.rows.shape[2])
+                self.rows = torch.cat([self.rows, pad], 1)
 
     def _update_gram(self, rows: Tensor, cols: Tensor) -> None:
         assert self.K is not None and self.gram is not None
@@ -193,6 +204,8 @@ class _Data:
         new = new * inv_s[rows] * inv_s[rows, cols].unsqueeze(-1)  # c x m
         self.gram[rows, cols, :] = new
         self.gram[rows, :, cols] = new
+        if self.rows is not None:
+            self.rows[rows, cols] = (Kw - Kl) * inv_s[rows, cols].unsqueeze(-1)
 
 
 def run_preference_loop(
@@ -255,6 +268,7 @@ class _LoopBase:
         self.data = _Data(self.R, self.likelihood, self.shared_K())
         self.history_idx: list[Tensor] = []  # executed actions (domain indices), R x 1 each
         model = self.make_model(None)
+        built = self.model_version()
         for it in range(iters):
             query, inc_v, inc_vn = self.ask(model, generator)
             new_idx = self.executed_indices(query)  # R x n
@@ -280,7 +294,9 @@ class _LoopBase:
             nsug = ((w > 0) & (k == ComparisonKind.COACTIVE)).sum(-1)
             rec["np"].append(npref.unsqueeze(-1).expand(-1, self.n))
             rec["ns"].append(nsug.unsqueeze(-1).expand(-1, self.n))
-            model = self.make_model(self.warm(model))
+            if self.model_version() != built:  # else: no new data, the model is current
+                model = self.make_model(self.warm(model))
+                built = self.model_version()
             if progress is not None:
                 progress(it + 1, iters)
         out = {k: torch.cat(v, dim=1)[:, :T] for k, v in rec.items()}
@@ -303,6 +319,10 @@ class _LoopBase:
         beta = previous.laplace_state().beta
         extra = self.data.comps.shape[1] - beta.shape[-1]
         return torch.cat([beta, beta.new_zeros(self.R, extra)], dim=-1)
+
+    def model_version(self) -> object:
+        """Changes whenever the model of the next iteration would differ."""
+        return self.data.version
 
     # domain-specific
     def shared_K(self) -> Tensor | None:
@@ -365,6 +385,7 @@ class _GridLoop(_LoopBase):
             warm_start=warm,
             newton_tol=1e-6,
             prior_gram=self.data.gram,
+            candidate_rows=self.data.rows,
         ).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
@@ -405,6 +426,9 @@ class _BoxLoop(_LoopBase):
         self.registry = center.expand(R, 1, d).clone()  # slot 0: unused placeholder
         self.valid = torch.zeros(R, 1, dtype=torch.bool)
         self.count = torch.ones(R, dtype=torch.long)
+
+    def model_version(self) -> object:
+        return (self.data.version, self.registry.shape[-2], int(self.count.sum()))
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         return PreferenceGP(

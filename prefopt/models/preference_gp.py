@@ -106,6 +106,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         candidate_index: Tensor | None = None,
         warm_start: Tensor | None = None,
         prior_gram: Tensor | None = None,
+        candidate_rows: Tensor | None = None,
     ) -> None:
         r"""Create the model.
 
@@ -138,6 +139,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 :math:`\tilde A K \tilde A^\top` for exactly these comparisons, kinds
                 and (fixed) hyperparameters, e.g. updated incrementally by a loop;
                 used whenever gradients are off. Rows of weight 0 may be stale.
+            candidate_rows: `batch_shape x m x N` precomputed
+                :math:`\tilde A K(X, X_c)` on the attached candidate set for exactly
+                these comparisons and hyperparameters (e.g. kept up to date by a
+                loop), used for posterior means and samples on the candidates.
         """
         super().__init__()
         datapoints = validate_points(datapoints)
@@ -180,6 +185,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._rows_cache: Tensor | None = None
         if candidate_prior is not None:
             self.attach_candidate_prior(candidate_prior, candidate_index)
+        if candidate_rows is not None:
+            expected = (*self.batch_shape, m, -1)
+            if self._candidate_prior is None or candidate_rows.shape[:-1] != expected[:-1]:
+                raise InputDataError(
+                    "candidate_rows needs a candidate_prior and shape `batch_shape x m x N` "
+                    f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
+                )
+            self._rows_cache = candidate_rows
 
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.

@@ -125,3 +125,25 @@ def test_bad_candidates():
         strategy(torch.rand(5, 3, dtype=DT))
     with pytest.raises(InputDataError, match="NaN"):
         strategy(torch.full((5, 2), float("nan"), dtype=DT))
+
+
+def test_precomputed_candidate_rows_give_the_same_means_and_samples():
+    X = GRID[torch.tensor([0, 7, 14, 21, 28, 35])]
+    comps = torch.tensor([[5, 0], [4, 1], [3, 2]])
+    base = COSPAR_2D.make_model(X, comps)
+    prior = CandidatePrior.compute(base, GRID)
+    index = torch.tensor([0, 7, 14, 21, 28, 35])
+    plain = COSPAR_2D.make_model(X, comps, candidate_prior=prior, candidate_index=index)
+    inv_s = 1.0 / plain.likelihood.scale(plain.kinds)
+    rows = (prior.covariance[index[comps[:, 0]]] - prior.covariance[index[comps[:, 1]]]) * inv_s[
+        :, None
+    ]
+    fast = COSPAR_2D.make_model(
+        X, comps, candidate_prior=prior, candidate_index=index, candidate_rows=rows
+    )
+    assert torch.allclose(fast.candidate_mean(), plain.candidate_mean(), atol=1e-14)
+    a = joint_samples(fast, GRID, 3, generator=torch.Generator().manual_seed(4), prior=prior)
+    b = joint_samples(plain, GRID, 3, generator=torch.Generator().manual_seed(4), prior=prior)
+    assert torch.allclose(a, b, atol=1e-14)
+    with pytest.raises(InputDataError, match="candidate_rows"):
+        COSPAR_2D.make_model(X, comps, candidate_prior=prior, candidate_rows=rows[:2])
