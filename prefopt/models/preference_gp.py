@@ -89,6 +89,21 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     # GP is a base only because gpytorch's MarginalLogLikelihood asserts
     # isinstance(model, GP); fitting goes through LaplaceMarginalLogLikelihood.
 
+    _datapoints: Tensor
+    _comparisons: Tensor
+    _weights: Tensor
+    _kinds: Tensor
+    nugget: float
+    newton_tol: float
+    max_newton_iter: int
+    _cache_key: Tensor | None
+    _state: laplace.LaplaceState | None
+    _warm_beta: Tensor | None
+    _prior_gram: Tensor | None
+    _candidate_prior: Any
+    _candidate_index: Tensor | None
+    _rows_cache: Tensor | None
+
     def __init__(
         self,
         datapoints: Tensor,
@@ -159,30 +174,34 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         if kinds is None:
             kinds = torch.zeros(*batch_shape, m, dtype=torch.long, device=datapoints.device)
         comparisons = validate_comparisons(comparisons, datapoints.shape[-2], weights)
-        self._datapoints = datapoints.expand(*batch_shape, *datapoints.shape[-2:])
-        self._comparisons = comparisons.expand(*batch_shape, m, 2)
-        self._weights = weights.to(datapoints).expand(*batch_shape, m)
-        self._kinds = kinds.long().expand(*batch_shape, m)
+        # plain attributes (no parameters, buffers or modules) set in one go:
+        # nn.Module.__setattr__ is slow, and loops build a model every iteration
+        self.__dict__.update(
+            _datapoints=datapoints.expand(*batch_shape, *datapoints.shape[-2:]),
+            _comparisons=comparisons.expand(*batch_shape, m, 2),
+            _weights=weights.to(datapoints).expand(*batch_shape, m),
+            _kinds=kinds.long().expand(*batch_shape, m),
+            nugget=float(nugget),
+            newton_tol=newton_tol,
+            max_newton_iter=max_newton_iter,
+            _cache_key=None,
+            _state=None,
+            _warm_beta=warm_start,
+            _prior_gram=prior_gram,
+            _candidate_prior=None,
+            _candidate_index=None,
+            _rows_cache=None,
+        )
         check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
         self.likelihood = _to(likelihood or ProbitLikelihood(noise=1.0), datapoints)
         d = datapoints.shape[-1]
         self.covar_module = _to(covar_module or default_covar_module(d), datapoints)
-        self.nugget = float(nugget)
         if input_transform is not None:
             input_transform.to(datapoints)
             input_transform.train()
             input_transform(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
             input_transform.eval()
             self.input_transform = input_transform
-        self.newton_tol = newton_tol
-        self.max_newton_iter = max_newton_iter
-        self._cache_key: Tensor | None = None
-        self._state: laplace.LaplaceState | None = None
-        self._warm_beta: Tensor | None = warm_start
-        self._prior_gram = prior_gram
-        self._candidate_prior: Any = None
-        self._candidate_index: Tensor | None = None
-        self._rows_cache: Tensor | None = None
         if candidate_prior is not None:
             self.attach_candidate_prior(candidate_prior, candidate_index)
         if candidate_rows is not None:
@@ -339,9 +358,18 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Values, not version counters: writes through ``.data`` (GPyTorch setters,
         BoTorch's ``sample_all_priors``) do not bump a parameter's version.
         """
-        tensors = [*self.parameters(), *self.buffers()]
-        flat = [t.detach().reshape(-1).to(torch.float64) for t in tensors]
-        return torch.cat(flat + [torch.tensor([self.nugget], dtype=torch.float64)]).cpu()
+        flat = [torch.tensor([self.nugget], dtype=torch.float64, device=self._datapoints.device)]
+        stack: list[torch.nn.Module] = [self]
+        while stack:  # a plain walk: nn.Module.parameters() is slow for this hot path
+            module = stack.pop()
+            for tensors in (module._parameters, module._buffers):
+                flat += [
+                    t.detach().reshape(-1).to(torch.float64)
+                    for t in tensors.values()
+                    if t is not None
+                ]
+            stack += [c for c in module._modules.values() if c is not None]
+        return torch.cat(flat).cpu()
 
     def _cache_valid(self, key: Tensor) -> bool:
         return (
