@@ -319,6 +319,33 @@ def _chord_steps(
     return beta
 
 
+def _backtrack(
+    beta: Tensor,
+    z: Tensor,
+    psi: Tensor,
+    d_beta: Tensor,
+    d_z: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Step halving along a Newton direction, per batch element, until Psi does not drop."""
+    t = torch.ones_like(psi)
+    accepted = torch.zeros_like(psi, dtype=torch.bool)
+    new_beta, new_z, new_psi = beta, z, psi
+    for _ in range(40):
+        tb, tz = beta + t.unsqueeze(-1) * d_beta, z + t.unsqueeze(-1) * d_z
+        psi_t = -0.5 * (tb * tz).sum(-1) + (weights * likelihood.link_terms(tz)[0]).sum(-1)
+        ok = ~accepted & torch.isfinite(psi_t) & (psi_t >= psi - 1e-12 * psi.abs())
+        new_beta = torch.where(ok.unsqueeze(-1), tb, new_beta)
+        new_z = torch.where(ok.unsqueeze(-1), tz, new_z)
+        new_psi = torch.where(ok, psi_t, new_psi)
+        accepted = accepted | ok
+        if bool(accepted.all()):
+            break
+        t = torch.where(accepted, t, 0.5 * t)
+    return new_beta, new_z, new_psi
+
+
 def find_mode(
     M: Tensor,
     likelihood: ComparisonLikelihood,
@@ -383,23 +410,19 @@ def find_mode(
             corr = torch.cholesky_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
             d_beta = c - sqrt_lam * corr - beta  # Newton direction
             d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
-            t = torch.ones_like(psi)
-            accepted = torch.zeros_like(psi, dtype=torch.bool)
-            new_beta, new_z, new_psi = beta, z, psi
-            for _ in range(40):
-                tb, tz = beta + t.unsqueeze(-1) * d_beta, z + t.unsqueeze(-1) * d_z
-                psi_t = -0.5 * (tb * tz).sum(-1) + (weights * likelihood.link_terms(tz)[0]).sum(-1)
-                ok = ~accepted & torch.isfinite(psi_t) & (psi_t >= psi - 1e-12 * psi.abs())
-                new_beta = torch.where(ok.unsqueeze(-1), tb, new_beta)
-                new_z = torch.where(ok.unsqueeze(-1), tz, new_z)
-                new_psi = torch.where(ok, psi_t, new_psi)
-                accepted = accepted | ok
-                if bool(accepted.all()):
-                    break
-                t = torch.where(accepted, t, 0.5 * t)
+            # the full step first (almost always accepted): its link terms are reused
+            new_beta, new_z = beta + d_beta, z + d_z
+            terms: tuple[Tensor, Tensor, Tensor] | None = likelihood.link_terms(new_z)
+            assert terms is not None
+            new_psi = -0.5 * (new_beta * new_z).sum(-1) + (weights * terms[0]).sum(-1)
+            if not bool((torch.isfinite(new_psi) & (new_psi >= psi - 1e-12 * psi.abs())).all()):
+                new_beta, new_z, new_psi = _backtrack(
+                    beta, z, psi, d_beta, d_z, likelihood, weights
+                )
+                terms = None
             gain = new_psi - psi
             beta, z, psi = new_beta, new_z, new_psi
-            log_g, g1, g2 = likelihood.link_terms(z)
+            log_g, g1, g2 = terms if terms is not None else likelihood.link_terms(z)
             # At the floating-point resolution of Psi, steps stop paying: the mode.
             flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
             num_flat = num_flat + 1 if flat else 0
