@@ -484,7 +484,10 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
         V = V.reshape(*state.chol.shape[:-1], *t_shape, q)  # batch x m x t x q
         V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m x q
     else:
-        V = torch.linalg.solve_triangular(state.chol, rhs, upper=False)  # batch x m x q
+        # solved as V^T L^T = rhs^T: LAPACK's layout, no transposed copies of L or rhs
+        V = torch.linalg.solve_triangular(
+            state.chol.mT, rhs.mT, upper=True, left=False
+        ).mT  # batch x m x q
     return mean, V
 
 
