@@ -6,6 +6,9 @@ r"""Utility models with posteriors, as BoTorch models.
   :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
 - Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood`.
 - :mod:`prefopt.models.laplace`: the pure batched Laplace kernels.
+- :mod:`prefopt.models.rbf_gram`: the fused pair Gram / cross-covariance of the
+  default ``ScaleKernel(RBFKernel)`` with analytic hyperparameter gradients.
+- :mod:`prefopt.models.posterior_covariance`: the lazy Laplace posterior covariance.
 - :mod:`prefopt.models.presets`: the reference hyperparameters.
 """
 
