@@ -114,6 +114,9 @@ def study(
     ),
     method: str = typer.Option(None, help="RL method: dps | epmc | psrl (default from NAME)."),
     seed: int = typer.Option(0, help="Seed of the whole study."),
+    redraws: int = typer.Option(
+        0, help="linecospar-hartmann: Thompson redraws of repeated actions (POLAR: 50)."
+    ),
 ) -> None:
     """Run a named study; writes results.csv, a plot and summary.txt to the output folder."""
     _threads()
@@ -133,6 +136,7 @@ def study(
             noise,
             method,
             seed,
+            redraws,
         )
     except PrefoptError as err:
         console.print(f"[red]error:[/red] {err}")
@@ -152,6 +156,7 @@ def _study(
     noise: str,
     method: str | None,
     seed: int,
+    redraws: int = 0,
 ) -> None:
     from prefopt.exceptions import InputDataError
 
@@ -169,7 +174,12 @@ def _study(
         if name == "cospar-2d":
             options["variant"] = variant or "n1_b1_coactive"
         if name == "linecospar-hartmann":
-            options.update(function=function, variant=variant or "n1_b1", coactive=coactive)
+            options.update(
+                function=function,
+                variant=variant or "n1_b1",
+                coactive=coactive,
+                max_redraws=redraws,
+            )
         if name == "exo-polynomials":
             options["coactive"] = coactive
         with _progress(name) as update:

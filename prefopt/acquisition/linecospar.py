@@ -10,6 +10,12 @@ Each iteration (POLAR / thesis semantics, ``algorithms.md`` §3.1):
    :math:`x_{best}` is on it and a new line is drawn every iteration;
 3. CoSpar's selection runs on joint posterior samples over :math:`W \cup L`.
 
+Repeated actions are allowed by default, as in the reference Python code and
+the thesis. With ``max_redraws > 0`` a draw whose argmax repeats a buffered
+action or an action already chosen this iteration is redrawn, as POLAR's
+``ThompsonSampling.m`` does (up to 50 draws per iteration there; after that
+the draw is kept, ``algorithms.md`` §1.3).
+
 The visited actions are the caller's registry of distinct actions keyed by
 their coordinates (e.g. the model's datapoints), so there is one index space.
 
@@ -52,6 +58,60 @@ class LineQuery(Query):
     line_mask: Tensor | None = None
 
 
+def _without_repeats(
+    samples: Tensor,
+    cand: Tensor,
+    cmask: Tensor,
+    buffer: Tensor | None,
+    buffer_mask: Tensor | None,
+    n: int,
+    b: int,
+) -> Tensor:
+    r"""Keep ``n`` of ``S`` draws, skipping draws whose argmax repeats an action.
+
+    Slot ``i`` takes the first unused draw whose argmax is neither one of the
+    last ``b`` buffered actions nor an action of slots ``< i``; draws from
+    position ``S - n`` on are kept whatever they are (POLAR's try limit).
+
+    Args:
+        samples: `S x batch x N` joint draws; cand: `batch x N x d`; cmask: `batch x N`.
+        buffer, buffer_mask: As :func:`select_argmax`.
+        n: Draws to keep. b: Buffer size.
+
+    Returns:
+        `n x batch x N` draws.
+    """
+    S, N, d = samples.shape[0], cand.shape[-2], cand.shape[-1]
+    batch = cand.shape[:-2]
+    idx = samples.masked_fill(~cmask, float("-inf")).argmax(-1)  # S x batch
+    pts = cand.unsqueeze(0).expand(S, *cand.shape)
+    pts = pts.gather(-2, idx[..., None, None].expand(S, *batch, 1, d)).squeeze(-2)  # S x batch x d
+    taken: list[Tensor] = []  # batch x d each, actions that must not repeat
+    if b > 0 and buffer is not None and buffer.shape[-2] > 0:
+        buf = buffer[..., -b:, :].to(pts).expand(*batch, -1, d)
+        bmask = (
+            torch.ones(buf.shape[:-1], dtype=torch.bool)
+            if buffer_mask is None
+            else buffer_mask[..., -b:].expand(*batch, -1)
+        )
+        # masked buffer slots get NaN coordinates, equal to nothing
+        taken += list(torch.where(bmask.unsqueeze(-1), buf, float("nan")).unbind(-2))
+    pos = torch.arange(S).view(S, *([1] * len(batch)))  # S x 1...
+    next_free = torch.zeros(batch, dtype=torch.long)
+    chosen = []
+    for _ in range(n):
+        repeat = torch.zeros(S, *batch, dtype=torch.bool)
+        for t in taken:
+            repeat |= (pts == t).all(-1)
+        ok = (pos >= next_free) & (~repeat | (pos >= S - n))  # S x batch
+        first = ok.to(torch.int8).argmax(0)  # batch
+        chosen.append(first)
+        next_free = first + 1
+        taken.append(pts.gather(0, first[None, ..., None].expand(1, *batch, d)).squeeze(0))
+    sel = torch.stack(chosen)  # n x batch
+    return samples.gather(0, sel.unsqueeze(-1).expand(n, *batch, N))
+
+
 class LineCoSpar(QueryStrategy):
     r"""LineCoSpar with ``n`` samples, a buffer of ``b`` and a step per dimension.
 
@@ -70,6 +130,7 @@ class LineCoSpar(QueryStrategy):
         *,
         coordinate_aligned: bool = False,
         snap: bool = False,
+        max_redraws: int = 0,
     ) -> None:
         r"""Create the strategy.
 
@@ -81,6 +142,12 @@ class LineCoSpar(QueryStrategy):
             coordinate_aligned: Lines along a random coordinate axis.
             snap: Round line points to the grid ``lb + k * step`` (POLAR snaps to
                 its action grid; the reference Python code does not).
+            max_redraws: Extra posterior draws allowed per iteration to avoid
+                repeating a buffered or already chosen action (0: repeats allowed,
+                the reference Python code; 50: POLAR).
+
+        Raises:
+            InputDataError: If ``step`` is not positive or ``max_redraws < 0``.
         """
         super().__init__(model)
         self.bounds = check_bounds(bounds)
@@ -89,8 +156,11 @@ class LineCoSpar(QueryStrategy):
         if not (torch.isfinite(self.step).all() and (self.step > 0).all()):
             raise InputDataError(f"step must be positive in every dimension, got {step}")
         self._cospar = CoSpar(model, num_samples=num_samples, buffer_size=buffer_size)
+        if not (isinstance(max_redraws, int) and max_redraws >= 0):
+            raise InputDataError(f"max_redraws must be an int >= 0, got {max_redraws!r}")
         self.coordinate_aligned = coordinate_aligned
         self.snap = snap
+        self.max_redraws = max_redraws
 
     @property
     def num_samples(self) -> int:
@@ -179,8 +249,16 @@ class LineCoSpar(QueryStrategy):
         cand = torch.cat([V, line], dim=-2)  # batch x (V + L) x d
         cmask = torch.cat([vmask, line_mask], dim=-1)  # batch x (V + L)
         samples = joint_samples(
-            self.model, cand, self.num_samples, generator=generator, candidate_mask=cmask
+            self.model,
+            cand,
+            self.num_samples + self.max_redraws,
+            generator=generator,
+            candidate_mask=cmask,
         )
+        if self.max_redraws > 0:
+            samples = _without_repeats(
+                samples, cand, cmask, buffer, buffer_mask, self.num_samples, self.buffer_size
+            )
         q = select_argmax(
             samples,
             cand,

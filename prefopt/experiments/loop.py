@@ -119,7 +119,8 @@ class BoxDomain:
             ``normalize`` is given).
         normalize: Optional map of values `R x k` to normalized values.
         coactive: Optional rule ``(X: R x k x d, generator) -> feedback`` on points.
-        coordinate_aligned, snap: Line options of :class:`LineCoSpar`.
+        coordinate_aligned, snap, max_redraws: Options of :class:`LineCoSpar`
+            (``max_redraws = 50``: POLAR's redraw of repeated actions).
     """
 
     bounds: Tensor
@@ -130,6 +131,7 @@ class BoxDomain:
     coactive: Callable[..., object] | None = None
     coordinate_aligned: bool = False
     snap: bool = False
+    max_redraws: int = 0
 
 
 class _Data:
@@ -455,6 +457,7 @@ class _BoxLoop(_LoopBase):
             self.b,
             coordinate_aligned=self.domain.coordinate_aligned,
             snap=self.domain.snap,
+            max_redraws=self.domain.max_redraws,
         )
         query = strategy(self.registry, buffer=buf, visited_mask=self.valid, generator=generator)
         assert query.incumbent is not None

@@ -72,6 +72,17 @@ LINECOSPAR_REFERENCE = {
     "h6_n3_b0": {10: 0.148, 25: 0.216, 50: 0.388, 100: 0.617, 150: 0.720},
 }
 
+# the same table's standard deviations over the 30 runs
+LINECOSPAR_REFERENCE_SD = {
+    "h3_n1_b1": {10: 0.260, 25: 0.305, 50: 0.323, 100: 0.274, 150: 0.185},
+    "h3_n1_b1_coactive": {10: 0.319, 25: 0.232, 50: 0.213, 100: 0.210, 150: 0.044},
+    "h3_n3_b0": {10: 0.244, 25: 0.287, 50: 0.216, 100: 0.204, 150: 0.146},
+    "h6_n1_b1": {10: 0.157, 25: 0.201, 50: 0.244, 100: 0.247, 150: 0.217},
+    "h6_n1_b1_coactive": {10: 0.235, 25: 0.299, 50: 0.173, 100: 0.130, 150: 0.125},
+    "h6_n3_b0": {10: 0.182, 25: 0.218, 50: 0.231, 100: 0.225, 150: 0.196},
+}
+LINECOSPAR_REFERENCE_RUNS = 30
+
 DETERMINISTIC = SimulatedUser(lambda values: values, link="deterministic")
 
 
@@ -212,10 +223,15 @@ def linecospar_hartmann(
     coactive: bool = True,
     trials: int = 150,
     seed: int = 0,
+    max_redraws: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
 ) -> StudyResult:
-    """LineCoSpar on negated Hartmann 3 or 6 (step 0.1, deterministic answers)."""
+    """LineCoSpar on negated Hartmann 3 or 6 (step 0.1, deterministic answers).
+
+    ``max_redraws = 0`` lets Thompson draws repeat an action (the reference Python
+    code); 50 redraws repeats as POLAR does (:class:`~prefopt.acquisition.LineCoSpar`).
+    """
     dims = {"h3": 3, "h6": 6}
     if function not in dims:
         raise InputDataError(f"function must be 'h3' or 'h6', got {function!r}")
@@ -232,6 +248,7 @@ def linecospar_hartmann(
         H,
         opt,
         coactive=GradientFeedback(H, H.bounds) if coactive else None,
+        max_redraws=max_redraws,
     )
     gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
@@ -246,15 +263,52 @@ def linecospar_hartmann(
         progress=progress,
     )
     name = f"{function}_{variant}" + ("_coactive" if coactive else "")
-    frame = history_frame(hist, variant=name)
-    ref = LINECOSPAR_REFERENCE.get(name, {})
-    ref = {t: v for t, v in ref.items() if t <= trials}
-    marks = [t for t in (10, 25, 50, 100, 150, 300) if t <= trials]
-    cmp = compare_to_reference(frame, {t: ref.get(t, float("nan")) for t in marks})
-    summary = _table(
-        cmp, f"linecospar-hartmann {name} ({runs} runs; reference: algorithms.md §3.3, 30 runs)"
+    label = name + (f"_redraws{max_redraws}" if max_redraws else "")
+    frame = history_frame(hist, variant=label)
+    summary = _linecospar_summary(
+        frame, name, f"linecospar-hartmann {label} ({runs} runs, seed {seed})", trials
     )
     return _write(frame, summary, out, f"LineCoSpar, Hartmann {dims[function]}", ylim=(0.0, 1.0))
+
+
+def _linecospar_summary(frame: pd.DataFrame, name: str, title: str, trials: int) -> str:
+    r"""The measured means beside the §3.3 reference, with both standard errors.
+
+    ``z`` is the difference over :math:`\sqrt{sem^2 + sem_{ref}^2}` (the reference
+    is a 30-run estimate). The mean value at one trial is noisy (a Thompson
+    draw may explore a poor line point at that trial, and a few runs settle on
+    one of Hartmann's small local maxima), so the mean over the last 10 trials,
+    the incumbent's value and the share of runs below 0.5 are given too.
+    """
+    ref = LINECOSPAR_REFERENCE.get(name, {})
+    ref_sd = LINECOSPAR_REFERENCE_SD.get(name, {})
+    marks = [t for t in (10, 25, 50, 100, 150, 300) if t <= trials]
+    cmp = compare_to_reference(frame, {t: ref.get(t, float("nan")) for t in marks})
+    lines = [
+        f"{title}; reference: algorithms.md §3.3, {LINECOSPAR_REFERENCE_RUNS} runs:",
+        "  trial   mean    sem   reference  ref sem   difference      z",
+    ]
+    for row in cmp.itertuples():
+        t = int(row.trial)
+        if t in ref:
+            rsem = ref_sd[t] / LINECOSPAR_REFERENCE_RUNS**0.5
+            z = row.difference / (row.sem**2 + rsem**2) ** 0.5
+            tail = f"{row.reference:8.3f}  {rsem:7.3f}    {row.difference:+8.3f}  {z:+5.1f}"
+        else:
+            tail = "       -        -           -      -"
+        lines.append(f"  {t:5d}  {row.mean:.3f}  {row.sem:.3f}   {tail}")
+    T = int(frame["trial"].max())
+    last = frame[frame["trial"] > T - 10]
+    per_run = last.groupby("run")["normalized_value"]
+    inc = frame.loc[frame["trial"] == T, "incumbent_normalized_value"].mean()
+    sugg = frame.groupby("run")["num_suggestions"].max().mean()
+    lines += [
+        f"  trials {max(T - 9, 1)}-{T}: mean {per_run.mean().mean():.3f};"
+        f" incumbent at {T}: {inc:.3f}",
+        f"  runs whose median over trials {max(T - 9, 1)}-{T} is below 0.5: "
+        f"{(per_run.median() < 0.5).mean():.3f}; coactive suggestions per run: {sugg:.1f}",
+    ]
+    return "\n".join(lines)
 
 
 def exo_polynomials(

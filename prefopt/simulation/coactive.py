@@ -218,9 +218,17 @@ class GradientFeedback:
     r"""LineCoSpar's gradient rule for smooth objectives such as Hartmann (§3.2).
 
     With :math:`g = \nabla u(x)` (autograd, or forward differences with step
-    ``eps``), take :math:`j = \arg\max_j |g_j|`; if :math:`|g_j| >`
-    ``threshold``, propose :math:`x' = x + \text{step}\,\mathrm{sign}(g_j)\, e_j`
-    clipped to the box, and keep it only if :math:`u(x') > u(x)`.
+    ``eps`` as ``scipy.optimize.approx_fprime``), take
+    :math:`j = \arg\max_j |g_j|`; if :math:`|g_j| >` ``threshold`` (in the
+    utility's raw units), propose
+    :math:`x' = x + \text{step}\,\mathrm{sign}(g_j)\, e_j` and keep it only if
+    :math:`u(x') > u(x)`. A proposal outside the box is clipped to it
+    (``out_of_bounds="clip"``, a shorter move) or dropped (``"drop"``); the
+    reference script does neither and lets suggestions leave the box.
+
+    The rule is applied to whatever points it is given; the loop gives it every
+    executed action (the thesis: "for each sampled action"), whereas the
+    reference script applies it to the preferred action of each answered pair.
 
     Args:
         utility: The hidden utility, `batch_shape x d` -> `batch_shape`.
@@ -229,6 +237,7 @@ class GradientFeedback:
         threshold: The smallest :math:`|g_j|` that yields feedback.
         method: ``"autograd"`` or ``"finite-difference"``.
         eps: The finite-difference step.
+        out_of_bounds: ``"clip"`` or ``"drop"`` proposals outside the box.
     """
 
     def __init__(
@@ -240,14 +249,18 @@ class GradientFeedback:
         threshold: float = 1.0,
         method: str = "autograd",
         eps: float = math.sqrt(torch.finfo(torch.float64).eps),
+        out_of_bounds: str = "clip",
     ) -> None:
         if method not in ("autograd", "finite-difference"):
             raise InputDataError(
                 f"method must be 'autograd' or 'finite-difference', got {method!r}"
             )
+        if out_of_bounds not in ("clip", "drop"):
+            raise InputDataError(f"out_of_bounds must be 'clip' or 'drop', got {out_of_bounds!r}")
         self.utility = utility
         self.bounds = torch.as_tensor(bounds, dtype=_DTYPE)
         self.step, self.threshold, self.method, self.eps = step, threshold, method, eps
+        self.out_of_bounds = out_of_bounds
 
     def gradient(self, X: Tensor) -> Tensor:
         """`batch_shape x d` gradient of the utility at `batch_shape x d` points."""
@@ -276,9 +289,12 @@ class GradientFeedback:
         gj = g.gather(-1, j)  # batch x k x 1
         move = torch.zeros_like(X).scatter(-1, j, self.step * torch.sign(gj))
         Xn = torch.minimum(torch.maximum(X + move, self.bounds[0]), self.bounds[1])
+        inside = (Xn == X + move).all(-1)  # batch x k, no clipping needed
         with torch.no_grad():
             better = self.utility(Xn) > self.utility(X)  # batch x k
         mask = (gj.squeeze(-1).abs() > self.threshold) & better & (Xn != X).any(-1)
+        if self.out_of_bounds == "drop":
+            mask = mask & inside
         return CoactiveFeedback(X, torch.where(mask.unsqueeze(-1), Xn, X), mask)
 
 

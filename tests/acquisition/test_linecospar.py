@@ -77,3 +77,53 @@ def test_bad_input():
         LineCoSpar(model, torch.tensor([[1.0] * 4, [0.0] * 4], dtype=DT), 0.1)
     with pytest.raises(InputDataError, match="x 4"):
         LineCoSpar(model, BOX, 0.1)(torch.rand(3, 5, dtype=DT))
+
+
+def test_redraws_skip_repeated_actions_on_handmade_samples():
+    from prefopt.acquisition.linecospar import _without_repeats
+
+    cand = torch.tensor([[0.0], [0.25], [0.5], [0.75]], dtype=DT).expand(3, 4, 1)
+    cmask = torch.ones(3, 4, dtype=torch.bool)
+    buffer = torch.tensor([[[0.0]], [[0.0]], [[0.5]]], dtype=DT)  # batch x 1 x 1
+    # argmax per draw (S = 5 draws, n = 2: the try limit is position 3):
+    # run 0: 0, 2, 2, 3, 1; run 1: always 0; run 2: 1, 1, 3, 2, 0
+    top = torch.tensor([[0, 0, 1], [2, 0, 1], [2, 0, 3], [3, 0, 2], [1, 0, 0]])
+    samples = torch.nn.functional.one_hot(top, 4).to(DT)  # S x batch x N
+    out = _without_repeats(samples, cand, cmask, buffer, None, n=2, b=1)
+    chosen = out.argmax(-1)  # n x batch
+    # run 0: draw 0 repeats the buffer, draw 1 (0.5) is kept; slot 2 skips draw 2
+    # (a repeat of slot 1) and keeps draw 3. Run 1: every draw repeats, so the
+    # draws from the try limit on are kept. Run 2: draws 0 and 2.
+    assert chosen.tolist() == [[2, 0, 1], [3, 0, 3]]
+    # batch == loop
+    for r in range(3):
+        single = _without_repeats(samples[:, r], cand[r], cmask[r], buffer[r], None, n=2, b=1)
+        assert torch.equal(single, out[:, r])
+    # a masked buffer slot is not a repeat
+    free = _without_repeats(samples, cand, cmask, buffer, torch.zeros(3, 1, dtype=torch.bool), 2, 1)
+    assert free.argmax(-1).tolist() == [[0, 0, 1], [2, 0, 3]]
+
+
+def test_redraws_avoid_repeating_the_buffered_incumbent():
+    g = torch.Generator().manual_seed(3)
+    R = 16
+    X = torch.rand(R, 6, 4, generator=g, dtype=DT)
+    # action 0 beat every other one twice: the posterior is sure it is the best
+    comps = torch.tensor([[0, j] for j in range(1, 6)] * 2).expand(R, 10, 2)
+    model = LINECOSPAR.make_model(X, comps)
+    buffer = X[:, :1]
+    plain = LineCoSpar(model, BOX, 0.1, num_samples=1, buffer_size=1)
+    redraw = LineCoSpar(model, BOX, 0.1, num_samples=1, buffer_size=1, max_redraws=50)
+    q0 = plain(X, buffer=buffer, generator=torch.Generator().manual_seed(0))
+    q1 = redraw(X, buffer=buffer, generator=torch.Generator().manual_seed(0))
+    repeat0 = (q0.points == buffer).all(-1).squeeze(-1)
+    repeat1 = (q1.points == buffer).all(-1).squeeze(-1)
+    assert repeat0.sum() >= R // 4 and not repeat1.any()
+    assert torch.equal(q1.incumbent, q0.incumbent) and q1.pair_mask.all()
+    # max_redraws = 0 is the default behaviour, draw for draw
+    q2 = LineCoSpar(model, BOX, 0.1, 1, 1, max_redraws=0)(
+        X, buffer=buffer, generator=torch.Generator().manual_seed(0)
+    )
+    assert torch.equal(q2.points, q0.points)
+    with pytest.raises(InputDataError, match="max_redraws"):
+        LineCoSpar(model, BOX, 0.1, max_redraws=-1)

@@ -43,3 +43,27 @@ def test_cospar_summary_has_the_reference_numbers(tmp_path):
 def test_bad_study_input(name, options, match):
     with pytest.raises(InputDataError, match=match):
         run_study(name, **options)
+
+
+def test_linecospar_summary_has_reference_errors_and_tail_statistics():
+    result = run_study("linecospar-hartmann", function="h3", variant="n1_b1", runs=3, trials=12)
+    text = result.summary
+    assert "h3_n1_b1_coactive (3 runs, seed 0)" in text
+    assert "0.578" in text and "0.058" in text  # reference mean and SE (0.319 / sqrt 30)
+    assert "trials 3-12: mean" in text and "below 0.5" in text
+    frame = result.frame
+    last = frame[frame["trial"] > 2].groupby("run")["normalized_value"].mean().mean()
+    assert f"{last:.3f}" in text
+
+
+def test_linecospar_redraws_avoid_repeating_the_last_action():
+    result = run_study(
+        "linecospar-hartmann", function="h3", variant="n1_b1", runs=3, trials=15, max_redraws=20
+    )
+    frame = result.frame
+    assert set(frame["variant"]) == {"h3_n1_b1_coactive_redraws20"}
+    assert "0.578" in result.summary  # still compared with the h3 coactive reference
+    xs = frame.sort_values(["run", "trial"])[["run", "x0", "x1", "x2"]]
+    step = xs.groupby("run")[["x0", "x1", "x2"]].diff().dropna()  # first trials have no step
+    assert len(step) == 3 * 14
+    assert bool((step.abs().sum(axis=1) > 0).all())  # no action repeats the one before

@@ -52,10 +52,7 @@ def test_thresholds_match_numpy():
         for d in range(2):
             ref = np.percentile(np.abs(g[r, d]), [50, 75])
             assert np.allclose(thr[r, :, d].numpy(), ref, rtol=1e-14, atol=0)
-    assert (
-        abs(thr[0, 0, 0].item() - 1.28) < 0.005
-        and abs(thr[0, 1, 0].item() - 2.27) < 0.005
-    )
+    assert abs(thr[0, 0, 0].item() - 1.28) < 0.005 and abs(thr[0, 1, 0].item() - 2.27) < 0.005
 
 
 def test_cospar_rule_exact_on_handmade_gradients(handmade):
@@ -76,9 +73,7 @@ def test_cospar_rule_exact_on_handmade_gradients(handmade):
         assert bool(fb.mask[i]) == (expected is not None), k
         assert int(fb.suggested[i]) == (k if expected is None else expected)
     rows = fb.index_comparisons()
-    assert torch.equal(rows[..., 0], fb.suggested) and torch.equal(
-        rows[..., 1], executed
-    )
+    assert torch.equal(rows[..., 0], fb.suggested) and torch.equal(rows[..., 1], executed)
     assert (fb.kinds == int(ComparisonKind.COACTIVE)).all()
     assert fb.weights.tolist() == [0.0, 1.0, 1.0, 0.0, 1.0]
 
@@ -123,9 +118,7 @@ def test_cospar_rule_matches_loop_transcription_on_shipped_functions():
     fb = rule(executed, generator=_gen(2))
     grads = obj.gradients.reshape(4, 2, 30, 30).numpy()
     for r in range(4):
-        thr = np.stack(
-            [np.percentile(np.abs(grads[r, d]), [50, 75]) for d in range(2)], 1
-        )
+        thr = np.stack([np.percentile(np.abs(grads[r, d]), [50, 75]) for d in range(2)], 1)
         for k in range(0, 900, 7):
             expected = _reference_rule(grads[r], thr, k)
             assert bool(fb.mask[r, k]) == (expected is not None)
@@ -162,13 +155,16 @@ def test_gradient_rule_exact():
     assert torch.allclose(fb.suggested, expected, atol=1e-15)
     # |g_j| <= threshold: no feedback
     assert not GradientFeedback(_Linear([0.9, 0.1]), bounds)(X).mask.any()
+    # dropping instead of clipping: the move 0.95 -> 1.05 leaves the box
+    dropped = GradientFeedback(_Linear([3.0, -0.5]), bounds, out_of_bounds="drop")(X)
+    assert dropped.mask.tolist() == [True, False, False]
+    assert torch.equal(dropped.suggested[0], fb.suggested[0])
+    assert torch.equal(dropped.suggested[1:], X[1:])
 
     def narrow(Z: torch.Tensor) -> torch.Tensor:  # the step overshoots: not better
         return -100 * (Z[..., 0] - 0.52) ** 2
 
-    fb2 = GradientFeedback(narrow, bounds)(
-        torch.tensor([[0.5, 0.5], [0.1, 0.5]], dtype=DT)
-    )
+    fb2 = GradientFeedback(narrow, bounds)(torch.tensor([[0.5, 0.5], [0.1, 0.5]], dtype=DT))
     assert fb2.mask.tolist() == [False, True]
 
 
@@ -184,9 +180,7 @@ def test_gradient_rule_autograd_equals_finite_differences():
     assert (h(fa.suggested)[fa.mask] > h(X)[fa.mask]).all()
     diff = (fa.suggested - X)[fa.mask]
     assert ((diff != 0).sum(-1) == 1).all()  # one coordinate moved
-    assert torch.allclose(
-        diff.abs().amax(-1), torch.full((diff.shape[0],), 0.1, dtype=DT)
-    )
+    assert torch.allclose(diff.abs().amax(-1), torch.full((diff.shape[0],), 0.1, dtype=DT))
     for r in range(3):  # batch == loop
         single = a(X[r])
         assert torch.equal(single.suggested, fa.suggested[r])
@@ -223,9 +217,7 @@ def test_box_rule_random_candidates():
 
 def test_bad_inputs(handmade):
     with pytest.raises(InputDataError):
-        CoSparGradientFeedback(
-            GridObjective(cospar_2d_grid(), torch.zeros(900, dtype=DT))
-        )
+        CoSparGradientFeedback(GridObjective(cospar_2d_grid(), torch.zeros(900, dtype=DT)))
     rule = CoSparGradientFeedback(handmade)
     with pytest.raises(InputDataError):
         rule(torch.tensor([900]))
@@ -237,6 +229,8 @@ def test_bad_inputs(handmade):
     h = hartmann(3)
     with pytest.raises(InputDataError):
         GradientFeedback(h, h.bounds, method="adjoint")
+    with pytest.raises(InputDataError, match="out_of_bounds"):
+        GradientFeedback(h, h.bounds, out_of_bounds="wrap")
     with pytest.raises(InputDataError):
         GradientFeedback(h, h.bounds)(torch.rand(2, 4, dtype=DT))
     with pytest.raises(InputDataError):
