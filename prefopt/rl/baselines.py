@@ -70,9 +70,7 @@ def run_psrl(
     _check_iterations(iterations)
     mu0, k0, a0, b0 = (float(v) for v in normal_gamma)
     if not (k0 > 0 and a0 > 0 and b0 > 0):
-        raise InputDataError(
-            f"normal_gamma needs k0, alpha0, beta0 > 0, got {normal_gamma}"
-        )
+        raise InputDataError(f"normal_gamma needs k0, alpha0, beta0 > 0, got {normal_gamma}")
     rng = make_run_generators(runs, generator)
     envb = env.expand(runs)
     S, A, h = envb.num_states, envb.num_actions, envb.horizon
@@ -195,9 +193,7 @@ def run_epmc(
         traj2 = rollout(pol2, envb.transitions, envb.initial, u[:, None, n_u : 2 * n_u])
         vis2, act2 = _visited(traj2, S, A)
         for j, pol in enumerate((pol1, pol2)):
-            values[:, t, j] = policy_value(
-                pol[:, 0], r_true, envb.transitions, envb.initial
-            )
+            values[:, t, j] = policy_value(pol[:, 0], r_true, envb.transitions, envb.initial)
         G1 = trajectory_returns(traj1, envb.rewards)[:, 0]
         G2 = trajectory_returns(traj2, envb.rewards)[:, 0]
         returns[:, t, 0], returns[:, t, 1] = G1, G2
@@ -205,9 +201,7 @@ def run_epmc(
         # sampled action-preference values in the states both trajectories visited
         n_ov = (vis1 & vis2).sum(-1).to(torch.float64).clamp_min(1.0)  # runs
         hi = (n_ov + 1.0) / (2.0 * n_ov)
-        v1 = torch.where(second, 1.0 - hi, hi).reshape(
-            runs, 1, 1, 1
-        )  # T1's action wins
+        v1 = torch.where(second, 1.0 - hi, hi).reshape(runs, 1, 1, 1)  # T1's action wins
         c1 = (act1.unsqueeze(-1) & act2.unsqueeze(-2) & lower).to(torch.float64)
         c2 = (act2.unsqueeze(-1) & act1.unsqueeze(-2) & lower).to(torch.float64)
         has = (c1 + c2) > 0

@@ -27,9 +27,38 @@ name               model
 With the RiverSwim kernel (lengthscale 0) ``gp-preference`` is the same model
 as ``logistic`` up to the prior variance (1.001 vs 1), computed in the dual
 (`m x m`) instead of weight space (`p x p`), as the reference README says.
-``CreditModel("logistic", logistic_noise=1.0)`` is the reading of the reference
-docstring (labels :math:`\pm 1`); ``cov_scale=0.25`` reproduces the
-reference's overconfident posterior (algorithms.md §5.3).
+
+**The logistic link scale.** With :math:`u = r / c` the model
+:math:`\sigma(x^\top r / c)`, :math:`r \sim N(0, v I)` is
+:math:`\sigma(x^\top u)`, :math:`u \sim N(0, v / c^2\, I)`: only
+:math:`\sqrt{v} / c` matters, so the reference docstring's reading (labels
+:math:`\pm 1`, ``CreditModel("logistic", logistic_noise=1.0)``) is the default
+with prior variance 4. It looks correctly specified for a ``logistic:1`` user,
+:math:`P = \sigma(R_w - R_l)`, but the user compares *realized* returns, and
+given the visit counts the return still varies (RiverSwim's reward at the far
+right is a coin flip per step): for the optimal policy its standard deviation
+given :math:`x` is about 2.0 per trajectory, so the difference of two has
+variance :math:`s^2 \approx 8`. Matching the variance of the logistic-plus-
+Gaussian noise with a single logistic gives the effective scale
+:math:`c \approx \sqrt{1/\beta^2 + 3 s^2 / \pi^2} \approx 1.8` for slope
+:math:`\beta = 1` (1.5 for slope 1000, 2.5 for slope 0.5), so :math:`c = 2` is
+the (approximately) well specified scale and :math:`c = 1` is overconfident.
+Measured in RiverSwim (100 runs, seeds 0-99, cumulative regret over 400
+trajectories, :math:`c = 2` vs :math:`c = 1`): 494 ± 13 vs 501 ± 11 for slope 1,
+563 ± 15 vs 572 ± 13 for slope 0.5, and 803 ± 43 vs 1061 ± 79 for slope 1000.
+
+**Imitating the reference.** The reference code fits the default's likelihood
+and prior (so the same posterior mean) but with the Hessian of labels
+:math:`\pm 1`, 4x the likelihood's curvature: ``curvature_scale=4`` reproduces
+its covariance :math:`(\Sigma_0^{-1} + 4 X^\top W X / c^2)^{-1}` exactly (and
+its posterior to the tolerance of its L-BFGS-B); ``cov_scale=0.25`` (the whole
+covariance divided by 4) is the cruder version (algorithms.md §5.3). Both
+sample from an overconfident posterior, which in RiverSwim exploits sooner:
+with ``curvature_scale=4`` (100 runs) the regret is 353 ± 9 for slope 1, 405 ±
+16 for slope 0.5 and 898 ± 85 for slope 1000 (reference table, 20 runs: 411,
+413, 816; the reference code rerun over seeds 0-59: 377 ± 17 for slope 1),
+against 494 ± 13, 563 ± 15 and 803 ± 43 for the Laplace posterior. Neither is a
+default: the narrower spread is a bug, not a model of the user.
 """
 
 from __future__ import annotations
@@ -73,6 +102,9 @@ class CreditModel:
         cov_scale: Multiplier of the posterior covariance used for sampling (the
             reference logistic model's ``cov_scale``; 1 is the Bayesian
             posterior, 0.25 mimics the reference's 4x overstated Hessian).
+        curvature_scale: ``logistic`` only: multiplier of the likelihood's
+            curvature in the Laplace precision (1: the Laplace approximation; 4:
+            the reference code's label-scale bug, reproduced exactly).
     """
 
     name: str = "blr"
@@ -85,6 +117,7 @@ class CreditModel:
     gp_prior_cov: float = 1.0 + 1e-3
     gp_noise: float = 2.0
     cov_scale: float = 1.0
+    curvature_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.name not in CREDIT_MODELS:
@@ -93,6 +126,12 @@ class CreditModel:
             )
         if not (math.isfinite(self.cov_scale) and self.cov_scale > 0):
             raise InputDataError(f"cov_scale must be positive, got {self.cov_scale}")
+        if not (math.isfinite(self.curvature_scale) and self.curvature_scale > 0):
+            raise InputDataError(f"curvature_scale must be positive, got {self.curvature_scale}")
+        if self.curvature_scale != 1.0 and self.name != "logistic":
+            raise InputDataError(
+                f"curvature_scale applies to the 'logistic' model only, got {self.name!r}"
+            )
 
     def prior(self, runs: int, p: int) -> LinearPosterior:
         """The prior over `runs x p` utilities (before any preference)."""
@@ -103,9 +142,7 @@ class CreditModel:
             "gp-preference": self.gp_prior_cov,
         }[self.name]
         eye = torch.eye(p, dtype=torch.float64).expand(runs, p, p)
-        return LinearPosterior(
-            torch.zeros(runs, p, dtype=torch.float64), math.sqrt(var) * eye
-        )
+        return LinearPosterior(torch.zeros(runs, p, dtype=torch.float64), math.sqrt(var) * eye)
 
     def fit(
         self,
@@ -168,12 +205,14 @@ class CreditModel:
                 prior_cov=self.logistic_prior_cov,
                 init=warm_start,
             )
+            if self.curvature_scale != 1.0:
+                post = self._rescaled_curvature(diff, weights, post.mean)
             return post, post.mean
         if self.name == "gpr":
             X = torch.cat([winners, losers], dim=-2)  # runs x 2m x p
-            y = torch.cat(
-                [torch.full((runs, m), 0.5), torch.full((runs, m), -0.5)], dim=-1
-            ).to(torch.float64)
+            y = torch.cat([torch.full((runs, m), 0.5), torch.full((runs, m), -0.5)], dim=-1).to(
+                torch.float64
+            )
             w = torch.cat([weights, weights], dim=-1)
             post = gp_regression_credit(
                 X, y, w, prior_cov=self.gpr_prior_cov, noise_var=self.gpr_noise_var
@@ -181,20 +220,42 @@ class CreditModel:
             return post, None
         return self._fit_gp_preference(diff, weights, warm_start)
 
+    def _rescaled_curvature(self, diff: Tensor, weights: Tensor, mean: Tensor) -> LinearPosterior:
+        r"""Laplace posterior at the mode with the likelihood curvature times ``curvature_scale``.
+
+        :math:`H = I / v + s\, X^\top \mathrm{diag}(w \kappa) X / c^2` with
+        :math:`\kappa = \sigma(z) \sigma(-z)`, :math:`z = x^\top \mu / c`.
+
+        Args:
+            diff: `runs x m x p` rows :math:`x_w - x_l`.
+            weights: `runs x m` row weights.
+            mean: `runs x p` posterior mode :math:`\mu`.
+
+        Returns:
+            The `runs x p` posterior :math:`N(\mu, H^{-1})`.
+        """
+        c = self.logistic_noise
+        z = (diff @ mean.unsqueeze(-1)).squeeze(-1) / c  # runs x m
+        kappa = weights * torch.sigmoid(z) * torch.sigmoid(-z)
+        p = diff.shape[-1]
+        eye = torch.eye(p, dtype=torch.float64)
+        H = eye / self.logistic_prior_cov + (self.curvature_scale / c**2) * (
+            diff.transpose(-1, -2) @ (kappa.unsqueeze(-1) * diff)
+        )
+        root = _safe_cholesky(H)
+        cov = torch.cholesky_inverse(root)
+        return LinearPosterior(mean, _safe_cholesky(cov))
+
     def _fit_gp_preference(
         self, diff: Tensor, weights: Tensor, warm_start: Tensor | None
     ) -> tuple[LinearPosterior, Tensor]:
         runs, m, p = diff.shape
         K = self.gp_prior_cov * torch.eye(p, dtype=torch.float64).expand(runs, p, p)
-        obs = DenseObservations(
-            diff, torch.full((runs, m), self.gp_noise, dtype=torch.float64)
-        )
+        obs = DenseObservations(diff, torch.full((runs, m), self.gp_noise, dtype=torch.float64))
         init = None
         if warm_start is not None and warm_start.shape[-1] <= m:
             init = torch.nn.functional.pad(warm_start, (0, m - warm_start.shape[-1]))
-        state = find_mode(
-            obs.gram(K), LogisticLikelihood(noise=1.0), weights, init=init
-        )
+        state = find_mode(obs.gram(K), LogisticLikelihood(noise=1.0), weights, init=init)
         mean, cov = posterior_moments(state, obs.cross(K), K)
         return LinearPosterior(mean, _safe_cholesky(cov)), state.beta
 

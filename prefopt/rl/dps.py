@@ -63,11 +63,7 @@ def record_transitions(counts: Tensor, traj: Trajectories) -> Tensor:
 
 
 def _check_iterations(iterations: int) -> None:
-    if (
-        isinstance(iterations, bool)
-        or not isinstance(iterations, int)
-        or iterations < 1
-    ):
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise InputDataError(f"iterations must be a positive int, got {iterations!r}")
 
 
@@ -130,9 +126,7 @@ def run_dps(
         policy = _sample_policies(posterior.mean, posterior.scale_tril, P_s, h, rng)
         values[:, t] = policy_value(policy, r_true, P_true, mu_true)
         u = rng.rand(2 * n_u + 1)  # runs x (2 n_u + 1)
-        traj = rollout(
-            policy, envb.transitions, envb.initial, u[:, :-1].reshape(runs, 2, n_u)
-        )
+        traj = rollout(policy, envb.transitions, envb.initial, u[:, :-1].reshape(runs, 2, n_u))
         counts = record_transitions(counts, traj)
         x = visit_counts(traj, S, A)  # runs x 2 x p
         G = trajectory_returns(traj, envb.rewards)  # runs x 2

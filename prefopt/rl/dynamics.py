@@ -44,9 +44,7 @@ def sample_dirichlet_dynamics(
         InputDataError: On negative counts or a non-positive prior.
     """
     if counts.dim() != 4:
-        raise InputDataError(
-            f"counts must be `runs x S x A x S`, got {tuple(counts.shape)}"
-        )
+        raise InputDataError(f"counts must be `runs x S x A x S`, got {tuple(counts.shape)}")
     if (counts < 0).any():
         raise InputDataError("transition counts must be non-negative")
     if not prior > 0:

@@ -107,8 +107,7 @@ class TabularMDP:
             )
         if R.shape != P.shape:
             raise InputDataError(
-                f"rewards must have the shape of transitions {tuple(P.shape)}, "
-                f"got {tuple(R.shape)}"
+                f"rewards must have the shape of transitions {tuple(P.shape)}, got {tuple(R.shape)}"
             )
         if mu.shape != P.shape[:-3] + P.shape[-1:]:
             raise InputDataError(
@@ -154,8 +153,7 @@ class TabularMDP:
             return self
         if self.batch_shape != torch.Size([]):
             raise InputDataError(
-                f"cannot expand an MDP with batch_shape {tuple(self.batch_shape)} "
-                f"to {runs} runs"
+                f"cannot expand an MDP with batch_shape {tuple(self.batch_shape)} to {runs} runs"
             )
         S, A = self.num_states, self.num_actions
         return TabularMDP(
@@ -214,9 +212,7 @@ def riverswim(num_states: int = 6, horizon: int = 50) -> TabularMDP:
     return TabularMDP(P, R, initial, horizon, "riverswim")
 
 
-def _dirichlet_ones(
-    shape: tuple[int, ...], generator: torch.Generator | None
-) -> Tensor:
+def _dirichlet_ones(shape: tuple[int, ...], generator: torch.Generator | None) -> Tensor:
     # Dirichlet(1) = normalized Exponential(1) draws
     e = -torch.log1p(-torch.rand(shape, generator=generator, dtype=torch.float64))
     return e / e.sum(-1, keepdim=True)
@@ -290,16 +286,12 @@ def mountain_car(
     if not isinstance(bins, int) or bins < 2:
         raise InputDataError(f"bins must be an int >= 2, got {bins!r}")
     if not isinstance(samples_per_bin, int) or samples_per_bin < 1:
-        raise InputDataError(
-            f"samples_per_bin must be a positive int, got {samples_per_bin!r}"
-        )
+        raise InputDataError(f"samples_per_bin must be a positive int, got {samples_per_bin!r}")
     lo = torch.tensor([-1.2, -0.07], dtype=torch.float64)
     hi = torch.tensor([0.6, 0.07], dtype=torch.float64)
     width = (hi - lo) / bins
     nb, A, n = bins * bins, 3, samples_per_bin
-    ij = torch.stack(
-        torch.meshgrid(torch.arange(bins), torch.arange(bins), indexing="ij"), -1
-    )
+    ij = torch.stack(torch.meshgrid(torch.arange(bins), torch.arange(bins), indexing="ij"), -1)
     corner = lo + width * ij.reshape(nb, 1, 1, 2).to(torch.float64)  # nb x 1 x 1 x 2
     u = torch.rand(nb, A, n, 3, generator=generator, dtype=torch.float64)
     x = corner[..., 0] + width[0] * u[..., 0]  # nb x A x n
@@ -352,6 +344,4 @@ def make_env(
         return random_mdp(generator=generator, **kwargs)
     if name == "mountain-car":
         return mountain_car(generator=generator, **kwargs)
-    raise InputDataError(
-        f"unknown environment {name!r}; expected one of {ENVIRONMENTS}"
-    )
+    raise InputDataError(f"unknown environment {name!r}; expected one of {ENVIRONMENTS}")

@@ -42,13 +42,9 @@ class PreferenceNoise:
 
     def __post_init__(self) -> None:
         if self.kind not in NOISE_KINDS:
-            raise InputDataError(
-                f"unknown noise kind {self.kind!r}; expected one of {NOISE_KINDS}"
-            )
+            raise InputDataError(f"unknown noise kind {self.kind!r}; expected one of {NOISE_KINDS}")
         if not (math.isfinite(self.slope) and self.slope > 0):
-            raise InputDataError(
-                f"noise slope must be positive and finite, got {self.slope}"
-            )
+            raise InputDataError(f"noise slope must be positive and finite, got {self.slope}")
 
     def __str__(self) -> str:
         if self.kind == "deterministic":
@@ -72,9 +68,7 @@ class PreferenceNoise:
         scale = torch.maximum(first.abs(), second.abs()).clamp_min(1.0)
         return (second - first).abs() <= _TIE_TOL * scale
 
-    def sample(
-        self, first: Tensor, second: Tensor, uniform: Tensor
-    ) -> tuple[Tensor, Tensor]:
+    def sample(self, first: Tensor, second: Tensor, uniform: Tensor) -> tuple[Tensor, Tensor]:
         """Draw preferences.
 
         Args:
@@ -114,8 +108,7 @@ def parse_noise(spec: str | PreferenceNoise) -> PreferenceNoise:
         return PreferenceNoise("deterministic", 1.0)
     if kind not in NOISE_KINDS:
         raise InputDataError(
-            f"unknown noise {spec!r}; expected 'logistic:SLOPE', 'linear:SLOPE' or "
-            "'deterministic'"
+            f"unknown noise {spec!r}; expected 'logistic:SLOPE', 'linear:SLOPE' or 'deterministic'"
         )
     if not value:
         raise InputDataError(f"noise {spec!r} needs a slope, e.g. '{kind}:1'")

@@ -52,9 +52,7 @@ def _check(rewards: Tensor, transitions: Tensor, horizon: int) -> None:
         )
 
 
-def value_iteration(
-    rewards: Tensor, transitions: Tensor, horizon: int
-) -> PlanningResult:
+def value_iteration(rewards: Tensor, transitions: Tensor, horizon: int) -> PlanningResult:
     r"""Solve a batch of finite-horizon MDPs by backward induction.
 
     Args:
@@ -84,9 +82,7 @@ def value_iteration(
     return PlanningResult(policy, values)
 
 
-def evaluate_policy(
-    action_probs: Tensor, rewards: Tensor, transitions: Tensor
-) -> Tensor:
+def evaluate_policy(action_probs: Tensor, rewards: Tensor, transitions: Tensor) -> Tensor:
     r"""Exact values of a (possibly stochastic, time-dependent) policy.
 
     Args:
@@ -112,11 +108,7 @@ def evaluate_policy(
     # with k columns instead of k matrix-vector products on copies of the MDP
     shared = len(batch) > 0 and len(tb) == len(batch) and tb[-1] == 1 and batch[-1] > 1
     if shared:
-        P = (
-            transitions.squeeze(-4)
-            .expand(*batch[:-1], S, A, S)
-            .reshape(*batch[:-1], S * A, S)
-        )
+        P = transitions.squeeze(-4).expand(*batch[:-1], S, A, S).reshape(*batch[:-1], S * A, S)
     else:
         P = transitions.expand(*batch, S, A, S).reshape(*batch, S * A, S)
     values = rewards.new_zeros(*batch, horizon + 1, S)

@@ -90,9 +90,7 @@ def rollout(
     r = torch.arange(runs).unsqueeze(-1).expand(runs, k)  # runs x k
     j = torch.arange(k).unsqueeze(0).expand(runs, k)
     cdf_p = transitions.cumsum(-1)  # runs x S x A x S
-    s = _categorical(
-        initial.cumsum(-1).unsqueeze(1).expand(runs, k, -1), uniforms[..., 0]
-    )
+    s = _categorical(initial.cumsum(-1).unsqueeze(1).expand(runs, k, -1), uniforms[..., 0])
     states = torch.empty(runs, k, h + 1, dtype=torch.long)
     actions = torch.empty(runs, k, h, dtype=torch.long)
     states[..., 0] = s

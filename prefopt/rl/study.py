@@ -10,7 +10,16 @@ r"""Named RL studies: DPS and its baselines, with the reference code's numbers b
 - ``results.png``: mean return and cumulative regret (± one standard error);
 - ``summary.txt``: mean return over iterations 1-20, 21-50, 51-100, 101-200 and
   the cumulative regret over all trajectories, beside the reference numbers of
-  algorithms.md §5.5 where they exist (RiverSwim).
+  algorithms.md §5.5 where they exist (RiverSwim), with ``z``: the difference in
+  units of its standard error (see :func:`summarize`).
+
+The reference cells are means of only 20 runs (10 for GP preference), so they
+carry sampling error of their own. Rerun unchanged (``np.random.seed(s)``), the
+reference code's BLR / slope-1000 cell gives, over seeds 0-99, 20-run block
+means of 9.18-9.42 (return over iterations 101-200) and 590-639 (regret) around
+9.26 ± 0.03 and 611 ± 13 (table: 9.32, 591); its logistic / slope-1 cell gives,
+over seeds 0-59, blocks of 9.52-9.60 and 326-437 around 9.57 ± 0.05 and
+377 ± 17 (table: 9.54, 411).
 
 PSRL rolls out one trajectory per iteration, so it runs ``2 * iterations``
 iterations (the same number of trajectories as DPS).
@@ -37,6 +46,7 @@ __all__ = [
     "METHODS",
     "REFERENCE_DPS_RIVERSWIM",
     "REFERENCE_PSRL_RIVERSWIM",
+    "REFERENCE_RUNS",
     "STUDIES",
     "run_rl_study",
     "summarize",
@@ -45,9 +55,7 @@ __all__ = [
 METHODS = ("dps", "epmc", "psrl")
 
 # algorithms.md §5.5: (return 1-20, 21-50, 51-100, 101-200, cumulative regret / 400)
-REFERENCE_DPS_RIVERSWIM: dict[
-    tuple[str, str], tuple[float, float, float, float, float]
-] = {
+REFERENCE_DPS_RIVERSWIM: dict[tuple[str, str], tuple[float, float, float, float, float]] = {
     ("blr", "logistic:1000"): (1.83, 7.26, 8.94, 9.32, 591),
     ("blr", "logistic:1"): (1.96, 7.40, 8.71, 9.14, 635),
     ("blr", "logistic:0.5"): (1.91, 6.97, 8.53, 8.99, 713),
@@ -71,28 +79,24 @@ REFERENCE_DPS_RIVERSWIM: dict[
 }
 # PSRL, numeric rewards: return over trajectories 1-40, 41-100, 201-400; regret / 400
 REFERENCE_PSRL_RIVERSWIM = (6.55, 9.71, 9.64, 126.0)
+# runs behind each reference cell (algorithms.md §5.5)
+REFERENCE_RUNS = {"blr": 20, "logistic": 20, "gpr": 20, "gp-preference": 10, "psrl": 20}
 
 DPS_BINS = ((1, 20), (21, 50), (51, 100), (101, 200))
 PSRL_BINS = ((1, 40), (41, 100), (201, 400))
 
 STUDIES: dict[str, dict[str, str]] = {
-    f"{method}-{env}": {"method": method, "env": env}
-    for method in METHODS
-    for env in ENVIRONMENTS
+    f"{method}-{env}": {"method": method, "env": env} for method in METHODS for env in ENVIRONMENTS
 }
 """CLI names (``dps-riverswim``, ``psrl-mountain-car``, ...) -> study kwargs."""
 
 
 def _make_envs(env: str, runs: int, seed: int, horizon: int | None) -> TabularMDP:
     if env not in ENVIRONMENTS:
-        raise InputDataError(
-            f"unknown environment {env!r}; expected one of {ENVIRONMENTS}"
-        )
+        raise InputDataError(f"unknown environment {env!r}; expected one of {ENVIRONMENTS}")
     if env != "random-mdp":
         # Mountain Car's tabular model is one fixed Monte Carlo estimate
-        return make_env(
-            env, horizon=horizon, generator=torch.Generator().manual_seed(0)
-        )
+        return make_env(env, horizon=horizon, generator=torch.Generator().manual_seed(0))
     mdps = [
         make_env(
             env,
@@ -190,6 +194,8 @@ def run_rl_study(
         cname = model.name if method == "dps" else "-"
         if method == "dps" and model.cov_scale != 1.0:
             cname += f" (cov_scale {model.cov_scale:g})"
+        if method == "dps" and model.curvature_scale != 1.0:
+            cname += f" (curvature_scale {model.curvature_scale:g})"
         nname = str(user) if method != "psrl" else "-"
         _plot(
             frame,
@@ -204,13 +210,14 @@ def run_rl_study(
             f"optimal expected return: {float(trace.optimal.mean()):.3f}\n"
         )
         ref = _reference(env, method, model.name, str(user))
-        (out / "summary.txt").write_text(header + summarize(frame, method, ref))
+        n_ref = REFERENCE_RUNS.get("psrl" if method == "psrl" else model.name, 20)
+        (out / "summary.txt").write_text(
+            header + summarize(frame, method, ref, reference_runs=n_ref)
+        )
     return frame
 
 
-def _reference(
-    env: str, method: str, credit: str, noise: str
-) -> tuple[float, ...] | None:
+def _reference(env: str, method: str, credit: str, noise: str) -> tuple[float, ...] | None:
     if env != "riverswim":
         return None
     if method == "psrl":
@@ -221,19 +228,37 @@ def _reference(
 
 
 def summarize(
-    frame: pd.DataFrame, method: str = "dps", reference: tuple[float, ...] | None = None
+    frame: pd.DataFrame,
+    method: str = "dps",
+    reference: tuple[float, ...] | None = None,
+    *,
+    reference_runs: int = 20,
 ) -> str:
-    """Binned mean returns and total regret (mean ± standard error over runs).
+    r"""Binned mean returns and total regret (mean ± standard error over runs).
+
+    Beside each reference number, ``z`` is the difference divided by its
+    standard error :math:`\sqrt{s^2/n + s^2/n_\text{ref}}`, with :math:`s` the
+    per-run standard deviation measured here (an estimate of the reference's, as
+    only its means are known) and :math:`n, n_\text{ref}` the numbers of runs;
+    :math:`|z| < 2` is within sampling error.
 
     Args:
         frame: A table from :func:`run_rl_study`.
         method: ``'psrl'`` bins by trajectories 1-40, 41-100, 201-400; the others
             by iterations 1-20, 21-50, 51-100, 101-200.
         reference: The reference numbers in the same order (bins, then regret).
+        reference_runs: Number of runs behind each reference number.
 
     Returns:
         A plain-text table.
+
+    Raises:
+        InputDataError: If ``reference_runs`` is not a positive int.
     """
+    if isinstance(reference_runs, bool) or not (
+        isinstance(reference_runs, int) and reference_runs >= 1
+    ):
+        raise InputDataError(f"reference_runs must be a positive int, got {reference_runs!r}")
     key, bins, unit = (
         ("trajectories", PSRL_BINS, "trajectories")
         if method == "psrl"
@@ -242,24 +267,39 @@ def summarize(
     ref = list(reference) if reference is not None else []
     n_traj = int(frame["trajectories"].max())
     full = bins[-1][1] == int(frame[key].max())
-    lines = [f"{'quantity':<40} {'measured':>16} {'reference':>10}"]
+    lines = [f"{'quantity':<40} {'measured':>16} {'reference':>10} {'z':>6}"]
     for i, (lo, hi) in enumerate(bins):
         part = frame[(frame[key] >= lo) & (frame[key] <= hi)]
         if part.empty or int(part[key].max()) < hi:
             continue
         per_run = part.groupby("run")["return"].mean()
         r = ref[i] if i < len(ref) - 1 else None
-        lines.append(_row(f"return, {unit} {lo}-{hi}", per_run, r))
+        lines.append(_row(f"return, {unit} {lo}-{hi}", per_run, r, reference_runs))
     total = frame.groupby("run")["regret"].sum()
     r = ref[-1] if ref and full else None
-    lines.append(_row(f"cumulative regret ({n_traj} trajectories)", total, r))
+    lines.append(_row(f"cumulative regret ({n_traj} trajectories)", total, r, reference_runs))
+    if ref:
+        lines.append(
+            f"(reference: {reference_runs} runs of the reference code; z = "
+            "(measured - reference) / its standard error, taking the reference's "
+            "per-run spread equal to the one measured here; |z| < 2: within "
+            "sampling error)"
+        )
     return "\n".join(lines) + "\n"
 
 
-def _row(name: str, per_run: pd.Series, reference: float | None) -> str:
-    sem = float(per_run.sem()) if len(per_run) > 1 else float("nan")
-    rs = f"{reference:10.2f}" if reference is not None else f"{'-':>10}"
-    return f"{name:<40} {float(per_run.mean()):9.2f} ± {sem:4.2f} {rs}"
+def _row(name: str, per_run: pd.Series, reference: float | None, reference_runs: int) -> str:
+    n = len(per_run)
+    mean = float(per_run.mean())
+    sem = float(per_run.sem()) if n > 1 else float("nan")
+    rs, zs = f"{'-':>10}", f"{'-':>6}"
+    if reference is not None:
+        rs = f"{reference:10.2f}"
+        sd = float(per_run.std()) if n > 1 else float("nan")
+        se = sd * (1.0 / n + 1.0 / reference_runs) ** 0.5
+        if se > 0:  # False for nan
+            zs = f"{(mean - reference) / se:6.1f}"
+    return f"{name:<40} {mean:9.2f} ± {sem:4.2f} {rs} {zs}"
 
 
 def _plot(frame: pd.DataFrame, optimal: float, title: str, path: Path) -> None:

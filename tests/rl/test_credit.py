@@ -39,13 +39,9 @@ def test_batch_equals_loop_and_padding(name):
     post, _ = model.fit(w, l, weights)
     for r in range(2):
         m = 6 if r == 0 else 4
-        single, _ = model.fit(
-            w[r : r + 1, :m], l[r : r + 1, :m], weights[r : r + 1, :m]
-        )
+        single, _ = model.fit(w[r : r + 1, :m], l[r : r + 1, :m], weights[r : r + 1, :m])
         torch.testing.assert_close(post.mean[r], single.mean[0], atol=1e-8, rtol=1e-8)
-        torch.testing.assert_close(
-            post.scale_tril[r], single.scale_tril[0], atol=1e-8, rtol=1e-8
-        )
+        torch.testing.assert_close(post.scale_tril[r], single.scale_tril[0], atol=1e-8, rtol=1e-8)
 
 
 def test_gp_preference_equals_logistic_with_scale_two():
@@ -53,9 +49,9 @@ def test_gp_preference_equals_logistic_with_scale_two():
     w, l = _data(m=8)
     weights = torch.ones(2, 8, dtype=torch.float64)
     gp, _ = make_credit("gp-preference").fit(w, l, weights)
-    lr, _ = CreditModel(
-        "logistic", logistic_noise=2.0, logistic_prior_cov=1.0 + 1e-3
-    ).fit(w, l, weights)
+    lr, _ = CreditModel("logistic", logistic_noise=2.0, logistic_prior_cov=1.0 + 1e-3).fit(
+        w, l, weights
+    )
     torch.testing.assert_close(gp.mean, lr.mean, atol=1e-7, rtol=1e-7)
     torch.testing.assert_close(gp.covariance, lr.covariance, atol=1e-7, rtol=1e-7)
 
@@ -80,3 +76,36 @@ def test_cov_scale_shrinks_the_sampling_covariance():
     torch.testing.assert_close(narrow.covariance, 0.25 * base.covariance)
     with pytest.raises(InputDataError, match="cov_scale"):
         CreditModel("blr", cov_scale=0.0)
+
+
+def test_curvature_scale_four_is_the_reference_hessian():
+    """The reference's Hessian (algorithms.md §5.3) with its labels y = 0.5.
+
+    H = Σ0^-1 + Σ_i x_i x_i^T e^{y x_i^T r} / (1 + e^{y x_i^T r})^2.
+    """
+    w, l = _data(m=8)
+    weights = torch.ones(2, 8, dtype=torch.float64)
+    weights[1, 6:] = 0.0
+    base, _ = make_credit("logistic").fit(w, l, weights)
+    ref, _ = CreditModel("logistic", curvature_scale=4.0).fit(w, l, weights)
+    torch.testing.assert_close(ref.mean, base.mean)  # the same likelihood and prior
+    for r in range(2):
+        H = torch.eye(5, dtype=torch.float64)
+        for i in range(8 if r == 0 else 6):
+            x = w[r, i] - l[r, i]
+            e = torch.exp(0.5 * x @ base.mean[r])
+            H = H + torch.outer(x, x) * e / (1 + e) ** 2
+        torch.testing.assert_close(ref.covariance[r], torch.linalg.inv(H))
+    # overconfident: every marginal variance is smaller than the Laplace one
+    assert bool(
+        (
+            ref.covariance.diagonal(dim1=-2, dim2=-1) < base.covariance.diagonal(dim1=-2, dim2=-1)
+        ).all()
+    )
+
+
+def test_curvature_scale_checks():
+    with pytest.raises(InputDataError, match="curvature_scale"):
+        CreditModel("logistic", curvature_scale=-1.0)
+    with pytest.raises(InputDataError, match="logistic"):
+        CreditModel("blr", curvature_scale=4.0)

@@ -31,10 +31,7 @@ def test_batch_equals_loop(credit):
 
 
 def test_per_run_environments():
-    mdps = [
-        random_mdp(horizon=5, generator=torch.Generator().manual_seed(s))
-        for s in range(2)
-    ]
+    mdps = [random_mdp(horizon=5, generator=torch.Generator().manual_seed(s)) for s in range(2)]
     from prefopt.rl import TabularMDP
 
     env = TabularMDP(
@@ -59,9 +56,7 @@ def test_per_run_environments():
 def test_dps_beats_random_policies_in_riverswim():
     env = riverswim()
     uniform = torch.full((50, 6, 2), 0.5, dtype=torch.float64)
-    random_value = policy_value(
-        uniform, env.expected_rewards, env.transitions, env.initial
-    ).item()
+    random_value = policy_value(uniform, env.expected_rewards, env.transitions, env.initial).item()
     tr = run_dps(
         env,
         credit="logistic",
@@ -104,9 +99,7 @@ def test_bad_input():
 def test_mountain_car_smoke():
     from prefopt.rl import mountain_car
 
-    env = mountain_car(
-        horizon=30, samples_per_bin=50, generator=torch.Generator().manual_seed(0)
-    )
+    env = mountain_car(horizon=30, samples_per_bin=50, generator=torch.Generator().manual_seed(0))
     tr = run_dps(
         env,
         credit="blr",

@@ -31,9 +31,7 @@ def test_rows_sum_to_one_and_per_run_streams():
     s = sample_dirichlet_dynamics(counts, 2, generator=rng)
     assert s.shape == (3, 2, 4, 2, 4)
     torch.testing.assert_close(s.sum(-1), torch.ones(3, 2, 4, 2, dtype=torch.float64))
-    single = sample_dirichlet_dynamics(
-        counts[1:2], 2, generator=RunGenerators.from_seeds([6])
-    )
+    single = sample_dirichlet_dynamics(counts[1:2], 2, generator=RunGenerators.from_seeds([6]))
     torch.testing.assert_close(s[1:2], single)
 
 

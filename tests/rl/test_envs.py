@@ -28,9 +28,7 @@ def test_random_mdp_is_seeded_and_normalized():
     a = random_mdp(generator=torch.Generator().manual_seed(3))
     b = random_mdp(generator=torch.Generator().manual_seed(3))
     c = random_mdp(generator=torch.Generator().manual_seed(4))
-    assert torch.equal(a.transitions, b.transitions) and torch.equal(
-        a.rewards, b.rewards
-    )
+    assert torch.equal(a.transitions, b.transitions) and torch.equal(a.rewards, b.rewards)
     assert not torch.equal(a.transitions, c.transitions)
     assert a.transitions.shape == (10, 5, 10)
     assert a.rewards.min().item() == 0.0
@@ -41,9 +39,7 @@ def test_random_mdp_is_seeded_and_normalized():
 def test_mountain_car_model():
     env = mountain_car(samples_per_bin=200, generator=torch.Generator().manual_seed(0))
     assert env.num_states == 101 and env.num_actions == 3 and env.horizon == 500
-    torch.testing.assert_close(
-        env.transitions.sum(-1), torch.ones(101, 3, dtype=torch.float64)
-    )
+    torch.testing.assert_close(env.transitions.sum(-1), torch.ones(101, 3, dtype=torch.float64))
     # the goal is absorbing and free; every other step costs 1
     assert env.transitions[100, :, 100].eq(1.0).all()
     assert env.rewards[100].eq(0.0).all() and env.rewards[:100].eq(-1.0).all()
@@ -53,10 +49,7 @@ def test_mountain_car_model():
 
 def test_make_env_names():
     assert make_env("riverswim", horizon=7).horizon == 7
-    assert (
-        make_env("random-mdp", generator=torch.Generator().manual_seed(0)).num_actions
-        == 5
-    )
+    assert make_env("random-mdp", generator=torch.Generator().manual_seed(0)).num_actions == 5
     with pytest.raises(InputDataError, match="unknown environment"):
         make_env("cartpole")
 

@@ -55,10 +55,7 @@ def test_stochastic_policy_evaluation_matches_mixture():
 
 
 def test_batch_equals_loop():
-    envs = [
-        random_mdp(5, 3, 4, generator=torch.Generator().manual_seed(s))
-        for s in range(3)
-    ]
+    envs = [random_mdp(5, 3, 4, generator=torch.Generator().manual_seed(s)) for s in range(3)]
     r = torch.stack([e.expected_rewards for e in envs])
     P = torch.stack([e.transitions for e in envs])
     batched = value_iteration(r, P, 4)

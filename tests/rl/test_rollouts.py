@@ -29,9 +29,7 @@ def test_visit_counts_sum_to_horizon_and_index():
     # only "right" entries (index 2 s + 1) are visited
     assert x[..., 0::2].eq(0).all()
     manual = torch.zeros(12, dtype=torch.float64)
-    for s, a in zip(
-        traj.states[1, 2, :-1].tolist(), traj.actions[1, 2].tolist(), strict=True
-    ):
+    for s, a in zip(traj.states[1, 2, :-1].tolist(), traj.actions[1, 2].tolist(), strict=True):
         manual[2 * s + a] += 1
     assert torch.equal(x[1, 2], manual)
 
@@ -39,18 +37,14 @@ def test_visit_counts_sum_to_horizon_and_index():
 def test_deterministic_chain_and_returns():
     env = _env(1)
     left = torch.zeros(1, 1, 50, 6, dtype=torch.long)
-    traj = rollout(
-        left, env.transitions, env.initial, torch.rand(1, 1, 101, dtype=torch.float64)
-    )
+    traj = rollout(left, env.transitions, env.initial, torch.rand(1, 1, 101, dtype=torch.float64))
     assert traj.states.eq(0).all()
     G = trajectory_returns(traj, env.rewards)
     assert G.item() == pytest.approx(50 * 0.005)
 
 
 def test_empirical_transitions_match_model():
-    env = random_mdp(
-        4, 2, horizon=200, generator=torch.Generator().manual_seed(0)
-    ).expand(1)
+    env = random_mdp(4, 2, horizon=200, generator=torch.Generator().manual_seed(0)).expand(1)
     g = RunGenerators.from_seeds([3])
     probs = torch.full((1, 4, 200, 4, 2), 0.5, dtype=torch.float64)
     traj = rollout(probs, env.transitions, env.initial, g.rand(4, 401))
