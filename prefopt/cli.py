@@ -117,6 +117,10 @@ def study(
     redraws: int = typer.Option(
         0, help="linecospar-hartmann: Thompson redraws of repeated actions (POLAR: 50)."
     ),
+    reference_numerics: bool = typer.Option(
+        False,
+        help="cospar-2d: reproduce the reference code's silent MAP failure (not a fix).",
+    ),
 ) -> None:
     """Run a named study; writes results.csv, a plot and summary.txt to the output folder."""
     _threads()
@@ -137,6 +141,7 @@ def study(
             method,
             seed,
             redraws,
+            reference_numerics,
         )
     except PrefoptError as err:
         console.print(f"[red]error:[/red] {err}")
@@ -157,6 +162,7 @@ def _study(
     method: str | None,
     seed: int,
     redraws: int = 0,
+    reference_numerics: bool = False,
 ) -> None:
     from prefopt.exceptions import InputDataError
 
@@ -173,6 +179,7 @@ def _study(
             options["trials"] = trials
         if name == "cospar-2d":
             options["variant"] = variant or "n1_b1_coactive"
+            options["reference_numerics"] = reference_numerics
         if name == "linecospar-hartmann":
             options.update(
                 function=function,

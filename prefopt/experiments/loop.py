@@ -31,7 +31,8 @@ from torch import Tensor
 
 from prefopt.acquisition import CoSpar, LineCoSpar, Query
 from prefopt.data import ComparisonKind
-from prefopt.exceptions import InputDataError
+from prefopt.exceptions import InputDataError, UnsupportedError
+from prefopt.experiments.reference_numerics import apply_reference_numerics
 from prefopt.models import PreferenceGP
 from prefopt.models.presets import GPPreset
 from prefopt.models.sampling import CandidatePrior
@@ -221,6 +222,7 @@ def run_preference_loop(
     runs: int | None = None,
     generator: torch.Generator | RunGenerators | Sequence[torch.Generator] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    reference_numerics: bool = False,
 ) -> History:
     r"""Run ``R`` simulated studies of CoSpar (grid) or LineCoSpar (box) in lockstep.
 
@@ -237,6 +239,10 @@ def run_preference_loop(
             one generator from which per-run seeds are drawn. Run ``r`` of a batch
             then equals the same run alone with generator ``r``.
         progress: Called as ``progress(iteration, num_iterations)``.
+        reference_numerics: Reproduce the reference CoSpar code's silent MAP
+            failure (grid only; :mod:`prefopt.experiments.reference_numerics`):
+            runs whose data make its L-BFGS-B stop at ``f = 0`` use the Laplace
+            state there. ``History.extra["collapsed"]`` records them.
 
     Returns:
         The :class:`History`.
@@ -246,7 +252,10 @@ def run_preference_loop(
     CoSpar.check_schedule(num_samples, buffer_size)
     if isinstance(domain, GridDomain):
         loop: _LoopBase = _GridLoop(domain, preset, user, num_samples, buffer_size)
+        loop.reference_numerics = reference_numerics
     else:
+        if reference_numerics:
+            raise UnsupportedError("reference_numerics reproduces the CoSpar grid code only")
         if runs is None or runs < 1:
             raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
         loop = _BoxLoop(domain, preset, user, num_samples, buffer_size, runs)
@@ -257,6 +266,8 @@ class _LoopBase:
     n: int
     b: int
     R: int
+    reference_numerics: bool = False
+    collapsed: Tensor
 
     def __init__(self, preset: GPPreset, user: object, n: int, b: int) -> None:
         self.preset, self.user, self.n, self.b = preset, user, n, b
@@ -266,7 +277,9 @@ class _LoopBase:
         self, T: int, generator: RunGenerators, progress: Callable[[int, int], None] | None
     ) -> History:
         iters = -(-T // self.n)
-        rec: dict[str, list[Tensor]] = {k: [] for k in ("x", "v", "vn", "iv", "ivn", "np", "ns")}
+        keys = ("x", "v", "vn", "iv", "ivn", "np", "ns", "collapsed")
+        rec: dict[str, list[Tensor]] = {k: [] for k in keys}
+        self.collapsed = torch.zeros(self.R, dtype=torch.bool)
         self.data = _Data(self.R, self.likelihood, self.shared_K())
         self.history_idx: list[Tensor] = []  # executed actions (domain indices), R x 1 each
         model = self.make_model(None)
@@ -296,14 +309,16 @@ class _LoopBase:
             nsug = ((w > 0) & (k == ComparisonKind.COACTIVE)).sum(-1)
             rec["np"].append(npref.unsqueeze(-1).expand(-1, self.n))
             rec["ns"].append(nsug.unsqueeze(-1).expand(-1, self.n))
+            rec["collapsed"].append(self.collapsed.unsqueeze(-1).expand(-1, self.n))
             if self.model_version() != built:  # else: no new data, the model is current
                 model = self.make_model(self.warm(model))
                 built = self.model_version()
             if progress is not None:
                 progress(it + 1, iters)
         out = {k: torch.cat(v, dim=1)[:, :T] for k, v in rec.items()}
+        extra = {"collapsed": out["collapsed"]} if self.reference_numerics else {}
         return History(
-            out["x"], out["v"], out["vn"], out["iv"], out["ivn"], out["np"], out["ns"], model
+            out["x"], out["v"], out["vn"], out["iv"], out["ivn"], out["np"], out["ns"], model, extra
         )
 
     def num_pairs(self, num_buffer: int) -> int:
@@ -374,7 +389,7 @@ class _GridLoop(_LoopBase):
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         X = self.domain.points.expand(self.R, *self.domain.points.shape)
-        return PreferenceGP(
+        model = PreferenceGP(
             X,
             self.data.comps,
             weights=self.data.weights,
@@ -389,6 +404,9 @@ class _GridLoop(_LoopBase):
             prior_gram=self.data.gram,
             candidate_rows=self.data.rows,
         ).eval()
+        if self.reference_numerics:
+            self.collapsed = apply_reference_numerics(model, self.N)
+        return model
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.domain.points[self.buffer_indices()]  # R x b' x d

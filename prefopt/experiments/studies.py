@@ -123,10 +123,16 @@ def cospar_2d(
     *,
     trials: int = 150,
     seed: int = 0,
+    reference_numerics: bool = False,
     out: Path | None = None,
     progress: Progress | None = None,
 ) -> StudyResult:
-    """CoSpar on the 100 shipped 2-D functions; run ``r`` uses function ``r``."""
+    """CoSpar on the 100 shipped 2-D functions; run ``r`` uses function ``r``.
+
+    ``reference_numerics=True`` reproduces the reference code's silent MAP
+    failure (:mod:`prefopt.experiments.reference_numerics`), which is what makes
+    the shipped results lower late in a run; the default is the exact posterior.
+    """
     variants = list(COSPAR_VARIANTS) if variant == "all" else [variant]
     unknown = [v for v in variants if v not in COSPAR_VARIANTS]
     if unknown:
@@ -156,12 +162,18 @@ def cospar_2d(
             buffer_size=b,
             generator=gen,
             progress=progress,
+            reference_numerics=reference_numerics,
         )
         frame = history_frame(hist, variant=v)
+        title = f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results)"
+        if reference_numerics:
+            frame["collapsed"] = hist.extra["collapsed"].reshape(-1).numpy()
+            share = hist.extra["collapsed"][:, -1].double().mean().item()
+            title += f"; reference numerics: {share:.2f} of runs collapsed at the last trial"
         frames.append(frame)
         ref_map = _reference_map(reference, v, trials)
         cmp = compare_to_reference(frame, ref_map, tolerance=0.04)
-        parts.append(_table(cmp, f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results)"))
+        parts.append(_table(cmp, title))
     summary = "\n\n".join(parts)
     return _write(pd.concat(frames, ignore_index=True), summary, out, "CoSpar, 2-D functions")
 

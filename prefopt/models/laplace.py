@@ -52,6 +52,7 @@ __all__ = [
     "newton_step",
     "posterior_moments",
     "posterior_root",
+    "state_at",
 ]
 
 
@@ -440,6 +441,27 @@ def find_mode(
         sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
         L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged, M)
+
+
+def state_at(
+    M: Tensor, beta: Tensor, likelihood: ComparisonLikelihood, weights: Tensor
+) -> LaplaceState:
+    r"""The Laplace state *at* a given dual point (no Newton iterations, detached).
+
+    The Gaussian approximation with mean :math:`K \tilde A^\top \beta` and the
+    likelihood curvature at :math:`z = M\beta`; at the mode this is
+    :func:`find_mode`'s result. Used to reproduce solvers that stop elsewhere
+    (:mod:`prefopt.experiments.reference_numerics`).
+
+    Args:
+        M: `batch x m x m` Gram matrix; beta: `batch x m`; weights: `batch x m`.
+    """
+    with torch.no_grad():
+        M = M.detach()
+        beta = beta.detach().to(M)
+        z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+        sqrt_lam = (weights.to(M) * likelihood.link_terms(z)[2]).sqrt()
+        return LaplaceState(beta, z, sqrt_lam, _cholesky_B(M, sqrt_lam), 0, True, M)
 
 
 def differentiable_state(
