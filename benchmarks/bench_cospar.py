@@ -29,6 +29,7 @@ torch.set_num_threads(1)
 from botorch.generation.sampling import MaxPosteriorSampling  # noqa: E402
 from botorch.models.pairwise_gp import PairwiseGP  # noqa: E402
 
+from prefopt.experiments import loop as loop_module  # noqa: E402
 from prefopt.experiments.loop import GridDomain, run_preference_loop  # noqa: E402
 from prefopt.experiments.studies import COSPAR_VARIANTS, cospar_2d  # noqa: E402
 from prefopt.models.presets import COSPAR_2D  # noqa: E402
@@ -37,6 +38,13 @@ from prefopt.simulation import (  # noqa: E402
     SimulatedUser,
     load_cospar_2d_objectives,
 )
+
+ONE_ITERATION_SPLIT: dict[str, float] = {}
+
+
+def _stamp(stamps: list[float], versions: list[int], version: int) -> None:
+    stamps.append(time.perf_counter())
+    versions.append(version)
 
 
 def one_iteration(repeats: int) -> tuple[float, float, int]:
@@ -50,7 +58,16 @@ def one_iteration(repeats: int) -> tuple[float, float, int]:
     obj = load_cospar_2d_objectives()[torch.tensor([0])]
     domain = GridDomain(obj.points, obj.values, coactive=CoSparGradientFeedback(obj))
     stamps: list[float] = []
+    versions: list[int] = []  # data version after each iteration (new answers or not)
     user = SimulatedUser(lambda v: v, link="deterministic")
+    original_add = loop_module._Data.add
+
+    def add(self: loop_module._Data, *args: object, **kwargs: object) -> None:
+        original_add(self, *args, **kwargs)  # type: ignore[arg-type]
+        add.version = self.version  # type: ignore[attr-defined]
+
+    add.version = 0  # type: ignore[attr-defined]
+    loop_module._Data.add = add  # type: ignore[method-assign]
     hist = run_preference_loop(
         domain,
         COSPAR_2D,
@@ -59,10 +76,21 @@ def one_iteration(repeats: int) -> tuple[float, float, int]:
         num_samples=1,
         buffer_size=1,
         generator=torch.Generator().manual_seed(0),
-        progress=lambda i, n: stamps.append(time.perf_counter()),
+        progress=lambda i, n: _stamp(stamps, versions, add.version),  # type: ignore[attr-defined]
     )
+    loop_module._Data.add = original_add  # type: ignore[method-assign]
     steps = [b - a for a, b in zip(stamps[-repeats - 1 :], stamps[-repeats:])]
     ours = sorted(steps)[len(steps) // 2]
+    # iterations that received new answers (a new model, a Laplace refit) vs the rest
+    changed = [v1 != v0 for v0, v1 in zip(versions[-repeats - 1 :], versions[-repeats:])]
+    new_data = sorted(t for t, c in zip(steps, changed) if c)
+    no_data = sorted(t for t, c in zip(steps, changed) if not c)
+    ONE_ITERATION_SPLIT.update(
+        new=new_data[len(new_data) // 2] if new_data else float("nan"),
+        num_new=len(new_data),
+        same=no_data[len(no_data) // 2] if no_data else float("nan"),
+        num_same=len(no_data),
+    )
     m = int((hist.model.weights > 0).sum())
     grid = obj.points
     comps = hist.model.comparisons[0][hist.model.weights[0] > 0]
@@ -91,8 +119,18 @@ def main() -> None:
     print("| what | prefopt | BoTorch PairwiseGP + MaxPosteriorSampling | ratio | reference code |")
     print("|---|---|---|---|---|")
     print(
-        f"| one CoSpar iteration, N = 900, m = {m} | {ours * 1e3:.2f} ms | "
-        f"{peer * 1e3:.0f} ms | {peer / ours:.0f}x | 7.7 s (algorithms.md §6.1) |"
+        f"| one CoSpar iteration, N = 900, m = {m} (median of the last {args.repeats}) | "
+        f"{ours * 1e3:.2f} ms | {peer * 1e3:.0f} ms | {peer / ours:.0f}x | "
+        "7.7 s (algorithms.md §6.1) |"
+    )
+    sp = ONE_ITERATION_SPLIT
+    print(
+        f"| ... of which with new answers (refit), median of {sp['num_new']:.0f} | "
+        f"{sp['new'] * 1e3:.2f} ms | | {peer / sp['new']:.0f}x | |"
+    )
+    print(
+        f"| ... without new answers (model kept), median of {sp['num_same']:.0f} | "
+        f"{sp['same'] * 1e3:.2f} ms | | | |"
     )
     if args.study or args.all_variants:
         variants = list(COSPAR_VARIANTS) if args.all_variants else ["n1_b1_coactive"]
