@@ -37,7 +37,7 @@ __all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_pair_gram"]
 
 
 def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
-    r""":math:`\exp(-\tfrac12 \|z_a - z_b\|^2)` (`batch x m x m`) of two `batch x m x d` sets.
+    r""":math:`\exp(-\tfrac12 \|z_a - z_b\|^2)`: `batch x m x d`, `batch x q x d` -> `... x m x q`.
 
     One matrix product of the augmented inputs :math:`[z_a, -\tfrac12|z_a|^2, 1]`
     and :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent; ``same`` marks the
