@@ -29,7 +29,6 @@ torch.set_num_threads(1)
 from botorch.generation.sampling import MaxPosteriorSampling  # noqa: E402
 from botorch.models.pairwise_gp import PairwiseGP  # noqa: E402
 
-from prefopt.experiments import loop as loop_module  # noqa: E402
 from prefopt.experiments.loop import GridDomain, run_preference_loop  # noqa: E402
 from prefopt.experiments.studies import COSPAR_VARIANTS, cospar_2d  # noqa: E402
 from prefopt.models.presets import COSPAR_2D  # noqa: E402
@@ -42,32 +41,25 @@ from prefopt.simulation import (  # noqa: E402
 ONE_ITERATION_SPLIT: dict[str, float] = {}
 
 
-def _stamp(stamps: list[float], versions: list[int], version: int) -> None:
-    stamps.append(time.perf_counter())
-    versions.append(version)
+def _median(values: list[float]) -> float:
+    return sorted(values)[len(values) // 2] if values else float("nan")
 
 
 def one_iteration(repeats: int) -> tuple[float, float, int]:
     """Median time of the last iterations of a real single-run CoSpar study.
 
     The run (n = 1, b = 1, coactive, function 0, 150 trials + ``repeats`` more)
-    reaches about 200 answered comparisons; each iteration receives new answers,
-    updates the Gram matrix, re-fits the mode warm-started, draws a joint sample
-    on the 900-point grid and selects the next action and pairs.
+    reaches about 200 answered comparisons. An iteration draws a joint sample on
+    the 900-point grid, selects the next action and pairs, gets the simulated
+    answer and suggestion and updates the Gram matrix; when answers arrived in
+    the previous iteration it starts from a new model whose Laplace mode is
+    re-fitted (warm-started), otherwise the model is kept. Both kinds are also
+    reported separately (``ONE_ITERATION_SPLIT``).
     """
     obj = load_cospar_2d_objectives()[torch.tensor([0])]
     domain = GridDomain(obj.points, obj.values, coactive=CoSparGradientFeedback(obj))
     stamps: list[float] = []
-    versions: list[int] = []  # data version after each iteration (new answers or not)
     user = SimulatedUser(lambda v: v, link="deterministic")
-    original_add = loop_module._Data.add
-
-    def add(self: loop_module._Data, *args: object, **kwargs: object) -> None:
-        original_add(self, *args, **kwargs)  # type: ignore[arg-type]
-        add.version = self.version  # type: ignore[attr-defined]
-
-    add.version = 0  # type: ignore[attr-defined]
-    loop_module._Data.add = add  # type: ignore[method-assign]
     hist = run_preference_loop(
         domain,
         COSPAR_2D,
@@ -76,20 +68,19 @@ def one_iteration(repeats: int) -> tuple[float, float, int]:
         num_samples=1,
         buffer_size=1,
         generator=torch.Generator().manual_seed(0),
-        progress=lambda i, n: _stamp(stamps, versions, add.version),  # type: ignore[attr-defined]
+        progress=lambda i, n: stamps.append(time.perf_counter()),
     )
-    loop_module._Data.add = original_add  # type: ignore[method-assign]
-    steps = [b - a for a, b in zip(stamps[-repeats - 1 :], stamps[-repeats:])]
-    ours = sorted(steps)[len(steps) // 2]
-    # iterations that received new answers (a new model, a Laplace refit) vs the rest
-    changed = [v1 != v0 for v0, v1 in zip(versions[-repeats - 1 :], versions[-repeats:])]
-    new_data = sorted(t for t, c in zip(steps, changed) if c)
-    no_data = sorted(t for t, c in zip(steps, changed) if not c)
+    T = len(stamps)  # one trial per iteration (n = 1)
+    answered = (hist.num_preferences[0] + hist.num_suggestions[0]).tolist()  # after each
+    last = range(T - repeats, T)  # 0-based iterations; step i ends at stamps[i]
+    steps = {i: stamps[i] - stamps[i - 1] for i in last}
+    refit = {i: answered[i - 1] != answered[i - 2] for i in last}  # new model in iteration i
+    ours = _median(list(steps.values()))
     ONE_ITERATION_SPLIT.update(
-        new=new_data[len(new_data) // 2] if new_data else float("nan"),
-        num_new=len(new_data),
-        same=no_data[len(no_data) // 2] if no_data else float("nan"),
-        num_same=len(no_data),
+        new=_median([steps[i] for i in last if refit[i]]),
+        num_new=sum(refit.values()),
+        same=_median([steps[i] for i in last if not refit[i]]),
+        num_same=repeats - sum(refit.values()),
     )
     m = int((hist.model.weights > 0).sum())
     grid = obj.points
@@ -125,11 +116,11 @@ def main() -> None:
     )
     sp = ONE_ITERATION_SPLIT
     print(
-        f"| ... of which with new answers (refit), median of {sp['num_new']:.0f} | "
+        f"| ... of which start from a new model (Laplace refit), median of {sp['num_new']:.0f} | "
         f"{sp['new'] * 1e3:.2f} ms | | {peer / sp['new']:.0f}x | |"
     )
     print(
-        f"| ... without new answers (model kept), median of {sp['num_same']:.0f} | "
+        f"| ... of which keep the model (no new answers), median of {sp['num_same']:.0f} | "
         f"{sp['same'] * 1e3:.2f} ms | | | |"
     )
     if args.study or args.all_variants:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import pandas as pd
 import torch
@@ -266,6 +267,7 @@ class _LoopBase:
     n: int
     b: int
     R: int
+    kernel: object
     reference_numerics: bool = False
     collapsed: Tensor
 
@@ -341,6 +343,18 @@ class _LoopBase:
         """Changes whenever the model of the next iteration would differ."""
         return self.data.version
 
+    def model_options(self, warm: Tensor | None) -> dict[str, Any]:
+        """The :class:`PreferenceGP` options both domains share."""
+        return dict(
+            weights=self.data.weights,
+            kinds=self.data.kinds,
+            covar_module=self.kernel,
+            likelihood=self.likelihood,
+            nugget=self.preset.nugget,
+            warm_start=warm,
+            newton_tol=1e-6,
+        )
+
     # domain-specific
     def shared_K(self) -> Tensor | None:
         return None
@@ -392,15 +406,9 @@ class _GridLoop(_LoopBase):
         model = PreferenceGP(
             X,
             self.data.comps,
-            weights=self.data.weights,
-            kinds=self.data.kinds,
-            covar_module=self.kernel,
-            likelihood=self.likelihood,
-            nugget=self.preset.nugget,
+            **self.model_options(warm),
             candidate_prior=self.prior,
             candidate_index=self.index.expand(self.R, self.N),
-            warm_start=warm,
-            newton_tol=1e-6,
             prior_gram=self.data.gram,
             candidate_rows=self.data.rows,
         ).eval()
@@ -451,17 +459,7 @@ class _BoxLoop(_LoopBase):
         return (self.data.version, self.registry.shape[-2], int(self.count.sum()))
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
-        return PreferenceGP(
-            self.registry,
-            self.data.comps,
-            weights=self.data.weights,
-            kinds=self.data.kinds,
-            covar_module=self.kernel,
-            likelihood=self.likelihood,
-            nugget=self.preset.nugget,
-            warm_start=warm,
-            newton_tol=1e-6,
-        ).eval()
+        return PreferenceGP(self.registry, self.data.comps, **self.model_options(warm)).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.registry.gather(

@@ -57,12 +57,16 @@ class LaplacePosteriorCovariance(LinearOperator):
         self.V = V
         self.X = X
         self.nugget = float(nugget)
+        self._nugget_cache: Tensor | None = None
 
     def _nugget_dense(self) -> Tensor | None:
+        r""":math:`\sigma_n^2 \mathbb 1[x_i = x_j]` (`batch x q x q`), built once."""
         if self.nugget <= 0 or self.X is None:
             return None
-        same = (self.X.unsqueeze(-2) == self.X.unsqueeze(-3)).all(-1)  # batch x q x q
-        return self.nugget * same.to(self.V)
+        if self._nugget_cache is None:
+            same = (self.X.unsqueeze(-2) == self.X.unsqueeze(-3)).all(-1)  # batch x q x q
+            self._nugget_cache = self.nugget * same.to(self.V)
+        return self._nugget_cache
 
     # ----------------------------------------------------------- required API
     def _size(self) -> torch.Size:
