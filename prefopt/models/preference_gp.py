@@ -30,6 +30,7 @@ from botorch.exceptions.errors import UnsupportedError as BotorchUnsupportedErro
 from botorch.models.model import FantasizeMixin, Model
 from botorch.models.transforms.input import InputTransform
 from botorch.posteriors.gpytorch import GPyTorchPosterior
+from gpytorch.constraints import Positive
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from gpytorch.models import GP
@@ -46,6 +47,11 @@ from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram
 __all__ = ["PreferenceGP", "default_covar_module"]
 
 
+def _log_positive() -> Positive:
+    """A positivity constraint whose raw parameter is the log of the value."""
+    return Positive(transform=torch.exp, inv_transform=torch.log)
+
+
 def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:
     r"""The default kernel: ``ScaleKernel(RBFKernel(ard))`` with robust priors.
 
@@ -54,13 +60,25 @@ def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> Sc
     ``PairwiseGP``), outputscale prior Gamma(2, 0.2) (mean 10): with probit
     noise (BoTorch's link) this keeps nearly noise-free data from driving the
     latent scale to infinity, where it is identified only by the prior.
+
+    Both hyperparameters are optimized on the log scale (raw value = log of the
+    value; GPyTorch's default is the inverse softplus): the fitted values are the
+    same, but the outputscale, which often ends an order of magnitude above its
+    initial value, is reached in about half the evidence evaluations
+    (``benchmarks/bench_preference_gp.py``).
     """
     base = RBFKernel(
         ard_num_dims=dim,
         batch_shape=batch_shape,
         lengthscale_prior=GammaPrior(2.4, 2.7),
+        lengthscale_constraint=_log_positive(),
     )
-    kernel = ScaleKernel(base, batch_shape=batch_shape, outputscale_prior=GammaPrior(2.0, 0.2))
+    kernel = ScaleKernel(
+        base,
+        batch_shape=batch_shape,
+        outputscale_prior=GammaPrior(2.0, 0.2),
+        outputscale_constraint=_log_positive(),
+    )
     kernel.base_kernel.lengthscale = 0.5
     kernel.outputscale = 4.0
     return kernel.to(torch.float64)

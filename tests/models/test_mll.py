@@ -82,3 +82,27 @@ def test_batched_fit_equals_separate_fits():
         ev_s = single.log_marginal_likelihood().item()
         # the summed objective is separable, so each batch member reaches its own optimum
         assert abs(ev_b - ev_s) < 1e-3 * max(1.0, abs(ev_s))
+
+
+def test_log_scale_parametrization_reaches_the_softplus_optimum():
+    """The default kernel's raw parameters are logs; the fitted values are the same."""
+    from gpytorch.constraints import Positive
+
+    from prefopt.models import default_covar_module
+
+    X, comps, _ = _branin_data(120, 60, 3)
+    fitted = []
+    for log_scale in (True, False):
+        kernel = default_covar_module(2)
+        if not log_scale:  # GPyTorch's default transform (softplus)
+            kernel.register_constraint("raw_outputscale", Positive())
+            kernel.base_kernel.register_constraint("raw_lengthscale", Positive())
+            kernel.outputscale, kernel.base_kernel.lengthscale = 4.0, 0.5
+        model = PreferenceGP(X, comps, covar_module=kernel)
+        mll = LaplaceMarginalLogLikelihood(model)
+        fit_gpytorch_mll(mll)
+        with torch.no_grad():
+            fitted.append((kernel.outputscale.clone(), kernel.base_kernel.lengthscale.clone(), mll()))
+    (s1, l1, v1), (s2, l2, v2) = fitted
+    assert torch.allclose(v1, v2, rtol=0, atol=1e-6)
+    assert torch.allclose(s1, s2, rtol=1e-3) and torch.allclose(l1, l2, rtol=1e-3)
