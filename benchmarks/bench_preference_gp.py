@@ -16,10 +16,17 @@ posterior mean + variance at 1,000 test points, analytic EUBO on a
 accuracy on 4,000 random test pairs and the fitted outputscale; and 100
 independent models fitted as one batch vs one by one.
 
-Peak memory is the peak resident set size (``/proc/self/statm``, sampled every
-2 ms by a thread) above the RSS at the start of the measured call, i.e. the
-extra memory the call needed; ``ru_maxrss`` deltas are useless after the first
-big call in one process.
+Times are the minimum over up to ``--repeats`` runs of each call (a fresh
+model per fit), repeating only while a call's runs so far total less than
+``--repeat-budget`` seconds (so PairwiseGP's 20-minute fits run once), and are
+taken without the memory sampler. Peak memory is measured in one more run of
+the call: the peak resident set size (``/proc/self/statm``, sampled every 2 ms
+by a thread) above the RSS at the start of the call, i.e. the extra memory the
+call needed (``ru_maxrss`` deltas are useless after the first big call in one
+process). The sampler thread competes for the GIL and slows a call made of many
+small operations by 10-20%, which is why it is kept out of the timed runs;
+calls whose timed run took longer than ``--memory-budget`` seconds are not run
+again for memory (their row reports the other calls' peak).
 
 Usage (a few minutes without the large PairwiseGP fits)::
 
@@ -108,13 +115,47 @@ class PeakRSS:
         return (self.peak - self.base) / 2**20
 
 
-def timed(fn: Callable[[], Any]) -> tuple[Any, float, float]:
-    """``(result, seconds, peak extra MB)`` of ``fn()``."""
-    with PeakRSS() as mem:
+@dataclass
+class Timing:
+    """How calls are timed (set from the command line)."""
+
+    repeats: int = 3
+    repeat_budget: float = 30.0
+    memory_budget: float = 60.0
+
+
+TIMING = Timing()
+
+
+def timed(
+    fn: Callable[[], Any], setup: Callable[[], Any] | None = None
+) -> tuple[Any, float, float]:
+    """``(result, seconds, peak extra MB)`` of ``fn(setup())`` (or ``fn()``).
+
+    Seconds: the minimum over the timed runs (see the module docstring); MB: one
+    extra run under :class:`PeakRSS` (NaN when the timed run was too long). The
+    result is that of the last timed run.
+    """
+
+    def once() -> tuple[Any, float]:
+        arg = setup() if setup is not None else None
         t0 = time.perf_counter()
-        out = fn()
-        dt = time.perf_counter() - t0
-    return out, dt, mem.mb
+        out = fn(arg) if setup is not None else fn()
+        return out, time.perf_counter() - t0
+
+    out, best = once()
+    spent = best
+    for _ in range(TIMING.repeats - 1):
+        if spent >= TIMING.repeat_budget:
+            break
+        out, dt = once()
+        best, spent = min(best, dt), spent + dt
+    if best > TIMING.memory_budget:
+        return out, best, math.nan
+    arg = setup() if setup is not None else None
+    with PeakRSS() as mem:
+        fn(arg) if setup is not None else fn()
+    return out, best, mem.mb
 
 
 KERNEL = "prefopt"  # set by --kernel
@@ -262,10 +303,14 @@ def run_model(
 ) -> Result:
     r = Result()
     model, r.construct, mem = timed(lambda: build(X, comps, kernel))
-    r.mem = max(r.mem, mem)
+    r.mem = _max_mb(r.mem, mem)
     if do_fit:
-        r.warnings, r.fit, mem = timed(lambda: fit(mll_of(model)))
-        r.mem, r.fitted = max(r.mem, mem), True
+
+        def fit_fresh(fresh: Any) -> tuple[int, Any]:
+            return fit(mll_of(fresh)), fresh
+
+        (r.warnings, model), r.fit, mem = timed(fit_fresh, lambda: build(X, comps, kernel))
+        r.mem, r.fitted = _max_mb(r.mem, mem), True
     model.eval()
 
     def post() -> tuple[Tensor, Tensor]:
@@ -273,17 +318,22 @@ def run_model(
         return p.mean, p.variance
 
     (mean, var), r.posterior, mem = timed(post)
-    r.mem = max(r.mem, mem)
+    r.mem = _max_mb(r.mem, mem)
     if not (torch.isfinite(mean).all() and torch.isfinite(var).all()):
         r.notes.append("non-finite posterior")
     acqf = AnalyticExpectedUtilityOfBestOption(pref_model=model)
     acqf(Xwarm)
     _, r.eubo, mem = timed(lambda: acqf(Xeubo))
-    r.mem = max(r.mem, mem)
+    r.mem = _max_mb(r.mem, mem)
     gen = torch.Generator().manual_seed(seed + 7)
     r.accuracy = pair_accuracy(model, X.shape[-1], generator=gen)
     r.outputscale = outputscale(model)
     return r
+
+
+def _max_mb(a: float, b: float) -> float:
+    """max ignoring NaN (a call not re-run for memory)."""
+    return a if math.isnan(b) else max(a, b)
 
 
 # ------------------------------------------------------------------- batches
@@ -455,11 +505,28 @@ def main(argv: list[str] | None = None) -> None:
         default=3,
         help="PairwiseGP one-by-one fits to time",
     )
+    ap.add_argument(
+        "--repeats", type=int, default=TIMING.repeats, help="timed runs per call (minimum taken)"
+    )
+    ap.add_argument(
+        "--repeat-budget",
+        type=float,
+        default=TIMING.repeat_budget,
+        help="stop repeating a call once its runs total this many seconds",
+    )
+    ap.add_argument(
+        "--memory-budget",
+        type=float,
+        default=TIMING.memory_budget,
+        help="no extra memory run for calls slower than this (s)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
     args = ap.parse_args(argv)
     global KERNEL
     KERNEL = args.kernel
+    TIMING.repeats = max(1, args.repeats)
+    TIMING.repeat_budget, TIMING.memory_budget = args.repeat_budget, args.memory_budget
 
     header = (
         f"prefopt PreferenceGP vs BoTorch PairwiseGP — python {platform.python_version()}, "

@@ -220,7 +220,11 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
     B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))  # batch x m x m
     B.diagonal(dim1=-2, dim2=-1).add_(1.0)
-    L, info = torch.linalg.cholesky_ex(B)
+    # The upper factor in LAPACK's (column-major) layout is the cheaper one to
+    # compute; its transpose, returned, is the lower factor as a row-major view,
+    # and ``L.mT`` with ``upper=True`` hands the solvers their native layout
+    # (:func:`_chol_solve`, :func:`_chol_inverse`).
+    U, info = torch.linalg.cholesky_ex(B, upper=True)
     jitter = 1e-10
     while bool((info > 0).any()):
         if jitter > 1e-4 or not torch.isfinite(B).all():
@@ -229,9 +233,19 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
                 "semi-definite or not finite); check the kernel and the data"
             )
         eye = torch.eye(B.shape[-1], dtype=B.dtype, device=B.device)
-        L, info = torch.linalg.cholesky_ex(B + jitter * eye)
+        U, info = torch.linalg.cholesky_ex(B + jitter * eye, upper=True)
         jitter *= 10.0
-    return L
+    return U.mT
+
+
+def _chol_solve(rhs: Tensor, L: Tensor) -> Tensor:
+    """``B^-1 rhs`` from the lower factor ``L`` (`batch x m x m`, `batch x m x k`)."""
+    return torch.cholesky_solve(rhs, L.mT, upper=True)
+
+
+def _chol_inverse(L: Tensor) -> Tensor:
+    """``B^-1`` (`batch x m x m`) from the lower factor ``L``."""
+    return torch.cholesky_inverse(L.mT, upper=True)
 
 
 def _objective(
@@ -267,7 +281,7 @@ def newton_step(
     L = _cholesky_B(M, sqrt_lam)
     c = lam * z + weights * g1  # batch x m
     Mc = M @ c.unsqueeze(-1)  # batch x m x 1
-    corr = torch.cholesky_solve(sqrt_lam.unsqueeze(-1) * Mc, L)  # batch x m x 1
+    corr = _chol_solve(sqrt_lam.unsqueeze(-1) * Mc, L)  # batch x m x 1
     beta_new = c - sqrt_lam * corr.squeeze(-1)
     return beta_new, weights * g1 - beta, L
 
@@ -294,17 +308,19 @@ def _chord_steps(
     (the caller's Newton iterations then take over from the best point).
 
     Returns:
-        `batch x m` the best iterate (smallest residual).
+        ``(beta, z, terms)``: the best iterate (smallest residual), `batch x m`, its
+        ``z = M beta`` and the link terms at ``z``.
     """
     M_old, s, L, Q = previous.gram, previous.sqrt_lam, previous.chol, previous.dual_cov
     assert M_old is not None
 
-    def residual(b: Tensor) -> tuple[Tensor, Tensor]:
-        g1 = likelihood.link_terms((M @ b.unsqueeze(-1)).squeeze(-1))[1]
-        F = weights * g1 - b
-        return F, F.abs().amax(-1) / (1.0 + b.abs().amax(-1))
+    def residual(b: Tensor) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
+        z = (M @ b.unsqueeze(-1)).squeeze(-1)
+        terms = likelihood.link_terms(z)
+        F = weights * terms[1] - b
+        return F, F.abs().amax(-1) / (1.0 + b.abs().amax(-1)), z, terms
 
-    F, r = residual(beta)
+    F, r, z, terms = residual(beta)
     for _ in range(max_steps):
         if bool((r <= tol).all()):
             break
@@ -312,12 +328,48 @@ def _chord_steps(
         if Q is not None:
             trial = beta + F - (Q @ MF).squeeze(-1)
         else:
-            trial = beta + F - s * torch.cholesky_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
-        F_t, r_t = residual(trial)
+            trial = beta + F - s * _chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
+        F_t, r_t, z_t, terms_t = residual(trial)
         if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
             break  # not contracting fast enough (or not finite): leave it to Newton
-        beta, F, r = trial, F_t, r_t
-    return beta
+        beta, F, r, z, terms = trial, F_t, r_t, z_t, terms_t
+    return beta, z, terms
+
+
+_RAY = (0.0, *(2.0 ** (k / 2) for k in range(-12, 3)))  # 0 and 2^-6 ... 2
+
+
+def _ray_start(
+    beta: Tensor,
+    z: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""The best multiple :math:`lphaeta` of a warm start on a grid of :math:`lpha`.
+
+    After a large change of the hyperparameters the previous mode can be a poor
+    start (its :math:`z = Meta` far too large: :math:`\Psi` in the thousands where
+    the mode has tens); :math:`\Psi(lphaeta) = -	frac12lpha^2 eta^	op z +
+    \sum w \log g(lpha z)` costs one link evaluation per :math:`lpha`, all in
+    one call. :math:`lpha = 1` (no change) and :math:`0` (a cold start) are on
+    the grid.
+
+    Returns:
+        ``(alpha beta, alpha z)`` per batch element, `batch x m` each.
+    """
+    alphas = torch.tensor(_RAY, dtype=z.dtype, device=z.device).view(-1, *([1] * z.dim()))
+    az = alphas * z  # r x batch x m
+    psi = -0.5 * alphas.squeeze(-1) ** 2 * (beta * z).sum(-1) + (
+        weights * likelihood.link_terms(az)[0]
+    ).sum(-1)  # r x batch
+    psi = torch.where(torch.isfinite(psi), psi, -torch.inf)
+    best = alphas.view(-1)[psi.argmax(0)].unsqueeze(-1)  # batch x 1
+    return best * beta, best * z
+
+
+def _converged(resid: Tensor, beta: Tensor, tol: float) -> bool:
+    """Whether ``max |resid| <= tol (1 + max |beta|)`` for every batch element."""
+    return bool((resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))).all())
 
 
 def _backtrack(
@@ -394,13 +446,17 @@ def find_mode(
             and previous.chol.shape == M.shape
             and previous.sqrt_lam.shape == beta.shape
         ):
-            beta = _chord_steps(M, previous, likelihood, weights, beta, tol)
-        z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
-        log_g, g1, g2 = likelihood.link_terms(z)
+            beta, z, (log_g, g1, g2) = _chord_steps(M, previous, likelihood, weights, beta, tol)
+        else:
+            z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
+            log_g, g1, g2 = likelihood.link_terms(z)
+        exact = True  # z (and the link terms) are exactly those of M beta
+        if init is not None and not _converged(weights * g1 - beta, beta, tol):
+            beta, z = _ray_start(beta, z, likelihood, weights)
+            log_g, g1, g2 = likelihood.link_terms(z)
         psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
-            resid = weights * g1 - beta
-            if bool((resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))).all()):
+            if _converged(weights * g1 - beta, beta, tol):
                 converged = True
                 break
             lam = weights * g2
@@ -408,7 +464,7 @@ def find_mode(
             L = _cholesky_B(M, sqrt_lam)
             c = lam * z + weights * g1  # batch x m
             Mc = (M @ c.unsqueeze(-1)).squeeze(-1)
-            corr = torch.cholesky_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
+            corr = _chol_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
             d_beta = c - sqrt_lam * corr - beta  # Newton direction
             d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
             # the full step first (almost always accepted): its link terms are reused
@@ -422,7 +478,7 @@ def find_mode(
                 )
                 terms = None
             gain = new_psi - psi
-            beta, z, psi = new_beta, new_z, new_psi
+            beta, z, psi, exact = new_beta, new_z, new_psi, False
             log_g, g1, g2 = terms if terms is not None else likelihood.link_terms(z)
             # At the floating-point resolution of Psi, steps stop paying: the mode.
             flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
@@ -437,8 +493,10 @@ def find_mode(
                 ConvergenceWarning,
                 stacklevel=2,
             )
-        z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # exact z at the returned beta
-        sqrt_lam = (weights * likelihood.link_terms(z)[2]).sqrt()
+        if not exact:  # z + t d_z accumulates rounding: the exact z at the returned beta
+            z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+            g2 = likelihood.link_terms(z)[2]
+        sqrt_lam = (weights * g2).sqrt()
         L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged, M)
 
@@ -568,7 +626,7 @@ class _Evidence(torch.autograd.Function):
     def backward(ctx, grad):  # type: ignore[override]
         beta, chol, s, z, weights = ctx.saved_tensors
         lik = ctx.likelihood
-        B_inv = torch.cholesky_inverse(chol)  # batch x m x m
+        B_inv = _chol_inverse(chol)  # batch x m x m
         curv = lik.link_terms(z)[2]
         active = (weights > 0) & (s > 0)
         ratio = torch.where(active, lik.curvature_derivative(z) / curv.clamp_min(1e-300), 0.0)

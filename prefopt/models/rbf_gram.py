@@ -74,8 +74,15 @@ class _RBFPairGram(torch.autograd.Function):
         E_ww, E_wl, E_ll = _rbf_block(Zw, Zw, True), _rbf_block(Zw, Zl), _rbf_block(Zl, Zl, True)
         C = E_ww - E_wl
         C.sub_(E_wl.transpose(-1, -2)).add_(E_ll)  # A E A^T, unscaled
-        inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
-        M = C.mul_(outputscale.unsqueeze(-1).unsqueeze(-1)).mul_(inv)
+        s = outputscale.unsqueeze(-1).unsqueeze(-1)  # batch x 1 x 1
+        inv_scale = obs.inv_scale
+        first = inv_scale.reshape(-1)[:1]
+        if first.numel() and bool((inv_scale == first).all()):  # one noise: a scalar factor
+            inv = (first * first).reshape(())
+            M = C.mul_(s * inv)
+        else:
+            inv = inv_scale.unsqueeze(-1) * inv_scale.unsqueeze(-2)  # batch x m x m
+            M = C.mul_(s).mul_(inv)
         if nugget > 0:
             Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
             same = [
@@ -90,25 +97,28 @@ class _RBFPairGram(torch.autograd.Function):
     @staticmethod
     def backward(ctx, G):  # type: ignore[override]
         Zw, Zl, E_ww, E_wl, E_ll, inv, lengthscale, outputscale = ctx.saved_tensors
-        Gs = G * inv  # batch x m x m
-        grad_s = torch.zeros_like(Gs[..., 0, 0])
-        quad = torch.zeros_like(Zw[..., 0, :])  # batch x d
+        # M is symmetric in every hyperparameter, so only H = G + G^T matters; each
+        # block's sum_kl B_kl (za_k - zb_l)^2, B = H * E / 2 (ww, ll: symmetric) or
+        # H * E (wl, which also stands for lw), comes from one product B [zb, (zb^2,) 1]
+        H = G + G.transpose(-1, -2)  # batch x m x m
+        if inv.dim() > 0:
+            H = H.mul_(inv)
         d = Zw.shape[-1]
-        aug_w = torch.cat([Zw, Zw * Zw, torch.ones_like(Zw[..., :1])], -1)  # batch x m x (2d+1)
-        aug_l = torch.cat([Zl, Zl * Zl, torch.ones_like(Zl[..., :1])], -1)
-        for E, Za, aug_b, sign in (
-            (E_ww, Zw, aug_w, 1.0),
-            (E_wl, Zw, aug_l, -1.0),
-            (E_wl.transpose(-1, -2), Zl, aug_w, -1.0),
-            (E_ll, Zl, aug_l, 1.0),
-        ):
-            # sum_kl B_kl (za_k - zb_l)^2 per dimension, B = Gs * E, from one product:
-            # B [zb, zb^2, 1] = [B zb, B zb^2, B 1]
-            P = (Gs * E) @ aug_b  # batch x m x (2d+1)
-            Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
-            grad_s = grad_s + sign * B1.sum((-2, -1))
-            q = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)
-            quad = quad + sign * q
+        ones = torch.ones_like(Zw[..., :1])
+        grad_s = torch.zeros_like(H[..., 0, 0])
+        quad = torch.zeros_like(Zw[..., 0, :])  # batch x d
+        for E, Z in ((E_ww, Zw), (E_ll, Zl)):
+            # symmetric B: sum_kl B_kl (z_k - z_l)^2 = 2 sum_k z_k^2 (B1)_k - 2 sum_k z_k (Bz)_k
+            P = (H * E) @ torch.cat([Z, ones], -1)  # batch x m x (d+1), = 2 B [z, 1]
+            Bz, B1 = P[..., :d], P[..., d:]
+            grad_s = grad_s + 0.5 * B1.sum((-2, -1))
+            quad = quad + ((B1 * Z * Z).sum(-2) - (Z * Bz).sum(-2))
+        P = (H * E_wl) @ torch.cat([Zl, Zl * Zl, ones], -1)  # batch x m x (2d+1)
+        Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
+        grad_s = grad_s - B1.sum((-2, -1))
+        quad = quad - ((B1 * Zw * Zw).sum(-2) + Bz2.sum(-2) - 2.0 * (Zw * Bz).sum(-2))
+        if inv.dim() == 0:
+            grad_s, quad = grad_s * inv, quad * inv
         s = outputscale.unsqueeze(-1)
         grad_ls = (s * quad).unsqueeze(-2) / lengthscale  # batch x 1 x d
         grad_ls = _reduce_to(grad_ls, lengthscale.shape)

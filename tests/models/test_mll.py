@@ -102,7 +102,9 @@ def test_log_scale_parametrization_reaches_the_softplus_optimum():
         mll = LaplaceMarginalLogLikelihood(model)
         fit_gpytorch_mll(mll)
         with torch.no_grad():
-            fitted.append((kernel.outputscale.clone(), kernel.base_kernel.lengthscale.clone(), mll()))
+            fitted.append(
+                (kernel.outputscale.clone(), kernel.base_kernel.lengthscale.clone(), mll())
+            )
     (s1, l1, v1), (s2, l2, v2) = fitted
     assert torch.allclose(v1, v2, rtol=0, atol=1e-6)
     assert torch.allclose(s1, s2, rtol=1e-3) and torch.allclose(l1, l2, rtol=1e-3)

@@ -8,7 +8,7 @@ from prefopt.models import PreferenceGP, default_covar_module, laplace
 from prefopt.models.rbf_gram import fused_pair_gram, rbf_pair_gram
 
 
-def _data(batch=(), n=30, m=45, d=3, seed=0, duplicates=False):
+def _data(batch=(), n=30, m=45, d=3, seed=0, duplicates=False, uniform=False):
     g = torch.Generator().manual_seed(seed)
     X = torch.rand(*batch, n, d, dtype=torch.float64, generator=g)
     if duplicates:
@@ -16,6 +16,8 @@ def _data(batch=(), n=30, m=45, d=3, seed=0, duplicates=False):
     first = torch.randint(0, n, (*batch, m), generator=g)
     comps = torch.stack([first, (first + torch.randint(1, n, (*batch, m), generator=g)) % n], -1)
     scale = 0.5 + torch.rand(*batch, m, dtype=torch.float64, generator=g)
+    if uniform:  # one noise for every comparison: the scalar-factor path
+        scale = torch.full_like(scale, 0.7)
     return X, comps, scale, g
 
 
@@ -32,16 +34,20 @@ def _kernel(d, batch=(), ard=True, seed=0):
 
 
 @pytest.mark.parametrize(
-    "batch, ard, nugget, duplicates",
+    "batch, ard, nugget, duplicates, uniform",
     [
-        ((), True, 0.0, False),
-        ((3,), True, 1e-3, True),
-        ((), False, 1e-6, True),
-        ((2,), False, 0.0, False),
+        ((), True, 0.0, False, False),
+        ((3,), True, 1e-3, True, False),
+        ((), False, 1e-6, True, False),
+        ((2,), False, 0.0, False, False),
+        ((), True, 0.0, False, True),
+        ((3,), True, 1e-3, True, True),
     ],
 )
-def test_fused_gram_and_gradients_equal_gpytorch_and_autograd(batch, ard, nugget, duplicates):
-    X, comps, scale, g = _data(batch, duplicates=duplicates)
+def test_fused_gram_and_gradients_equal_gpytorch_and_autograd(
+    batch, ard, nugget, duplicates, uniform
+):
+    X, comps, scale, g = _data(batch, duplicates=duplicates, uniform=uniform)
     k = _kernel(X.shape[-1], batch, ard)
     obs = laplace.PairObservations(comps, scale)
     W = torch.randn(*batch, comps.shape[-2], comps.shape[-2], dtype=torch.float64, generator=g)
