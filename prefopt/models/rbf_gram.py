@@ -56,11 +56,14 @@ def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
 
 
 class _RBFPairGram(torch.autograd.Function):
-    """``M`` from ``(Z_w, Z_l)`` and the scales; gradients for the hyperparameters only.
+    r"""``M`` from ``(Z_w, Z_l)`` and the scales; gradients for the hyperparameters only.
 
     The three distinct blocks :math:`E_{ww}, E_{wl}, E_{ll}` of the kernel between
-    winners and losers are formed directly (:math:`E_{lw} = E_{wl}^\top`), without
-    the `n x n` kernel matrix or gathers from it.
+    winners and losers (:math:`E_{lw} = E_{wl}^\top`) come from one batched
+    product of augmented inputs and one ``exp``, with the outputscale and the
+    comparison scales folded into the exponent
+    (:math:`s\,c_k c_l\,e^{x} = e^{x + \log s + \log c_k + \log c_l}`), so
+    that each block is already scaled; no `n x n` kernel matrix or gathers from it.
     """
 
     @staticmethod
@@ -71,19 +74,25 @@ class _RBFPairGram(torch.autograd.Function):
         w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
         l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
         Zw, Zl = Z.gather(-2, w), Z.gather(-2, l_)  # batch x m x d
-        E_ww, E_wl, E_ll = _rbf_block(Zw, Zw, True), _rbf_block(Zw, Zl), _rbf_block(Zl, Zl, True)
-        C = E_ww - E_wl
-        C.sub_(E_wl.transpose(-1, -2)).add_(E_ll)  # A E A^T, unscaled
-        s = outputscale.unsqueeze(-1).unsqueeze(-1)  # batch x 1 x 1
-        inv_scale = obs.inv_scale
-        first = inv_scale.reshape(-1)[:1]
-        if first.numel() and bool((inv_scale == first).all()):  # one noise: a scalar factor
-            inv = (first * first).reshape(())
-            M = C.mul_(s * inv)
-        else:
-            inv = inv_scale.unsqueeze(-1) * inv_scale.unsqueeze(-2)  # batch x m x m
-            M = C.mul_(s).mul_(inv)
+        # log of each row's factor sqrt(s) c_k: the exponent of block (a, b) at (k, l)
+        # is z_a,k . z_b,l + a_k + b_l with a_k = log(sqrt(s) c_k) - |z_a,k|^2 / 2
+        log_c = obs.inv_scale.log() + 0.5 * outputscale.log().unsqueeze(-1)  # batch x m
+        log_c = log_c.expand(*batch, m).unsqueeze(-1)  # batch x m x 1
+        ones = torch.ones_like(log_c)
+        aw = log_c - 0.5 * (Zw * Zw).sum(-1, keepdim=True)
+        al = log_c - 0.5 * (Zl * Zl).sum(-1, keepdim=True)
+        left_w, left_l = torch.cat([Zw, aw, ones], -1), torch.cat([Zl, al, ones], -1)
+        right_w, right_l = torch.cat([Zw, ones, aw], -1), torch.cat([Zl, ones, al], -1)
+        E = torch.stack([left_w, left_w, left_l]) @ torch.stack([right_w, right_l, right_l]).mT
+        # an item with itself: the exact exponent (no cancellation in |z|^2 terms)
+        diag = 2.0 * log_c.squeeze(-1)
+        E[0].diagonal(dim1=-2, dim2=-1).copy_(diag)
+        E[2].diagonal(dim1=-2, dim2=-1).copy_(diag)
+        E = E.exp_()  # 3 x batch x m x m: s c_k c_l exp(-|z_a,k - z_b,l|^2 / 2)
+        M = E[0] - E[1]
+        M.sub_(E[1].mT).add_(E[2])
         if nugget > 0:
+            inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
             Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
             same = [
                 (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
@@ -91,36 +100,30 @@ class _RBFPairGram(torch.autograd.Function):
             ]
             delta = same[0].to(M) - same[1].to(M) - same[2].to(M) + same[3].to(M)
             M = M + nugget * delta * inv
-        ctx.save_for_backward(Zw, Zl, E_ww, E_wl, E_ll, inv, lengthscale, outputscale)
+        ctx.save_for_backward(Zw, Zl, E, lengthscale, outputscale)
         return M
 
     @staticmethod
     def backward(ctx, G):  # type: ignore[override]
-        Zw, Zl, E_ww, E_wl, E_ll, inv, lengthscale, outputscale = ctx.saved_tensors
-        # M is symmetric in every hyperparameter, so only H = G + G^T matters; each
-        # block's sum_kl B_kl (za_k - zb_l)^2, B = H * E / 2 (ww, ll: symmetric) or
-        # H * E (wl, which also stands for lw), comes from one product B [zb, (zb^2,) 1]
-        H = G + G.transpose(-1, -2)  # batch x m x m
-        if inv.dim() > 0:
-            H = H.mul_(inv)
+        Zw, Zl, E, lengthscale, outputscale = ctx.saved_tensors
+        # M is symmetric in every hyperparameter, so only H = G + G^T matters:
+        # dL = sum H * (dE_ww / 2 - dE_wl + dE_ll / 2), with dE/ds = E / s and
+        # dE_kl/dl_j = E_kl (z_a,kj - z_b,lj)^2 / l_j; for each block, with B = H * E,
+        # sum_kl B_kl (z_a,k - z_b,l)^2 comes from one product B [z_b, z_b^2, 1]
+        H = G + G.mT  # batch x m x m
         d = Zw.shape[-1]
         ones = torch.ones_like(Zw[..., :1])
-        grad_s = torch.zeros_like(H[..., 0, 0])
-        quad = torch.zeros_like(Zw[..., 0, :])  # batch x d
-        for E, Z in ((E_ww, Zw), (E_ll, Zl)):
-            # symmetric B: sum_kl B_kl (z_k - z_l)^2 = 2 sum_k z_k^2 (B1)_k - 2 sum_k z_k (Bz)_k
-            P = (H * E) @ torch.cat([Z, ones], -1)  # batch x m x (d+1), = 2 B [z, 1]
-            Bz, B1 = P[..., :d], P[..., d:]
-            grad_s = grad_s + 0.5 * B1.sum((-2, -1))
-            quad = quad + ((B1 * Z * Z).sum(-2) - (Z * Bz).sum(-2))
-        P = (H * E_wl) @ torch.cat([Zl, Zl * Zl, ones], -1)  # batch x m x (2d+1)
+        aug_w = torch.cat([Zw, Zw * Zw, ones], -1)  # batch x m x (2d+1)
+        aug_l = torch.cat([Zl, Zl * Zl, ones], -1)
+        P = (E * H) @ torch.stack([aug_w, aug_l, aug_l])  # 3 x batch x m x (2d+1)
+        Za = torch.stack([Zw, Zw, Zl])  # 3 x batch x m x d
         Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
-        grad_s = grad_s - B1.sum((-2, -1))
-        quad = quad - ((B1 * Zw * Zw).sum(-2) + Bz2.sum(-2) - 2.0 * (Zw * Bz).sum(-2))
-        if inv.dim() == 0:
-            grad_s, quad = grad_s * inv, quad * inv
-        s = outputscale.unsqueeze(-1)
-        grad_ls = (s * quad).unsqueeze(-2) / lengthscale  # batch x 1 x d
+        quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
+        total = B1.sum((-2, -1))  # 3 x batch
+        coef = torch.tensor([0.5, -1.0, 0.5], dtype=H.dtype, device=H.device)
+        quad = (coef.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
+        grad_s = (coef.view(3, *([1] * (total.dim() - 1))) * total).sum(0) / outputscale
+        grad_ls = quad.unsqueeze(-2) / lengthscale  # batch x 1 x d
         grad_ls = _reduce_to(grad_ls, lengthscale.shape)
         return None, grad_ls, _reduce_to(grad_s, outputscale.shape), None, None
 
