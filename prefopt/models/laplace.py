@@ -46,6 +46,8 @@ __all__ = [
     "DenseObservations",
     "LaplaceState",
     "PairObservations",
+    "chol_inverse",
+    "chol_solve",
     "find_mode",
     "laplace_evidence",
     "log_evidence",
@@ -223,7 +225,7 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     # The upper factor in LAPACK's (column-major) layout is the cheaper one to
     # compute; its transpose, returned, is the lower factor as a row-major view,
     # and ``L.mT`` with ``upper=True`` hands the solvers their native layout
-    # (:func:`_chol_solve`, :func:`_chol_inverse`).
+    # (:func:`chol_solve`, :func:`chol_inverse`).
     U, info = torch.linalg.cholesky_ex(B, upper=True)
     jitter = 1e-10
     while bool((info > 0).any()):
@@ -238,12 +240,16 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     return U.mT
 
 
-def _chol_solve(rhs: Tensor, L: Tensor) -> Tensor:
-    """``B^-1 rhs`` from the lower factor ``L`` (`batch x m x m`, `batch x m x k`)."""
+def chol_solve(rhs: Tensor, L: Tensor) -> Tensor:
+    """``B^-1 rhs`` from the lower factor ``L`` of :class:`LaplaceState` (`... x m x k`).
+
+    Equal to ``torch.cholesky_solve(rhs, L)``, without the copy of ``L`` that the
+    state's row-major layout would cost there.
+    """
     return torch.cholesky_solve(rhs, L.mT, upper=True)
 
 
-def _chol_inverse(L: Tensor) -> Tensor:
+def chol_inverse(L: Tensor) -> Tensor:
     """``B^-1`` (`batch x m x m`) from the lower factor ``L``."""
     return torch.cholesky_inverse(L.mT, upper=True)
 
@@ -281,7 +287,7 @@ def newton_step(
     L = _cholesky_B(M, sqrt_lam)
     c = lam * z + weights * g1  # batch x m
     Mc = M @ c.unsqueeze(-1)  # batch x m x 1
-    corr = _chol_solve(sqrt_lam.unsqueeze(-1) * Mc, L)  # batch x m x 1
+    corr = chol_solve(sqrt_lam.unsqueeze(-1) * Mc, L)  # batch x m x 1
     beta_new = c - sqrt_lam * corr.squeeze(-1)
     return beta_new, weights * g1 - beta, L
 
@@ -328,7 +334,7 @@ def _chord_steps(
         if Q is not None:
             trial = beta + F - (Q @ MF).squeeze(-1)
         else:
-            trial = beta + F - s * _chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
+            trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
         F_t, r_t, z_t, terms_t = residual(trial)
         if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
             break  # not contracting fast enough (or not finite): leave it to Newton
@@ -447,13 +453,14 @@ def find_mode(
             and previous.sqrt_lam.shape == beta.shape
         ):
             beta, z, (log_g, g1, g2) = _chord_steps(M, previous, likelihood, weights, beta, tol)
+            if not _converged(weights * g1 - beta, beta, tol):
+                # the hyperparameters jumped (chord steps stalled): rescale the start
+                beta, z = _ray_start(beta, z, likelihood, weights)
+                log_g, g1, g2 = likelihood.link_terms(z)
         else:
             z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
             log_g, g1, g2 = likelihood.link_terms(z)
         exact = True  # z (and the link terms) are exactly those of M beta
-        if init is not None and not _converged(weights * g1 - beta, beta, tol):
-            beta, z = _ray_start(beta, z, likelihood, weights)
-            log_g, g1, g2 = likelihood.link_terms(z)
         psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
             if _converged(weights * g1 - beta, beta, tol):
@@ -464,7 +471,7 @@ def find_mode(
             L = _cholesky_B(M, sqrt_lam)
             c = lam * z + weights * g1  # batch x m
             Mc = (M @ c.unsqueeze(-1)).squeeze(-1)
-            corr = _chol_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
+            corr = chol_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
             d_beta = c - sqrt_lam * corr - beta  # Newton direction
             d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
             # the full step first (almost always accepted): its link terms are reused
@@ -626,10 +633,10 @@ class _Evidence(torch.autograd.Function):
     def backward(ctx, grad):  # type: ignore[override]
         beta, chol, s, z, weights = ctx.saved_tensors
         lik = ctx.likelihood
-        B_inv = _chol_inverse(chol)  # batch x m x m
-        curv = lik.link_terms(z)[2]
+        B_inv = chol_inverse(chol)  # batch x m x m
+        curv, d_curv = lik.curvature_terms(z)
         active = (weights > 0) & (s > 0)
-        ratio = torch.where(active, lik.curvature_derivative(z) / curv.clamp_min(1e-300), 0.0)
+        ratio = torch.where(active, d_curv / curv.clamp_min(1e-300), 0.0)
         gamma = (1.0 - B_inv.diagonal(dim1=-2, dim2=-1)) * 0.5 * ratio  # batch x m
         q = torch.where(active, gamma / s.clamp_min(1e-300), 0.0)  # S^-1 gamma
         nu = s * (B_inv @ q.unsqueeze(-1)).squeeze(-1)  # (I + Lam M)^-1 gamma

@@ -87,6 +87,10 @@ class ComparisonLikelihood(Module):
 
     def curvature_derivative(self, z: Tensor) -> Tensor:
         r"""Derivative of the curvature :math:`-\frac{d^2}{dz^2} \log g(z)` (evidence gradients)."""
+        return self.curvature_terms(z)[1]
+
+    def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        r"""The curvature :math:`-\frac{d^2}{dz^2} \log g(z)` and its derivative, together."""
         raise NotImplementedError
 
     def probability(self, z: Tensor) -> Tensor:
@@ -124,9 +128,9 @@ class ProbitLikelihood(ComparisonLikelihood):
         curv = (mills * (z + mills)).clamp(0.0, 1.0)
         return log_cdf, mills, curv
 
-    def curvature_derivative(self, z: Tensor) -> Tensor:
+    def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
         _, r, curv = self.link_terms(z)
-        return -curv * (z + r) + r * (1.0 - curv)  # r' = -curv
+        return curv, -curv * (z + r) + r * (1.0 - curv)  # r' = -curv
 
 
 class LogisticLikelihood(ComparisonLikelihood):
@@ -139,6 +143,7 @@ class LogisticLikelihood(ComparisonLikelihood):
         p_neg = torch.sigmoid(-z)
         return log_cdf, p_neg, torch.sigmoid(z) * p_neg
 
-    def curvature_derivative(self, z: Tensor) -> Tensor:
+    def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
         p, q = torch.sigmoid(z), torch.sigmoid(-z)
-        return p * q * (q - p)
+        curv = p * q
+        return curv, curv * (q - p)

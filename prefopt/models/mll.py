@@ -15,11 +15,27 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from gpytorch.likelihoods import Likelihood
 from gpytorch.mlls import MarginalLogLikelihood
+from gpytorch.priors import GammaPrior
 from torch import Tensor
 
 __all__ = ["LaplaceMarginalLogLikelihood"]
+
+
+def _log_prior(prior: Any, x: Tensor) -> Tensor:
+    r"""``prior.log_prob(x)``; a Gamma prior's density directly.
+
+    :math:`\alpha \log\beta + (\alpha - 1)\log x - \beta x - \log\Gamma(\alpha)`
+    in five operations instead of ``torch.distributions.Gamma.log_prob``'s
+    broadcasting and checks, which cost as much as the rest of an evidence
+    evaluation's bookkeeping (tested equal in ``tests/models/test_mll.py``).
+    """
+    if type(prior) is GammaPrior and getattr(prior, "transform", None) is None:
+        a, b = prior.concentration, prior.rate
+        return torch.xlogy(a, b) + torch.xlogy(a - 1.0, x) - b * x - torch.lgamma(a)
+    return prior.log_prob(x)
 
 
 class _NullLikelihood(Likelihood):
@@ -49,7 +65,7 @@ class LaplaceMarginalLogLikelihood(MarginalLogLikelihood):
         """Evidence plus log priors, summed over the model's batch (a scalar)."""
         value = self.model.log_marginal_likelihood().sum()
         for _, module, prior, closure, _ in self.model.named_priors():
-            value = value + prior.log_prob(closure(module)).sum()
+            value = value + _log_prior(prior, closure(module)).sum()
         return value
 
     def compute_custom_loss(self) -> Tensor:

@@ -34,6 +34,7 @@ from botorch.models.model import Model
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
+from prefopt.models import laplace
 from prefopt.models.preference_gp import PreferenceGP
 from prefopt.random import GeneratorLike, randn, randn_where
 
@@ -222,7 +223,7 @@ def _pathwise(
         obs_c = obs.remap(idx)  # observations in the index space of cand_all
         Af = obs_c.apply(f_prior)  # s x batch x m
         rhs = state.sqrt_lam * Af + xi  # s x batch x m
-        sol = torch.cholesky_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
+        sol = laplace.chol_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
         w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
         if K_all.dim() == 2 and prior is not None and model._candidate_prior is prior:
             update = model.candidate_adjoint_times(w)  # s x batch x N (cached K rows)

@@ -208,11 +208,12 @@ def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
     assert old.gram is not None
     for factor in (1.02, 1.5, 20.0):  # nearby (chord converges) to far (Newton takes over)
         M_new = factor * M
-        plain = laplace.find_mode(M_new, lik, w, init=old.beta)
+        # both paths stop at the default tolerance 1e-10: compare with a tighter mode
+        exact = laplace.find_mode(M_new, lik, w, init=old.beta, tol=1e-14)
         chord = laplace.find_mode(M_new, lik, w, init=old.beta, previous=old)
         assert chord.converged
-        assert torch.allclose(chord.beta, plain.beta, rtol=1e-9, atol=1e-11)
-        assert torch.allclose(chord.chol, plain.chol, rtol=1e-9, atol=1e-11)
+        assert torch.allclose(chord.beta, exact.beta, rtol=0, atol=1e-10)
+        assert torch.allclose(chord.chol, exact.chol, rtol=1e-8, atol=1e-10)
     nearby = laplace.find_mode(1.02 * M, lik, w, init=old.beta, previous=old)
     assert nearby.num_iter == 1  # converged by chord steps alone: no Newton step
     # a previous state of another shape is ignored

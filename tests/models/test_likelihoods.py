@@ -23,6 +23,16 @@ def test_derivatives_match_autograd(lik):
     assert torch.allclose(g2, -d2, rtol=1e-6, atol=1e-10)
 
 
+@pytest.mark.parametrize("lik", [ProbitLikelihood(), LogisticLikelihood()])
+def test_curvature_terms_match_autograd(lik):
+    z = torch.linspace(-8, 8, 81, dtype=torch.float64, requires_grad=True)
+    curv, d_curv = lik.curvature_terms(z)
+    (d,) = torch.autograd.grad(lik.link_terms(z)[2].sum(), z)
+    assert torch.allclose(curv, lik.link_terms(z)[2].detach(), rtol=1e-12, atol=1e-15)
+    assert torch.allclose(d_curv, d, rtol=1e-7, atol=1e-10)
+    assert torch.equal(lik.curvature_derivative(z), d_curv)
+
+
 def test_probit_log_space_matches_scipy_and_stays_finite():
     log_g, g1, g2 = ProbitLikelihood().link_terms(Z)
     assert np.allclose(log_g.numpy(), log_ndtr(Z.numpy()), rtol=1e-12)

@@ -108,3 +108,16 @@ def test_log_scale_parametrization_reaches_the_softplus_optimum():
     (s1, l1, v1), (s2, l2, v2) = fitted
     assert torch.allclose(v1, v2, rtol=0, atol=1e-6)
     assert torch.allclose(s1, s2, rtol=1e-3) and torch.allclose(l1, l2, rtol=1e-3)
+
+
+def test_gamma_prior_fast_path_equals_torch_log_prob():
+    from gpytorch.priors import GammaPrior, LogNormalPrior
+
+    from prefopt.models.mll import _log_prior
+
+    x = torch.tensor([[1e-3, 0.5, 2.0], [7.0, 30.0, 1e3]], dtype=DT)
+    for prior in (GammaPrior(2.4, 2.7), GammaPrior(torch.tensor([1.0, 3.0, 0.5]), 0.2)):
+        prior = prior.to(DT)
+        assert torch.allclose(_log_prior(prior, x), prior.log_prob(x), rtol=1e-13, atol=1e-13)
+    other = LogNormalPrior(0.0, 1.0).to(DT)  # any other prior: its own log_prob
+    assert torch.equal(_log_prior(other, x), other.log_prob(x))
