@@ -33,6 +33,7 @@ mean :math:`C^\top \beta`, covariance :math:`K_{**} - (\Lambda^{1/2} C)^\top B^{
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -301,6 +302,7 @@ def _chord_steps(
     tol: float,
     max_steps: int = 15,
     rate: float = 0.5,
+    max_remaining: float = 8.0,
 ) -> Tensor:
     r"""Chord iterations for the stationarity condition, with a previous mode's factor.
 
@@ -310,8 +312,12 @@ def _chord_steps(
     = F - \tilde S \tilde B^{-1} \tilde S \tilde M F`, which costs two
     triangular solves instead of a Cholesky factorization. Near the previous
     hyperparameters (the late iterations of a fit) it contracts by 10-100x per
-    step; it stops as soon as a step contracts the residual by less than ``rate``
-    (the caller's Newton iterations then take over from the best point).
+    step; it stops as soon as a step contracts the residual by less than ``rate``,
+    or when, at the contraction observed, more than ``max_remaining`` further
+    steps would be needed to reach ``tol`` (Newton, whose step costs about four
+    chord steps, converges quadratically from there: a few percent faster fits
+    in ``benchmarks/bench_preference_gp.py``); the caller's Newton iterations
+    then take over from the best point.
 
     Returns:
         ``(beta, z, terms)``: the best iterate (smallest residual), `batch x m`, its
@@ -338,7 +344,16 @@ def _chord_steps(
         F_t, r_t, z_t, terms_t = residual(trial)
         if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
             break  # not contracting fast enough (or not finite): leave it to Newton
+        open_ = r_t > tol  # the batch members still to converge contract by <= rate
+        worst = float(r_t.max())
+        contraction = float(torch.where(open_, r_t / r.clamp_min(1e-300), 0.0).max())
         beta, F, r, z, terms = trial, F_t, r_t, z_t, terms_t
+        if (
+            worst > tol
+            and contraction > 0.0
+            and (math.log(tol / worst) / math.log(contraction) > max_remaining)
+        ):
+            break  # slow: Newton from here
     return beta, z, terms
 
 
