@@ -376,18 +376,20 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Values, not version counters: writes through ``.data`` (GPyTorch setters,
         BoTorch's ``sample_all_priors``) do not bump a parameter's version.
         """
-        flat = [torch.tensor([self.nugget], dtype=torch.float64, device=self._datapoints.device)]
+        f64 = torch.float64
+        flat = [torch.tensor([self.nugget], dtype=f64, device=self._datapoints.device)]
         stack: list[torch.nn.Module] = [self]
-        while stack:  # a plain walk: nn.Module.parameters() is slow for this hot path
-            module = stack.pop()
-            for tensors in (module._parameters, module._buffers):
-                flat += [
-                    t.detach().reshape(-1).to(torch.float64)
-                    for t in tensors.values()
-                    if t is not None
-                ]
-            stack += [c for c in module._modules.values() if c is not None]
-        return torch.cat(flat).cpu()
+        with torch.no_grad():  # values only: no autograd views of the parameters
+            while stack:  # a plain walk: nn.Module.parameters() is slow for this hot path
+                module = stack.pop()
+                for tensors in (module._parameters, module._buffers):
+                    flat += [
+                        t.reshape(-1) if t.dtype == f64 else t.reshape(-1).to(f64)
+                        for t in tensors.values()
+                        if t is not None
+                    ]
+                stack += [c for c in module._modules.values() if c is not None]
+            return torch.cat(flat).cpu()
 
     def _cache_valid(self, key: Tensor) -> bool:
         return (
