@@ -420,6 +420,48 @@ def _backtrack(
     return new_beta, new_z, new_psi
 
 
+def _reuse_factor(
+    M: Tensor,
+    L: Tensor,
+    s: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    beta: Tensor,
+    psi: Tensor,
+    g1: Tensor,
+    tol: float,
+    max_steps: int = 4,
+    rate: float = 0.5,
+) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]] | None:
+    r"""Up to ``max_steps`` chord steps with the factor of the Newton step just taken.
+
+    The step :math:`F - S B^{-1} S M F` costs two matrix-vector products and a
+    solve with the existing factor instead of a new factorization. A step is kept
+    only if it raises :math:`\Psi` (so the iteration stays monotone, like damped
+    Newton) and contracts the residual by ``rate``. Returns ``(beta, z, Psi,
+    link terms)`` of the last step kept, or ``None``.
+    """
+    F = weights * g1 - beta
+    r = F.abs().amax(-1) / (1.0 + beta.abs().amax(-1))
+    out = None
+    for _ in range(max_steps):
+        if bool((r <= tol).all()):
+            break
+        MF = M @ F.unsqueeze(-1)  # batch x m x 1
+        trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
+        z_t = (M @ trial.unsqueeze(-1)).squeeze(-1)
+        terms = likelihood.link_terms(z_t)
+        psi_t = -0.5 * (trial * z_t).sum(-1) + (weights * terms[0]).sum(-1)
+        F_t = weights * terms[1] - trial
+        r_t = F_t.abs().amax(-1) / (1.0 + trial.abs().amax(-1))
+        ok = ((r_t <= rate * r) | (r_t <= tol)) & (psi_t >= psi - 1e-12 * psi.abs())
+        if not bool(ok.all()):
+            break
+        beta, psi, F, r = trial, psi_t, F_t, r_t
+        out = (trial, z_t, psi_t, terms)
+    return out
+
+
 def find_mode(
     M: Tensor,
     likelihood: ComparisonLikelihood,
@@ -429,6 +471,7 @@ def find_mode(
     tol: float = 1e-10,
     max_iter: int = 100,
     previous: LaplaceState | None = None,
+    reuse_factor_above: int = 500,
 ) -> LaplaceState:
     r"""Find the Laplace mode by damped Newton in the dual variable (no autograd).
 
@@ -444,6 +487,10 @@ def find_mode(
             hyperparameters, e.g. the last evaluation of a fit. Its factor drives
             cheap chord steps from ``init`` before any Newton step; the mode found
             is the same (to ``tol``), only the work differs.
+        reuse_factor_above: From this many observations on, each Newton step is
+            followed by up to four chord steps with its factor, kept only while
+            they raise the objective and halve the residual (a Shamanskii method:
+            fewer factorizations, which dominate the cost for large ``m``).
 
     Returns:
         The :class:`LaplaceState` at the mode (detached).
@@ -502,6 +549,11 @@ def find_mode(
             gain = new_psi - psi
             beta, z, psi, exact = new_beta, new_z, new_psi, False
             log_g, g1, g2 = terms if terms is not None else likelihood.link_terms(z)
+            if m >= reuse_factor_above:  # cheap steps with this factor (Shamanskii)
+                out = _reuse_factor(M, L, sqrt_lam, likelihood, weights, beta, psi, g1, tol)
+                if out is not None:
+                    beta, z, psi, (log_g, g1, g2) = out
+                    exact = True
             # At the floating-point resolution of Psi, steps stop paying: the mode.
             flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
             num_flat = num_flat + 1 if flat else 0

@@ -220,3 +220,19 @@ def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
     other = laplace.find_mode(M[..., :20, :20], lik, w[..., :20])
     same = laplace.find_mode(M, lik, w, init=old.beta, previous=other)
     assert torch.allclose(same.beta, old.beta, atol=1e-10)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_reusing_the_newton_factor_reaches_the_same_mode_with_fewer_factorizations(batch):
+    K, comps = _problem(n=30, m=40, batch=batch)
+    lik = ProbitLikelihood(noise=0.05)
+    w = torch.ones(*batch, 40, dtype=torch.float64)
+    w[..., ::7] = 0.0  # padding rows
+    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(40, dtype=torch.long)))
+    M = obs.gram(K)
+    exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)
+    plain = laplace.find_mode(M, lik, w, reuse_factor_above=10**9)
+    reuse = laplace.find_mode(M, lik, w, reuse_factor_above=0)  # on for any m
+    assert reuse.converged and reuse.num_iter < plain.num_iter
+    assert torch.allclose(reuse.beta, exact.beta, rtol=0, atol=1e-10)
+    assert torch.allclose(reuse.chol, exact.chol, rtol=1e-8, atol=1e-10)
