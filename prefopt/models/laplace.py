@@ -49,6 +49,7 @@ __all__ = [
     "PairObservations",
     "chol_inverse",
     "chol_solve",
+    "evidence_gradient_parts",
     "find_mode",
     "laplace_evidence",
     "log_evidence",
@@ -699,26 +700,47 @@ class _Evidence(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         beta, chol, s, z, weights = ctx.saved_tensors
-        lik = ctx.likelihood
-        B_inv = chol_inverse(chol)  # batch x m x m
-        curv, d_curv = lik.curvature_terms(z)
-        active = (weights > 0) & (s > 0)
-        ratio = torch.where(active, d_curv / curv.clamp_min(1e-300), 0.0)
-        gamma = (1.0 - B_inv.diagonal(dim1=-2, dim2=-1)) * 0.5 * ratio  # batch x m
-        q = torch.where(active, gamma / s.clamp_min(1e-300), 0.0)  # S^-1 gamma
-        nu = s * (B_inv @ q.unsqueeze(-1)).squeeze(-1)  # (I + Lam M)^-1 gamma
-        # G = -1/2 S B^-1 S + 1/2 [(beta - nu)(beta - nu)^T - nu nu^T], scaled by grad,
-        # in place on B^-1 plus one rank-2 product
+        Q, a, nu = evidence_gradient_parts(beta, chol, s, z, weights, ctx.likelihood, ctx.state)
+        # G = -1/2 S B^-1 S + 1/2 [a a^T - nu nu^T], scaled by grad: one rank-2 product
         g = grad.unsqueeze(-1)  # batch x 1
-        Q = B_inv.mul_(s.unsqueeze(-1)).mul_(s.unsqueeze(-2))  # S B^-1 S
-        if ctx.state is not None:
-            ctx.state.dual_cov = Q.detach()  # for the next solve's chord steps
         G = Q * (-0.5 * g).unsqueeze(-1)
-        U = torch.stack([beta - nu, nu], -1)  # batch x m x 2
-        V = torch.stack([0.5 * g * (beta - nu), -0.5 * g * nu], -1)
+        U = torch.stack([a, nu], -1)  # batch x m x 2
+        V = torch.stack([0.5 * g * a, -0.5 * g * nu], -1)
         m = G.shape[-1]
         G = torch.baddbmm(G.reshape(-1, m, m), U.reshape(-1, m, 2), V.reshape(-1, m, 2).mT)
-        return G.reshape(B_inv.shape), None, None, None, None, None, None, None
+        return G.reshape(Q.shape), None, None, None, None, None, None, None
+
+
+def evidence_gradient_parts(
+    beta: Tensor,
+    chol: Tensor,
+    s: Tensor,
+    z: Tensor,
+    weights: Tensor,
+    likelihood: ComparisonLikelihood,
+    state: LaplaceState | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    r"""The pieces of the evidence gradient :math:`G = \partial \log q / \partial M`.
+
+    :math:`G = -\tfrac12 Q + \tfrac12 (a a^\top - \nu\nu^\top)` with
+    :math:`Q = S B^{-1} S` (also stored as ``state.dual_cov`` for the next solve's
+    chord steps), :math:`\nu = (I + \Lambda M)^{-1}\gamma` and
+    :math:`a = \hat\beta - \nu` (see :class:`_Evidence`).
+
+    Returns:
+        ``(Q, a, nu)``: `batch x m x m`, `batch x m`, `batch x m`.
+    """
+    B_inv = chol_inverse(chol)  # batch x m x m
+    curv, d_curv = likelihood.curvature_terms(z)
+    active = (weights > 0) & (s > 0)
+    ratio = torch.where(active, d_curv / curv.clamp_min(1e-300), 0.0)
+    gamma = (1.0 - B_inv.diagonal(dim1=-2, dim2=-1)) * 0.5 * ratio  # batch x m
+    q = torch.where(active, gamma / s.clamp_min(1e-300), 0.0)  # S^-1 gamma
+    nu = s * (B_inv @ q.unsqueeze(-1)).squeeze(-1)  # (I + Lam M)^-1 gamma
+    Q = B_inv.mul_(s.unsqueeze(-1)).mul_(s.unsqueeze(-2))  # S B^-1 S, in place
+    if state is not None:
+        state.dual_cov = Q.detach()
+    return Q, beta - nu, nu
 
 
 def laplace_evidence(

@@ -42,7 +42,7 @@ from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
-from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram
+from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram, rbf_laplace_evidence
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -433,18 +433,29 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Newton is warm-started from the last mode; the gradient is analytic
         (:func:`~prefopt.models.laplace.laplace_evidence`).
         """
-        _, M, _ = self._gram()
         key = self._key()
-        warm = self._state.beta if self._state is not None else self._warm_beta
-        value, state = laplace.laplace_evidence(
-            M,
-            self.likelihood,
-            self._weights,
-            init=warm,
+        options = dict(
+            init=self._state.beta if self._state is not None else self._warm_beta,
             tol=self.newton_tol,
             max_iter=self.max_newton_iter,
             previous=self._state,
         )
+        fused = None
+        if torch.is_grad_enabled():  # the default kernel: kernel and evidence in one node
+            X = self._transform(self._datapoints)
+            fused = rbf_laplace_evidence(
+                self.covar_module,
+                X,
+                self._observations(),
+                self.nugget,
+                self.likelihood,
+                self._weights,
+                **options,
+            )
+        if fused is None:
+            _, M, _ = self._gram()
+            fused = laplace.laplace_evidence(M, self.likelihood, self._weights, **options)
+        value, state = fused
         self._state, self._cache_key, self._warm_beta = state, key, state.beta
         return value
 

@@ -31,9 +31,15 @@ import torch
 from gpytorch.kernels import RBFKernel, ScaleKernel
 from torch import Tensor
 
-from prefopt.models.laplace import PairObservations
+from prefopt.models.laplace import (
+    LaplaceState,
+    PairObservations,
+    evidence_gradient_parts,
+    find_mode,
+)
+from prefopt.models.likelihoods import ComparisonLikelihood
 
-__all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_pair_gram"]
+__all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_laplace_evidence", "rbf_pair_gram"]
 
 
 def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
@@ -55,6 +61,45 @@ def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
     return E.clamp_max_(0.0).exp_()
 
 
+def _scaled_blocks(
+    X: Tensor, lengthscale: Tensor, outputscale: Tensor, obs: PairObservations, nugget: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(M, Z_w, Z_l, E)``: the Gram matrix, the scaled inputs and the 3 scaled blocks."""
+    Z = X / lengthscale  # batch x n x d
+    Z = Z - Z.mean(-2, keepdim=True)  # as GPyTorch: better conditioned distances
+    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
+    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    Zw, Zl = Z.gather(-2, w), Z.gather(-2, l_)  # batch x m x d
+    # log of each row's factor sqrt(s) c_k: the exponent of block (a, b) at (k, l)
+    # is z_a,k . z_b,l + a_k + b_l with a_k = log(sqrt(s) c_k) - |z_a,k|^2 / 2
+    log_c = obs.inv_scale.log() + 0.5 * outputscale.log().unsqueeze(-1)  # batch x m
+    log_c = log_c.expand(*batch, m).unsqueeze(-1)  # batch x m x 1
+    ones = torch.ones_like(log_c)
+    aw = log_c - 0.5 * (Zw * Zw).sum(-1, keepdim=True)
+    al = log_c - 0.5 * (Zl * Zl).sum(-1, keepdim=True)
+    left_w, left_l = torch.cat([Zw, aw, ones], -1), torch.cat([Zl, al, ones], -1)
+    right_w, right_l = torch.cat([Zw, ones, aw], -1), torch.cat([Zl, ones, al], -1)
+    E = torch.stack([left_w, left_w, left_l]) @ torch.stack([right_w, right_l, right_l]).mT
+    # an item with itself: the exact exponent (no cancellation in |z|^2 terms)
+    diag = 2.0 * log_c.squeeze(-1)
+    E[0].diagonal(dim1=-2, dim2=-1).copy_(diag)
+    E[2].diagonal(dim1=-2, dim2=-1).copy_(diag)
+    E = E.exp_()  # 3 x batch x m x m: s c_k c_l exp(-|z_a,k - z_b,l|^2 / 2)
+    M = E[0] - E[1]
+    M.sub_(E[1].mT).add_(E[2])
+    if nugget > 0:
+        inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
+        Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
+        same = [
+            (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
+            for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))
+        ]
+        delta = same[0].to(M) - same[1].to(M) - same[2].to(M) + same[3].to(M)
+        M = M + nugget * delta * inv
+    return M, Zw, Zl, E
+
+
 class _RBFPairGram(torch.autograd.Function):
     r"""``M`` from ``(Z_w, Z_l)`` and the scales; gradients for the hyperparameters only.
 
@@ -68,38 +113,7 @@ class _RBFPairGram(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, X, lengthscale, outputscale, obs, nugget):  # type: ignore[override]
-        Z = X / lengthscale  # batch x n x d
-        Z = Z - Z.mean(-2, keepdim=True)  # as GPyTorch: better conditioned distances
-        batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
-        w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-        l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-        Zw, Zl = Z.gather(-2, w), Z.gather(-2, l_)  # batch x m x d
-        # log of each row's factor sqrt(s) c_k: the exponent of block (a, b) at (k, l)
-        # is z_a,k . z_b,l + a_k + b_l with a_k = log(sqrt(s) c_k) - |z_a,k|^2 / 2
-        log_c = obs.inv_scale.log() + 0.5 * outputscale.log().unsqueeze(-1)  # batch x m
-        log_c = log_c.expand(*batch, m).unsqueeze(-1)  # batch x m x 1
-        ones = torch.ones_like(log_c)
-        aw = log_c - 0.5 * (Zw * Zw).sum(-1, keepdim=True)
-        al = log_c - 0.5 * (Zl * Zl).sum(-1, keepdim=True)
-        left_w, left_l = torch.cat([Zw, aw, ones], -1), torch.cat([Zl, al, ones], -1)
-        right_w, right_l = torch.cat([Zw, ones, aw], -1), torch.cat([Zl, ones, al], -1)
-        E = torch.stack([left_w, left_w, left_l]) @ torch.stack([right_w, right_l, right_l]).mT
-        # an item with itself: the exact exponent (no cancellation in |z|^2 terms)
-        diag = 2.0 * log_c.squeeze(-1)
-        E[0].diagonal(dim1=-2, dim2=-1).copy_(diag)
-        E[2].diagonal(dim1=-2, dim2=-1).copy_(diag)
-        E = E.exp_()  # 3 x batch x m x m: s c_k c_l exp(-|z_a,k - z_b,l|^2 / 2)
-        M = E[0] - E[1]
-        M.sub_(E[1].mT).add_(E[2])
-        if nugget > 0:
-            inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
-            Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
-            same = [
-                (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
-                for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))
-            ]
-            delta = same[0].to(M) - same[1].to(M) - same[2].to(M) + same[3].to(M)
-            M = M + nugget * delta * inv
+        M, Zw, Zl, E = _scaled_blocks(X, lengthscale, outputscale, obs, nugget)
         ctx.save_for_backward(Zw, Zl, E, lengthscale, outputscale)
         return M
 
@@ -161,6 +175,106 @@ def rbf_pair_gram(
     batch = torch.broadcast_shapes(X.shape[:-2], lengthscale.shape[:-2], outputscale.shape)
     X = X.expand(*batch, *X.shape[-2:])
     return _RBFPairGram.apply(X, lengthscale, outputscale, obs, nugget)
+
+
+def _contract(P: Tensor, Za: Tensor, d: int) -> tuple[Tensor, Tensor]:
+    r"""Per block, :math:`\sum_{kl} B_{kl} (z_{a,k} - z_{b,l})^2` and :math:`\sum_{kl} B_{kl}`.
+
+    Args:
+        P: `3 x batch x m x (2d+1)` rows of :math:`B [z_b, z_b^2, 1]`.
+        Za: `3 x batch x m x d`.
+
+    Returns:
+        `3 x batch x d` and `3 x batch`.
+    """
+    Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
+    quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)
+    return quad, B1.sum((-2, -1))
+
+
+class _RBFEvidence(torch.autograd.Function):
+    r"""Laplace evidence as a function of the lengthscales and the outputscale.
+
+    :func:`rbf_pair_gram` followed by :func:`~prefopt.models.laplace.laplace_evidence`
+    in one node: the evidence gradient
+    :math:`G = \tfrac g2 (-Q + a a^\top - \nu\nu^\top)`
+    (:func:`~prefopt.models.laplace.evidence_gradient_parts`) is symmetric by
+    construction, so it meets the kernel blocks without the symmetrization
+    :class:`_RBFPairGram` needs for an arbitrary incoming gradient, and without a
+    second autograd node.
+    """
+
+    @staticmethod
+    def forward(ctx, lengthscale, outputscale, X, obs, nugget, likelihood, weights, solve, out):  # type: ignore[override]
+        M, Zw, Zl, E = _scaled_blocks(X, lengthscale, outputscale, obs, nugget)
+        state = solve(M)
+        out.append(state)
+        w = weights.to(M).expand_as(state.beta)
+        log_g = likelihood.link_terms(state.z)[0]
+        psi = -0.5 * (state.beta * state.z).sum(-1) + (w * log_g).sum(-1)
+        ctx.save_for_backward(
+            Zw, Zl, E, lengthscale, outputscale, state.beta, state.chol, state.sqrt_lam, state.z, w
+        )
+        ctx.likelihood, ctx.state = likelihood, state
+        return psi - state.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        Zw, Zl, E, lengthscale, outputscale, beta, chol, s, z, w = ctx.saved_tensors
+        Q, a, nu = evidence_gradient_parts(beta, chol, s, z, w, ctx.likelihood, ctx.state)
+        # G = g/2 (-Q + a a^T - nu nu^T): symmetric by construction (no G + G^T)
+        g = 0.5 * grad.unsqueeze(-1)  # batch x 1
+        m = Q.shape[-1]
+        U = torch.stack([a, nu], -1).reshape(-1, m, 2)
+        V = torch.stack([g * a, -g * nu], -1).reshape(-1, m, 2)
+        # (Q is also the state's dual_cov for the next solve: not modified in place)
+        G = torch.baddbmm((Q * -g.unsqueeze(-1)).reshape(-1, m, m), U, V.mT).reshape(Q.shape)
+        d = Zw.shape[-1]
+        Za, Zb = torch.stack([Zw, Zw, Zl]), torch.stack([Zw, Zl, Zl])  # 3 x batch x m x d
+        aug = torch.cat([Zb, Zb * Zb, torch.ones_like(Zb[..., :1])], -1)  # 3 x b x m x (2d+1)
+        quad, total = _contract((E * G) @ aug, Za, d)  # 3 x batch x d, 3 x batch
+        # M = E_ww - E_wl - E_wl^T + E_ll and G symmetric: block weights 1, -2, 1
+        coef = torch.tensor([1.0, -2.0, 1.0], dtype=E.dtype, device=E.device)
+        quad = (coef.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
+        total = (coef.view(3, *([1] * (total.dim() - 1))) * total).sum(0)  # batch
+        grad_ls = quad.unsqueeze(-2) / lengthscale  # batch x 1 x d
+        grad_s = total / outputscale
+        return (
+            _reduce_to(grad_ls, lengthscale.shape),
+            _reduce_to(grad_s, outputscale.shape),
+            *([None] * 7),
+        )
+
+
+def rbf_laplace_evidence(
+    covar_module: Any,
+    X: Tensor,
+    obs: PairObservations,
+    nugget: float,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    **find_mode_kwargs: Any,
+) -> tuple[Tensor, LaplaceState] | None:
+    """:func:`~prefopt.models.laplace.laplace_evidence` of the fused Gram matrix.
+
+    For ``ScaleKernel(RBFKernel)`` (else ``None``): the evidence (`batch`),
+    differentiable in the lengthscales and the outputscale, and the mode's
+    :class:`~prefopt.models.laplace.LaplaceState` (``find_mode_kwargs`` go to
+    :func:`~prefopt.models.laplace.find_mode`).
+    """
+    hyper = _scaled_rbf(covar_module, X)
+    if hyper is None or X.requires_grad:
+        return None
+    ls, s = hyper
+    batch = torch.broadcast_shapes(X.shape[:-2], ls.shape[:-2], s.shape)
+    X = X.expand(*batch, *X.shape[-2:])
+    out: list[LaplaceState] = []
+
+    def solve(M: Tensor) -> LaplaceState:
+        return find_mode(M, likelihood, weights, **find_mode_kwargs)
+
+    value = _RBFEvidence.apply(ls, s, X, obs, nugget, likelihood, weights.detach(), solve, out)
+    return value, out[0]
 
 
 def _scaled_rbf(covar_module: Any, X: Tensor) -> tuple[Tensor, Tensor] | None:

@@ -100,3 +100,56 @@ def test_preference_gp_evidence_gradient_is_the_same_with_the_fused_gram(monkeyp
     assert torch.allclose(value, slow_value, rtol=1e-12)
     for a, b in zip(grads, slow_grads):
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "batch, ard, nugget, logistic",
+    [((), True, 0.0, False), ((3,), True, 1e-3, True), ((2,), False, 1e-6, False)],
+)
+def test_fused_evidence_and_gradients_equal_the_two_step_path(batch, ard, nugget, logistic):
+    from prefopt.models import LogisticLikelihood, ProbitLikelihood
+    from prefopt.models.rbf_gram import rbf_laplace_evidence
+
+    X, comps, scale, g = _data(batch, duplicates=nugget > 0)
+    k = _kernel(X.shape[-1], batch, ard)
+    lik = LogisticLikelihood(0.3) if logistic else ProbitLikelihood(0.2)
+    obs = laplace.PairObservations(comps, scale)
+    weights = torch.rand(*batch, comps.shape[-2], dtype=torch.float64, generator=g)
+    weights[..., ::5] = 0.0  # padding rows
+    params = [k.raw_outputscale, k.base_kernel.raw_lengthscale]
+
+    M = rbf_pair_gram(X, k.base_kernel.lengthscale, k.outputscale, obs, nugget)
+    ref, ref_state = laplace.laplace_evidence(M, lik, weights, tol=1e-13)
+    grads_ref = torch.autograd.grad(ref.sum(), params)
+
+    out = rbf_laplace_evidence(k, X, obs, nugget, lik, weights, tol=1e-13)
+    assert out is not None
+    value, state = out
+    grads = torch.autograd.grad(value.sum(), params)
+    assert torch.allclose(value, ref, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(state.beta, ref_state.beta, rtol=1e-10, atol=1e-12)
+    assert state.dual_cov is not None  # filled by the backward pass, for chord steps
+    for a, b in zip(grads, grads_ref):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-11)
+    matern = ScaleKernel(MaternKernel(nu=2.5)).double()
+    assert rbf_laplace_evidence(matern, X, obs, nugget, lik, weights) is None
+
+
+def test_fused_evidence_backward_leaves_the_dual_covariance_intact():
+    """dual_cov (S B^-1 S) drives the next solve's chord steps: the backward must not scale it."""
+    from prefopt.models import ProbitLikelihood
+    from prefopt.models.rbf_gram import rbf_laplace_evidence
+
+    X, comps, scale, _ = _data()
+    k = _kernel(3)
+    lik = ProbitLikelihood(0.2)
+    obs = laplace.PairObservations(comps, scale)
+    w = torch.ones(comps.shape[-2], dtype=torch.float64)
+    out = rbf_laplace_evidence(k, X, obs, 0.0, lik, w)
+    assert out is not None
+    value, state = out
+    (3.0 * value).backward()  # a gradient scale other than 1
+    M = rbf_pair_gram(X, k.base_kernel.lengthscale, k.outputscale, obs).detach()
+    S = torch.diag(state.sqrt_lam)
+    B = torch.eye(M.shape[-1], dtype=M.dtype) + S @ M @ S
+    assert torch.allclose(state.dual_cov, S @ torch.linalg.inv(B) @ S, rtol=1e-10, atol=1e-12)
