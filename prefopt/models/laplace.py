@@ -304,7 +304,7 @@ def _chord_steps(
     max_steps: int = 15,
     rate: float = 0.5,
     max_remaining: float = 8.0,
-) -> Tensor:
+) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
     r"""Chord iterations for the stationarity condition, with a previous mode's factor.
 
     Solves :math:`F(\beta) = w \odot (\log g)'(M\beta) - \beta = 0` with the

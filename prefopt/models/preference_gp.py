@@ -434,7 +434,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         (:func:`~prefopt.models.laplace.laplace_evidence`).
         """
         key = self._key()
-        options = dict(
+        options: dict[str, Any] = dict(
             init=self._state.beta if self._state is not None else self._warm_beta,
             tol=self.newton_tol,
             max_iter=self.max_newton_iter,
