@@ -16,17 +16,16 @@ posterior mean + variance at 1,000 test points, analytic EUBO on a
 accuracy on 4,000 random test pairs and the fitted outputscale; and 100
 independent models fitted as one batch vs one by one.
 
-Times are the minimum over up to ``--repeats`` runs of each call (a fresh
-model per fit), repeating only while a call's runs so far total less than
-``--repeat-budget`` seconds (so PairwiseGP's 20-minute fits run once), and are
-taken without the memory sampler. Peak memory is measured in one more run of
-the call: the peak resident set size (``/proc/self/statm``, sampled every 2 ms
-by a thread) above the RSS at the start of the call, i.e. the extra memory the
-call needed (``ru_maxrss`` deltas are useless after the first big call in one
-process). The sampler thread competes for the GIL and slows a call made of many
-small operations by 10-20%, which is why it is kept out of the timed runs;
-calls whose timed run took longer than ``--memory-budget`` seconds are not run
-again for memory (their row reports the other calls' peak).
+Each call runs first under a memory sampler: the peak resident set size
+(``/proc/self/statm``, sampled every 2 ms by a thread) above the RSS at the
+start of the call, i.e. the extra memory the call needed (``ru_maxrss`` deltas
+are useless after the first big call in one process). The sampler thread
+competes for the GIL and slows a call made of many small operations by 10-20%,
+so the time is the minimum over up to ``--repeats`` - 1 further runs without it
+(a fresh model per fit), repeating only while a call's runs total less than
+``--repeat-budget`` seconds; a call too slow to repeat (PairwiseGP's fits at
+2000 points, 6-10 minutes each, made of large LAPACK calls that the sampler
+does not slow) keeps the time of its sampled run.
 
 Usage (a few minutes without the large PairwiseGP fits)::
 
@@ -121,7 +120,6 @@ class Timing:
 
     repeats: int = 3
     repeat_budget: float = 30.0
-    memory_budget: float = 60.0
 
 
 TIMING = Timing()
@@ -132,9 +130,9 @@ def timed(
 ) -> tuple[Any, float, float]:
     """``(result, seconds, peak extra MB)`` of ``fn(setup())`` (or ``fn()``).
 
-    Seconds: the minimum over the timed runs (see the module docstring); MB: one
-    extra run under :class:`PeakRSS` (NaN when the timed run was too long). The
-    result is that of the last timed run.
+    See the module docstring: one run under :class:`PeakRSS` for the memory,
+    then the minimum over the runs without it for the time (the sampled run's
+    time when the call is too slow to repeat). The result is that of the last run.
     """
 
     def once() -> tuple[Any, float]:
@@ -143,19 +141,16 @@ def timed(
         out = fn(arg) if setup is not None else fn()
         return out, time.perf_counter() - t0
 
-    out, best = once()
-    spent = best
+    with PeakRSS() as mem:
+        out, sampled = once()
+    spent, times = sampled, []
     for _ in range(TIMING.repeats - 1):
         if spent >= TIMING.repeat_budget:
             break
         out, dt = once()
-        best, spent = min(best, dt), spent + dt
-    if best > TIMING.memory_budget:
-        return out, best, math.nan
-    arg = setup() if setup is not None else None
-    with PeakRSS() as mem:
-        fn(arg) if setup is not None else fn()
-    return out, best, mem.mb
+        times.append(dt)
+        spent += dt
+    return out, (min(times) if times else sampled), mem.mb
 
 
 KERNEL = "prefopt"  # set by --kernel
@@ -303,14 +298,14 @@ def run_model(
 ) -> Result:
     r = Result()
     model, r.construct, mem = timed(lambda: build(X, comps, kernel))
-    r.mem = _max_mb(r.mem, mem)
+    r.mem = max(r.mem, mem)
     if do_fit:
 
         def fit_fresh(fresh: Any) -> tuple[int, Any]:
             return fit(mll_of(fresh)), fresh
 
         (r.warnings, model), r.fit, mem = timed(fit_fresh, lambda: build(X, comps, kernel))
-        r.mem, r.fitted = _max_mb(r.mem, mem), True
+        r.mem, r.fitted = max(r.mem, mem), True
     model.eval()
 
     def post() -> tuple[Tensor, Tensor]:
@@ -318,22 +313,17 @@ def run_model(
         return p.mean, p.variance
 
     (mean, var), r.posterior, mem = timed(post)
-    r.mem = _max_mb(r.mem, mem)
+    r.mem = max(r.mem, mem)
     if not (torch.isfinite(mean).all() and torch.isfinite(var).all()):
         r.notes.append("non-finite posterior")
     acqf = AnalyticExpectedUtilityOfBestOption(pref_model=model)
     acqf(Xwarm)
     _, r.eubo, mem = timed(lambda: acqf(Xeubo))
-    r.mem = _max_mb(r.mem, mem)
+    r.mem = max(r.mem, mem)
     gen = torch.Generator().manual_seed(seed + 7)
     r.accuracy = pair_accuracy(model, X.shape[-1], generator=gen)
     r.outputscale = outputscale(model)
     return r
-
-
-def _max_mb(a: float, b: float) -> float:
-    """max ignoring NaN (a call not re-run for memory)."""
-    return a if math.isnan(b) else max(a, b)
 
 
 # ------------------------------------------------------------------- batches
@@ -514,19 +504,13 @@ def main(argv: list[str] | None = None) -> None:
         default=TIMING.repeat_budget,
         help="stop repeating a call once its runs total this many seconds",
     )
-    ap.add_argument(
-        "--memory-budget",
-        type=float,
-        default=TIMING.memory_budget,
-        help="no extra memory run for calls slower than this (s)",
-    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
     args = ap.parse_args(argv)
     global KERNEL
     KERNEL = args.kernel
     TIMING.repeats = max(1, args.repeats)
-    TIMING.repeat_budget, TIMING.memory_budget = args.repeat_budget, args.memory_budget
+    TIMING.repeat_budget = args.repeat_budget
 
     header = (
         f"prefopt PreferenceGP vs BoTorch PairwiseGP — python {platform.python_version()}, "

@@ -84,7 +84,7 @@ class LaplacePosteriorCovariance(LinearOperator):
 
     # -------------------------------------------------------------- fast paths
     def _diagonal(self) -> Tensor:
-        diag = self.prior._diagonal() - (self.V * self.V).sum(-2)
+        diag = self.prior._diagonal() - self.V.square().sum(-2)
         return diag + self.nugget if self.nugget > 0 else diag
 
     def to_dense(self) -> Tensor:

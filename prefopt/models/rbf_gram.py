@@ -42,23 +42,27 @@ from prefopt.models.likelihoods import ComparisonLikelihood
 __all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_laplace_evidence", "rbf_pair_gram"]
 
 
-def _rbf_block(Za: Tensor, Zb: Tensor, same: bool = False) -> Tensor:
-    r""":math:`\exp(-\tfrac12 \|z_a - z_b\|^2)`: `batch x m x d`, `batch x q x d` -> `... x m x q`.
+def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
+    r""":math:`c_k \exp(-\tfrac12 \|z_{a,k} - z_{b,l}\|^2)`: `... x m x q` blocks.
 
-    One matrix product of the augmented inputs :math:`[z_a, -\tfrac12|z_a|^2, 1]`
-    and :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent; ``same`` marks the
-    diagonal as exact zeros (an item with itself).
+    ``Za``: `batch x m x d`, ``Zb``: `batch x q x d`.
+
+    One matrix product of the augmented inputs :math:`[z_a, \log c - \tfrac12|z_a|^2, 1]`
+    and :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent, with a row factor
+    :math:`c_k` (``log_row``: `batch x m` logs; default 1) folded in. The exponent
+    is not clamped at 0: where :math:`z_a = z_b` its rounding error is
+    :math:`O(|z|^2 \epsilon)` either way.
     """
     na = -0.5 * (Za * Za).sum(-1, keepdim=True)  # batch x m x 1
+    if log_row is not None:
+        na = na + log_row.unsqueeze(-1)
     nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
     left = torch.cat([Za, na, torch.ones_like(na)], -1)
     right = torch.cat([Zb, torch.ones_like(nb), nb], -1)
     E = left @ right.transpose(-1, -2)
-    if same:
-        E.diagonal(dim1=-2, dim2=-1).zero_()
     if E.requires_grad:  # e.g. posterior at test points that need gradients
-        return E.clamp_max(0.0).exp()
-    return E.clamp_max_(0.0).exp_()
+        return E.exp()
+    return E.exp_()
 
 
 def _scaled_blocks(
@@ -318,8 +322,8 @@ def fused_pair_cross(
     Z = Z.expand(*batch, *Z.shape[-2:])
     w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
     l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    C = _rbf_block(Z.gather(-2, w), Zt) - _rbf_block(Z.gather(-2, l_), Zt)  # batch x m x q
-    C = C * (s.unsqueeze(-1).unsqueeze(-1) * obs.inv_scale.unsqueeze(-1))
+    log_c = s.log().unsqueeze(-1) + obs.inv_scale.log()  # batch x m: s c_k folded in
+    C = _rbf_block(Z.gather(-2, w), Zt, log_c) - _rbf_block(Z.gather(-2, l_), Zt, log_c)
     if nugget > 0:
         Xb = X.expand(*batch, *X.shape[-2:])
         Xw, Xl = Xb.gather(-2, w), Xb.gather(-2, l_)
