@@ -196,14 +196,19 @@ def test_analytic_evidence_gradient_matches_autograd_and_finite_differences(lik)
         assert abs(fd.item() - analytic[i].item()) < 1e-5 * max(1.0, abs(fd.item()))
 
 
-@pytest.mark.parametrize("batch", [(), (3,)])
-def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
+def _padded_probit_problem(batch):
+    """``(M, likelihood, weights)``: 40 probit comparisons, every 7th a padding row."""
     K, comps = _problem(n=30, m=40, batch=batch)
     lik = ProbitLikelihood(noise=0.05)
     w = torch.ones(*batch, 40, dtype=torch.float64)
     w[..., ::7] = 0.0  # padding rows
     obs = laplace.PairObservations(comps, lik.scale(torch.zeros(40, dtype=torch.long)))
-    M = obs.gram(K)
+    return obs.gram(K), lik, w
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
+    M, lik, w = _padded_probit_problem(batch)
     old = laplace.find_mode(M, lik, w)
     assert old.gram is not None
     for factor in (1.02, 1.5, 20.0):  # nearby (chord converges) to far (Newton takes over)
@@ -224,12 +229,7 @@ def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
 
 @pytest.mark.parametrize("batch", [(), (3,)])
 def test_reusing_the_newton_factor_reaches_the_same_mode_with_fewer_factorizations(batch):
-    K, comps = _problem(n=30, m=40, batch=batch)
-    lik = ProbitLikelihood(noise=0.05)
-    w = torch.ones(*batch, 40, dtype=torch.float64)
-    w[..., ::7] = 0.0  # padding rows
-    obs = laplace.PairObservations(comps, lik.scale(torch.zeros(40, dtype=torch.long)))
-    M = obs.gram(K)
+    M, lik, w = _padded_probit_problem(batch)
     exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)
     plain = laplace.find_mode(M, lik, w, reuse_factor_above=10**9)
     reuse = laplace.find_mode(M, lik, w, reuse_factor_above=0)  # on for any m
