@@ -59,10 +59,8 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
     left = torch.cat([Za, na, torch.ones_like(na)], -1)
     right = torch.cat([Zb, torch.ones_like(nb), nb], -1)
-    E = left @ right.transpose(-1, -2)
-    if E.requires_grad:  # e.g. posterior at test points that need gradients
-        return E.exp()
-    return E.exp_()
+    # in place even under autograd: the product's backward needs only its inputs
+    return (left @ right.transpose(-1, -2)).exp_()
 
 
 def _scaled_blocks(
