@@ -59,8 +59,10 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
     left = torch.cat([Za, na, torch.ones_like(na)], -1)
     right = torch.cat([Zb, torch.ones_like(nb), nb], -1)
-    # in place even under autograd: the product's backward needs only its inputs
-    return (left @ right.transpose(-1, -2)).exp_()
+    E = left @ right.transpose(-1, -2)
+    if E.requires_grad:  # e.g. posterior at test points that need gradients
+        return E.exp()
+    return E.exp_()
 
 
 def _scaled_blocks(
