@@ -47,9 +47,17 @@ from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram, rbf_lapla
 __all__ = ["PreferenceGP", "default_covar_module"]
 
 
+_MAX_LOG = 690.0  # exp(690) ~ 1e300: far past any sensible hyperparameter, still finite
+
+
+def _clamped_exp(raw: Tensor) -> Tensor:
+    """``exp(raw)``, finite for any raw value (an optimizer's wild line-search step)."""
+    return torch.exp(raw.clamp(max=_MAX_LOG))
+
+
 def _log_positive() -> Positive:
     """A positivity constraint whose raw parameter is the log of the value."""
-    return Positive(transform=torch.exp, inv_transform=torch.log)
+    return Positive(transform=_clamped_exp, inv_transform=torch.log)
 
 
 def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:

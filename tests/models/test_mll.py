@@ -121,3 +121,22 @@ def test_gamma_prior_fast_path_equals_torch_log_prob():
         assert torch.allclose(_log_prior(prior, x), prior.log_prob(x), rtol=1e-13, atol=1e-13)
     other = LogNormalPrior(0.0, 1.0).to(DT)  # any other prior: its own log_prob
     assert torch.equal(_log_prior(other, x), other.log_prob(x))
+
+
+def test_extreme_raw_hyperparameters_give_finite_values_or_a_typed_error():
+    """A wild line-search step on the log scale must not produce NaN (exp overflow)."""
+    from prefopt.exceptions import PrefoptError
+
+    X, comps, _ = _branin_data(60, 30, 4)
+    for raw_s, raw_l in [(50.0, 0.0), (800.0, 0.0), (0.0, 800.0), (0.0, -50.0), (-50.0, 0.0)]:
+        model = PreferenceGP(X, comps)
+        model.covar_module.raw_outputscale.data.fill_(raw_s)
+        model.covar_module.base_kernel.raw_lengthscale.data.fill_(raw_l)
+        try:
+            value = LaplaceMarginalLogLikelihood(model)()
+        except PrefoptError:
+            continue
+        value.backward()
+        assert torch.isfinite(value)
+        for p in model.parameters():
+            assert p.grad is None or torch.isfinite(p.grad).all()
