@@ -304,6 +304,7 @@ def _chord_steps(
     max_steps: int = 15,
     rate: float = 0.5,
     max_remaining: float = 8.0,
+    psi: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
     r"""Chord iterations for the stationarity condition, with a previous mode's factor.
 
@@ -319,6 +320,10 @@ def _chord_steps(
     chord steps, converges quadratically from there: a few percent faster fits
     in ``benchmarks/bench_preference_gp.py``); the caller's Newton iterations
     then take over from the best point.
+
+    With ``psi`` (`batch`, :math:`\Psi` at ``beta``) a step is also kept only if it
+    does not lower :math:`\Psi`, so that iterations mixed with damped Newton steps
+    stay monotone (:func:`find_mode`'s reuse of each Newton factor).
 
     Returns:
         ``(beta, z, terms)``: the best iterate (smallest residual), `batch x m`, its
@@ -343,8 +348,14 @@ def _chord_steps(
         else:
             trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
         F_t, r_t, z_t, terms_t = residual(trial)
-        if not bool(((r_t <= rate * r) | (r_t <= tol)).all()):
+        ok = (r_t <= rate * r) | (r_t <= tol)
+        if psi is not None:
+            psi_t = -0.5 * (trial * z_t).sum(-1) + (weights * terms_t[0]).sum(-1)
+            ok = ok & (psi_t >= psi - 1e-12 * psi.abs())
+        if not bool(ok.all()):
             break  # not contracting fast enough (or not finite): leave it to Newton
+        if psi is not None:
+            psi = psi_t
         open_ = r_t > tol  # the batch members still to converge contract by <= rate
         worst = float(r_t.max())
         contraction = float(torch.where(open_, r_t / r.clamp_min(1e-300), 0.0).max())
@@ -367,13 +378,13 @@ def _ray_start(
     likelihood: ComparisonLikelihood,
     weights: Tensor,
 ) -> tuple[Tensor, Tensor]:
-    r"""The best multiple :math:`lphaeta` of a warm start on a grid of :math:`lpha`.
+    r"""The best multiple :math:`\alpha\beta` of a warm start on a grid of :math:`\alpha`.
 
     After a large change of the hyperparameters the previous mode can be a poor
-    start (its :math:`z = Meta` far too large: :math:`\Psi` in the thousands where
-    the mode has tens); :math:`\Psi(lphaeta) = -	frac12lpha^2 eta^	op z +
-    \sum w \log g(lpha z)` costs one link evaluation per :math:`lpha`, all in
-    one call. :math:`lpha = 1` (no change) and :math:`0` (a cold start) are on
+    start (its :math:`z = M\beta` far too large: :math:`\Psi` in the thousands where
+    the mode has tens); :math:`\Psi(\alpha\beta) = -\tfrac12\alpha^2 \beta^\top z +
+    \sum w \log g(\alpha z)` costs one link evaluation per :math:`\alpha`, all in
+    one call. :math:`\alpha = 1` (no change) and :math:`0` (a cold start) are on
     the grid.
 
     Returns:
@@ -419,48 +430,6 @@ def _backtrack(
             break
         t = torch.where(accepted, t, 0.5 * t)
     return new_beta, new_z, new_psi
-
-
-def _reuse_factor(
-    M: Tensor,
-    L: Tensor,
-    s: Tensor,
-    likelihood: ComparisonLikelihood,
-    weights: Tensor,
-    beta: Tensor,
-    psi: Tensor,
-    g1: Tensor,
-    tol: float,
-    max_steps: int = 4,
-    rate: float = 0.5,
-) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]] | None:
-    r"""Up to ``max_steps`` chord steps with the factor of the Newton step just taken.
-
-    The step :math:`F - S B^{-1} S M F` costs two matrix-vector products and a
-    solve with the existing factor instead of a new factorization. A step is kept
-    only if it raises :math:`\Psi` (so the iteration stays monotone, like damped
-    Newton) and contracts the residual by ``rate``. Returns ``(beta, z, Psi,
-    link terms)`` of the last step kept, or ``None``.
-    """
-    F = weights * g1 - beta
-    r = F.abs().amax(-1) / (1.0 + beta.abs().amax(-1))
-    out = None
-    for _ in range(max_steps):
-        if bool((r <= tol).all()):
-            break
-        MF = M @ F.unsqueeze(-1)  # batch x m x 1
-        trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
-        z_t = (M @ trial.unsqueeze(-1)).squeeze(-1)
-        terms = likelihood.link_terms(z_t)
-        psi_t = -0.5 * (trial * z_t).sum(-1) + (weights * terms[0]).sum(-1)
-        F_t = weights * terms[1] - trial
-        r_t = F_t.abs().amax(-1) / (1.0 + trial.abs().amax(-1))
-        ok = ((r_t <= rate * r) | (r_t <= tol)) & (psi_t >= psi - 1e-12 * psi.abs())
-        if not bool(ok.all()):
-            break
-        beta, psi, F, r = trial, psi_t, F_t, r_t
-        out = (trial, z_t, psi_t, terms)
-    return out
 
 
 def find_mode(
@@ -539,22 +508,31 @@ def find_mode(
             d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
             # the full step first (almost always accepted): its link terms are reused
             new_beta, new_z = beta + d_beta, z + d_z
-            terms: tuple[Tensor, Tensor, Tensor] | None = likelihood.link_terms(new_z)
-            assert terms is not None
+            terms = likelihood.link_terms(new_z)
             new_psi = -0.5 * (new_beta * new_z).sum(-1) + (weights * terms[0]).sum(-1)
             if not bool((torch.isfinite(new_psi) & (new_psi >= psi - 1e-12 * psi.abs())).all()):
                 new_beta, new_z, new_psi = _backtrack(
                     beta, z, psi, d_beta, d_z, likelihood, weights
                 )
-                terms = None
+                terms = likelihood.link_terms(new_z)
             gain = new_psi - psi
             beta, z, psi, exact = new_beta, new_z, new_psi, False
-            log_g, g1, g2 = terms if terms is not None else likelihood.link_terms(z)
+            log_g, g1, g2 = terms
             if m >= reuse_factor_above:  # cheap steps with this factor (Shamanskii)
-                out = _reuse_factor(M, L, sqrt_lam, likelihood, weights, beta, psi, g1, tol)
-                if out is not None:
-                    beta, z, psi, (log_g, g1, g2) = out
-                    exact = True
+                factor = LaplaceState(beta, z, sqrt_lam, L, gram=M)
+                beta, z, (log_g, g1, g2) = _chord_steps(
+                    M,
+                    factor,
+                    likelihood,
+                    weights,
+                    beta,
+                    tol,
+                    max_steps=4,
+                    max_remaining=math.inf,
+                    psi=psi,
+                )
+                psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)
+                exact = True
             # At the floating-point resolution of Psi, steps stop paying: the mode.
             flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
             num_flat = num_flat + 1 if flat else 0

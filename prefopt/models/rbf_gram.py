@@ -134,10 +134,7 @@ class _RBFPairGram(torch.autograd.Function):
         aug_w = torch.cat([Zw, Zw * Zw, ones], -1)  # batch x m x (2d+1)
         aug_l = torch.cat([Zl, Zl * Zl, ones], -1)
         P = (E * H) @ torch.stack([aug_w, aug_l, aug_l])  # 3 x batch x m x (2d+1)
-        Za = torch.stack([Zw, Zw, Zl])  # 3 x batch x m x d
-        Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
-        quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
-        total = B1.sum((-2, -1))  # 3 x batch
+        quad, total = _contract(P, torch.stack([Zw, Zw, Zl]), d)  # 3 x batch x d, 3 x batch
         coef = torch.tensor([0.5, -1.0, 0.5], dtype=H.dtype, device=H.device)
         quad = (coef.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
         grad_s = (coef.view(3, *([1] * (total.dim() - 1))) * total).sum(0) / outputscale
