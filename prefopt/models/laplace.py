@@ -49,7 +49,8 @@ __all__ = [
     "PairObservations",
     "chol_inverse",
     "chol_solve",
-    "evidence_gradient_parts",
+    "evidence_gradient",
+    "evidence_value",
     "find_mode",
     "laplace_evidence",
     "log_evidence",
@@ -670,43 +671,49 @@ class _Evidence(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, M, beta, chol, sqrt_lam, z, weights, likelihood, state):  # type: ignore[override]
-        psi = -0.5 * (beta * z).sum(-1) + (weights * likelihood.link_terms(z)[0]).sum(-1)
         ctx.save_for_backward(beta, chol, sqrt_lam, z, weights)
         ctx.likelihood, ctx.state = likelihood, state
-        return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        return evidence_value(beta, z, chol, weights, likelihood)
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         beta, chol, s, z, weights = ctx.saved_tensors
-        Q, a, nu = evidence_gradient_parts(beta, chol, s, z, weights, ctx.likelihood, ctx.state)
-        # G = -1/2 S B^-1 S + 1/2 [a a^T - nu nu^T], scaled by grad: one rank-2 product
-        g = grad.unsqueeze(-1)  # batch x 1
-        G = Q * (-0.5 * g).unsqueeze(-1)
-        U = torch.stack([a, nu], -1)  # batch x m x 2
-        V = torch.stack([0.5 * g * a, -0.5 * g * nu], -1)
-        m = G.shape[-1]
-        G = torch.baddbmm(G.reshape(-1, m, m), U.reshape(-1, m, 2), V.reshape(-1, m, 2).mT)
-        return G.reshape(Q.shape), None, None, None, None, None, None, None
+        G = evidence_gradient(beta, chol, s, z, weights, ctx.likelihood, grad, ctx.state)
+        return G, None, None, None, None, None, None, None
 
 
-def evidence_gradient_parts(
+def evidence_value(
+    beta: Tensor, z: Tensor, chol: Tensor, weights: Tensor, likelihood: ComparisonLikelihood
+) -> Tensor:
+    r""":math:`\Psi(\hat\beta) - \log|L|` at the mode (`batch`), all inputs `batch x m (x m)`."""
+    psi = -0.5 * (beta * z).sum(-1) + (weights * likelihood.link_terms(z)[0]).sum(-1)
+    return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+def evidence_gradient(
     beta: Tensor,
     chol: Tensor,
     s: Tensor,
     z: Tensor,
     weights: Tensor,
     likelihood: ComparisonLikelihood,
+    grad: Tensor,
     state: LaplaceState | None = None,
-) -> tuple[Tensor, Tensor, Tensor]:
-    r"""The pieces of the evidence gradient :math:`G = \partial \log q / \partial M`.
+) -> Tensor:
+    r"""``grad`` times the evidence gradient :math:`G = \partial \log q / \partial M`.
 
     :math:`G = -\tfrac12 Q + \tfrac12 (a a^\top - \nu\nu^\top)` with
-    :math:`Q = S B^{-1} S` (also stored as ``state.dual_cov`` for the next solve's
-    chord steps), :math:`\nu = (I + \Lambda M)^{-1}\gamma` and
-    :math:`a = \hat\beta - \nu` (see :class:`_Evidence`).
+    :math:`Q = S B^{-1} S`, :math:`\nu = (I + \Lambda M)^{-1}\gamma` and
+    :math:`a = \hat\beta - \nu` (see :class:`_Evidence`): symmetric by
+    construction. :math:`Q` is also stored, unscaled, as ``state.dual_cov`` for
+    the next solve's chord steps.
+
+    Args:
+        beta, chol, s, z, weights: The mode (`batch x m`, ``chol`` `batch x m x m`).
+        grad: `batch` incoming gradient of the evidence.
 
     Returns:
-        ``(Q, a, nu)``: `batch x m x m`, `batch x m`, `batch x m`.
+        `batch x m x m`.
     """
     B_inv = chol_inverse(chol)  # batch x m x m
     curv, d_curv = likelihood.curvature_terms(z)
@@ -718,7 +725,14 @@ def evidence_gradient_parts(
     Q = B_inv.mul_(s.unsqueeze(-1)).mul_(s.unsqueeze(-2))  # S B^-1 S, in place
     if state is not None:
         state.dual_cov = Q.detach()
-    return Q, beta - nu, nu
+    a = beta - nu
+    # scaled by grad: one new m x m tensor (Q stays intact) plus one rank-2 product
+    g = 0.5 * grad.unsqueeze(-1)  # batch x 1
+    m = Q.shape[-1]
+    U = torch.stack([a, nu], -1).reshape(-1, m, 2)
+    V = torch.stack([g * a, -g * nu], -1).reshape(-1, m, 2)
+    G = torch.baddbmm((Q * -g.unsqueeze(-1)).reshape(-1, m, m), U, V.mT)
+    return G.reshape(Q.shape)
 
 
 def laplace_evidence(

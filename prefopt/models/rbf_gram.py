@@ -34,7 +34,8 @@ from torch import Tensor
 from prefopt.models.laplace import (
     LaplaceState,
     PairObservations,
-    evidence_gradient_parts,
+    evidence_gradient,
+    evidence_value,
     find_mode,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood
@@ -125,22 +126,11 @@ class _RBFPairGram(torch.autograd.Function):
     def backward(ctx, G):  # type: ignore[override]
         Zw, Zl, E, lengthscale, outputscale = ctx.saved_tensors
         # M is symmetric in every hyperparameter, so only H = G + G^T matters:
-        # dL = sum H * (dE_ww / 2 - dE_wl + dE_ll / 2), with dE/ds = E / s and
-        # dE_kl/dl_j = E_kl (z_a,kj - z_b,lj)^2 / l_j; for each block, with B = H * E,
-        # sum_kl B_kl (z_a,k - z_b,l)^2 comes from one product B [z_b, z_b^2, 1]
-        H = G + G.mT  # batch x m x m
-        d = Zw.shape[-1]
-        ones = torch.ones_like(Zw[..., :1])
-        aug_w = torch.cat([Zw, Zw * Zw, ones], -1)  # batch x m x (2d+1)
-        aug_l = torch.cat([Zl, Zl * Zl, ones], -1)
-        P = (E * H) @ torch.stack([aug_w, aug_l, aug_l])  # 3 x batch x m x (2d+1)
-        quad, total = _contract(P, torch.stack([Zw, Zw, Zl]), d)  # 3 x batch x d, 3 x batch
-        coef = torch.tensor([0.5, -1.0, 0.5], dtype=H.dtype, device=H.device)
-        quad = (coef.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
-        grad_s = (coef.view(3, *([1] * (total.dim() - 1))) * total).sum(0) / outputscale
-        grad_ls = quad.unsqueeze(-2) / lengthscale  # batch x 1 x d
-        grad_ls = _reduce_to(grad_ls, lengthscale.shape)
-        return None, grad_ls, _reduce_to(grad_s, outputscale.shape), None, None
+        # dL = sum H * (dE_ww / 2 - dE_wl + dE_ll / 2)
+        grad_ls, grad_s = _block_gradients(
+            E, G + G.mT, (0.5, -1.0, 0.5), Zw, Zl, lengthscale, outputscale
+        )
+        return None, grad_ls, grad_s, None, None
 
 
 def _reduce_to(grad: Tensor, shape: torch.Size) -> Tensor:
@@ -178,19 +168,44 @@ def rbf_pair_gram(
     return _RBFPairGram.apply(X, lengthscale, outputscale, obs, nugget)
 
 
-def _contract(P: Tensor, Za: Tensor, d: int) -> tuple[Tensor, Tensor]:
-    r"""Per block, :math:`\sum_{kl} B_{kl} (z_{a,k} - z_{b,l})^2` and :math:`\sum_{kl} B_{kl}`.
+def _block_gradients(
+    E: Tensor,
+    W: Tensor,
+    coef: tuple[float, float, float],
+    Zw: Tensor,
+    Zl: Tensor,
+    lengthscale: Tensor,
+    outputscale: Tensor,
+) -> tuple[Tensor, Tensor]:
+    r"""Gradients of :math:`\sum_b c_b \sum_{kl} W_{kl} E_{b,kl}` for the hyperparameters.
+
+    With :math:`\partial E/\partial s = E / s` and
+    :math:`\partial E_{kl}/\partial \ell_j = E_{kl} (z_{a,kj} - z_{b,lj})^2 / \ell_j`,
+    each block's :math:`\sum_{kl} B_{kl} (z_{a,k} - z_{b,l})^2` (``B = W * E``)
+    comes from one product :math:`B\,[z_b, z_b^2, 1]`.
 
     Args:
-        P: `3 x batch x m x (2d+1)` rows of :math:`B [z_b, z_b^2, 1]`.
-        Za: `3 x batch x m x d`.
+        E: `3 x batch x m x m` scaled blocks (ww, wl, ll); W: `batch x m x m`.
+        coef: The blocks' weights :math:`c_b`.
+        Zw, Zl: `batch x m x d` scaled inputs.
 
     Returns:
-        `3 x batch x d` and `3 x batch`.
+        ``(grad_lengthscale, grad_outputscale)`` in the parameters' shapes.
     """
+    d = Zw.shape[-1]
+    Za, Zb = torch.stack([Zw, Zw, Zl]), torch.stack([Zw, Zl, Zl])  # 3 x batch x m x d
+    aug = torch.cat([Zb, Zb * Zb, torch.ones_like(Zb[..., :1])], -1)  # 3 x b x m x (2d+1)
+    P = (E * W) @ aug
     Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
-    quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)
-    return quad, B1.sum((-2, -1))
+    quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
+    total = B1.sum((-2, -1))  # 3 x batch
+    c = torch.tensor(coef, dtype=E.dtype, device=E.device)
+    quad = (c.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
+    total = (c.view(3, *([1] * (total.dim() - 1))) * total).sum(0)  # batch
+    grad_ls = quad.unsqueeze(-2) / lengthscale  # batch x 1 x d
+    return _reduce_to(grad_ls, lengthscale.shape), _reduce_to(
+        total / outputscale, outputscale.shape
+    )
 
 
 class _RBFEvidence(torch.autograd.Function):
@@ -199,7 +214,7 @@ class _RBFEvidence(torch.autograd.Function):
     :func:`rbf_pair_gram` followed by :func:`~prefopt.models.laplace.laplace_evidence`
     in one node: the evidence gradient
     :math:`G = \tfrac g2 (-Q + a a^\top - \nu\nu^\top)`
-    (:func:`~prefopt.models.laplace.evidence_gradient_parts`) is symmetric by
+    (:func:`~prefopt.models.laplace.evidence_gradient`) is symmetric by
     construction, so it meets the kernel blocks without the symmetrization
     :class:`_RBFPairGram` needs for an arbitrary incoming gradient, and without a
     second autograd node.
@@ -211,40 +226,19 @@ class _RBFEvidence(torch.autograd.Function):
         state = solve(M)
         out.append(state)
         w = weights.to(M).expand_as(state.beta)
-        log_g = likelihood.link_terms(state.z)[0]
-        psi = -0.5 * (state.beta * state.z).sum(-1) + (w * log_g).sum(-1)
         ctx.save_for_backward(
             Zw, Zl, E, lengthscale, outputscale, state.beta, state.chol, state.sqrt_lam, state.z, w
         )
         ctx.likelihood, ctx.state = likelihood, state
-        return psi - state.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        return evidence_value(state.beta, state.z, state.chol, w, likelihood)
 
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         Zw, Zl, E, lengthscale, outputscale, beta, chol, s, z, w = ctx.saved_tensors
-        Q, a, nu = evidence_gradient_parts(beta, chol, s, z, w, ctx.likelihood, ctx.state)
-        # G = g/2 (-Q + a a^T - nu nu^T): symmetric by construction (no G + G^T)
-        g = 0.5 * grad.unsqueeze(-1)  # batch x 1
-        m = Q.shape[-1]
-        U = torch.stack([a, nu], -1).reshape(-1, m, 2)
-        V = torch.stack([g * a, -g * nu], -1).reshape(-1, m, 2)
-        # (Q is also the state's dual_cov for the next solve: not modified in place)
-        G = torch.baddbmm((Q * -g.unsqueeze(-1)).reshape(-1, m, m), U, V.mT).reshape(Q.shape)
-        d = Zw.shape[-1]
-        Za, Zb = torch.stack([Zw, Zw, Zl]), torch.stack([Zw, Zl, Zl])  # 3 x batch x m x d
-        aug = torch.cat([Zb, Zb * Zb, torch.ones_like(Zb[..., :1])], -1)  # 3 x b x m x (2d+1)
-        quad, total = _contract((E * G) @ aug, Za, d)  # 3 x batch x d, 3 x batch
+        G = evidence_gradient(beta, chol, s, z, w, ctx.likelihood, grad, ctx.state)
         # M = E_ww - E_wl - E_wl^T + E_ll and G symmetric: block weights 1, -2, 1
-        coef = torch.tensor([1.0, -2.0, 1.0], dtype=E.dtype, device=E.device)
-        quad = (coef.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d
-        total = (coef.view(3, *([1] * (total.dim() - 1))) * total).sum(0)  # batch
-        grad_ls = quad.unsqueeze(-2) / lengthscale  # batch x 1 x d
-        grad_s = total / outputscale
-        return (
-            _reduce_to(grad_ls, lengthscale.shape),
-            _reduce_to(grad_s, outputscale.shape),
-            *([None] * 7),
-        )
+        grad_ls, grad_s = _block_gradients(E, G, (1.0, -2.0, 1.0), Zw, Zl, lengthscale, outputscale)
+        return grad_ls, grad_s, *([None] * 7)
 
 
 def rbf_laplace_evidence(
