@@ -485,12 +485,22 @@ def find_mode(
             and previous.chol.shape == M.shape
             and previous.sqrt_lam.shape == beta.shape
         ):
+            start = beta
             beta, z, (log_g, g1, g2) = _chord_steps(M, previous, likelihood, weights, beta, tol)
+            # the previous problem itself, already solved (e.g. a fit's first evaluation
+            # at the hyperparameters of the model's cached mode): its factor is this one's
+            unchanged = (
+                beta is start
+                and torch.equal(beta, previous.beta)
+                and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
+                and torch.equal(M, previous.gram)
+            )
             if not _converged(weights * g1 - beta, beta, tol):
                 # the hyperparameters jumped (chord steps stalled): rescale the start
                 beta, z = _ray_start(beta, z, likelihood, weights)
                 log_g, g1, g2 = likelihood.link_terms(z)
         else:
+            unchanged = False
             z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
             log_g, g1, g2 = likelihood.link_terms(z)
         exact = True  # z (and the link terms) are exactly those of M beta
@@ -550,8 +560,11 @@ def find_mode(
         if not exact:  # z + t d_z accumulates rounding: the exact z at the returned beta
             z = (M @ beta.unsqueeze(-1)).squeeze(-1)
             g2 = likelihood.link_terms(z)[2]
-        sqrt_lam = (weights * g2).sqrt()
-        L = _cholesky_B(M, sqrt_lam)
+        if unchanged and num_iter == 1 and previous is not None:
+            sqrt_lam, L = previous.sqrt_lam, previous.chol
+        else:
+            sqrt_lam = (weights * g2).sqrt()
+            L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, num_iter, converged, M)
 
 
@@ -606,23 +619,58 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
         ``(mean, V)`` of shapes `... x batch x q` and `... x batch x m x q`.
     """
     mean = (cross.transpose(-1, -2) @ state.beta.unsqueeze(-1)).squeeze(-1)  # batch x q
-    rhs = state.sqrt_lam.unsqueeze(-1) * cross  # t x batch x m x q
-    extra = rhs.dim() - state.chol.dim()
-    if extra > 0 and rhs.shape[extra:-2] == state.chol.shape[:-2]:
+    sqrt_lam, upper = state.sqrt_lam, state.chol.mT  # upper: B = U^T U, LAPACK's layout
+    rows = _curved_rows(state, cross.shape[-1] * cross.shape[:-2].numel())
+    if rows is not None:
+        sqrt_lam, cross = sqrt_lam.index_select(-1, rows), cross.index_select(-2, rows)
+        upper = upper.index_select(-2, rows).index_select(-1, rows)
+    rhs = sqrt_lam.unsqueeze(-1) * cross  # t x batch x m' x q
+    extra = rhs.dim() - upper.dim()
+    if extra > 0 and rhs.shape[extra:-2] == upper.shape[:-2]:
         # t-batches (e.g. EUBO's candidate pairs) share the factor: fold them into
         # the right-hand side's columns instead of broadcasting the factor
         t_shape, q = rhs.shape[:extra], rhs.shape[-1]
         folded = rhs.movedim(tuple(range(extra)), tuple(range(-extra - 1, -1)))
-        folded = folded.reshape(*state.chol.shape[:-1], -1)  # batch x m x (t q)
-        V = torch.linalg.solve_triangular(state.chol, folded, upper=False)
-        V = V.reshape(*state.chol.shape[:-1], *t_shape, q)  # batch x m x t x q
-        V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m x q
+        folded = folded.reshape(*upper.shape[:-1], -1)  # batch x m' x (t q)
+        V = torch.linalg.solve_triangular(upper.mT, folded, upper=False)
+        V = V.reshape(*upper.shape[:-1], *t_shape, q)  # batch x m' x t x q
+        V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m' x q
     else:
-        # solved as V^T L^T = rhs^T: LAPACK's layout, no transposed copies of L or rhs
-        V = torch.linalg.solve_triangular(
-            state.chol.mT, rhs.mT, upper=True, left=False
-        ).mT  # batch x m x q
+        # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
+        V = torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
     return mean, V
+
+
+# a comparison whose curvature share s_k^2 M_kk of B is at most this is left out
+# of the whitened cross-covariance (see _curved_rows)
+_FLAT_SHARE = 1e-18
+
+
+def _curved_rows(state: LaplaceState, columns: int) -> Tensor | None:
+    r"""The comparisons that carry likelihood curvature, or ``None`` for all of them.
+
+    A comparison the mode has saturated (a clear winner: :math:`\lambda_k \approx 0`)
+    or a weight-0 padding row has :math:`s_k^2 M_{kk} \le 10^{-18}`. Its row and
+    column of :math:`B = I + S M S` are then :math:`e_k` up to :math:`10^{-9}`, so
+    the factor of the other rows' block is that block of the full factor (a
+    triangular matrix stays triangular on an ordered subset of its indices) to
+    :math:`O(10^{-18})`, and its whitened row :math:`s_k (\tilde A k_*)_k` is below
+    :math:`10^{-9} \sqrt{k_{**}}`: leaving such rows out changes the predictive
+    covariance by :math:`O(10^{-18}) k_{**}`, below double rounding, and shrinks the
+    triangular solve, the posterior's main cost, from :math:`m^2 q` to :math:`m'^2 q`.
+    Rows are kept where any batch member needs them. ``None`` (no reduction) when
+    the Gram matrix is unknown, when fewer than 5% of the rows are flat, or when
+    the solve is too small (``columns`` right-hand sides) to repay the gather.
+    """
+    m = state.sqrt_lam.shape[-1]
+    if state.gram is None or columns < 32 or m < 64:
+        return None
+    with torch.no_grad():
+        share = state.sqrt_lam.detach().square() * state.gram.diagonal(dim1=-2, dim2=-1)
+        keep = (share > _FLAT_SHARE).reshape(-1, m).any(0)
+        if int(keep.sum()) > 0.95 * m:
+            return None
+        return keep.nonzero().squeeze(-1)
 
 
 def posterior_moments(
@@ -731,7 +779,7 @@ def evidence_gradient(
     m = Q.shape[-1]
     U = torch.stack([a, nu], -1).reshape(-1, m, 2)
     V = torch.stack([g * a, -g * nu], -1).reshape(-1, m, 2)
-    G = torch.baddbmm((Q * -g.unsqueeze(-1)).reshape(-1, m, m), U, V.mT)
+    G = (Q * -g.unsqueeze(-1)).reshape(-1, m, m).baddbmm_(U, V.mT)
     return G.reshape(Q.shape)
 
 

@@ -84,7 +84,8 @@ class LaplacePosteriorCovariance(LinearOperator):
 
     # -------------------------------------------------------------- fast paths
     def _diagonal(self) -> Tensor:
-        diag = self.prior._diagonal() - self.V.square().sum(-2)
+        # the column norms: one pass over V, no squared copy (a zero column's gradient is 0)
+        diag = self.prior._diagonal() - torch.linalg.vector_norm(self.V, dim=-2).square()
         return diag + self.nugget if self.nugget > 0 else diag
 
     def to_dense(self) -> Tensor:

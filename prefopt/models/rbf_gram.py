@@ -194,8 +194,11 @@ def _block_gradients(
     """
     d = Zw.shape[-1]
     Za, Zb = torch.stack([Zw, Zw, Zl]), torch.stack([Zw, Zl, Zl])  # 3 x batch x m x d
-    aug = torch.cat([Zb, Zb * Zb, torch.ones_like(Zb[..., :1])], -1)  # 3 x b x m x (2d+1)
-    P = (E * W) @ aug
+    ones = torch.ones_like(Zb[..., :1])
+    aug = torch.cat([Zb.mT, (Zb * Zb).mT, ones.mT], -2)  # 3 x batch x (2d+1) x m
+    # computed as (aug^T B^T)^T: the same product, but MKL runs a skinny matrix on
+    # the left of a transposed square one about twice as fast as the other way round
+    P = (aug @ (E * W).mT).mT  # 3 x batch x m x (2d+1)
     Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
     quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
     total = B1.sum((-2, -1))  # 3 x batch

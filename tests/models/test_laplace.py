@@ -228,6 +228,22 @@ def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
 
 
 @pytest.mark.parametrize("batch", [(), (3,)])
+def test_the_previous_problem_itself_reuses_its_factor(batch, monkeypatch):
+    M, lik, w = _padded_probit_problem(batch)
+    old = laplace.find_mode(M, lik, w)
+    calls = []
+    factor = laplace._cholesky_B
+    monkeypatch.setattr(laplace, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
+    again = laplace.find_mode(M.clone(), lik, w, init=old.beta, previous=old)
+    assert not calls and again.chol is old.chol  # no factorization
+    assert torch.equal(again.beta, old.beta) and torch.equal(again.z, old.z)
+    assert torch.equal(again.sqrt_lam, old.sqrt_lam)
+    # any change of the problem factorizes again
+    nearby = laplace.find_mode(M * (1 + 1e-12), lik, w, init=old.beta, previous=old)
+    assert calls and torch.allclose(nearby.chol, old.chol, atol=1e-10)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
 def test_reusing_the_newton_factor_reaches_the_same_mode_with_fewer_factorizations(batch):
     M, lik, w = _padded_probit_problem(batch)
     exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)

@@ -83,3 +83,45 @@ def test_other_kernels_take_the_generic_path_with_the_same_answer():
         post = model.posterior(Xt)
     assert torch.allclose(post.mean.squeeze(-1), mean, atol=1e-12)
     assert torch.allclose(post.distribution.covariance_matrix, cov, atol=1e-12)
+
+
+def _saturated_model(batch=()):
+    """Clear winners under a large outputscale: most comparisons are flat at the mode."""
+    g = torch.Generator().manual_seed(3)
+    n, m = 160, 80
+    X = torch.rand(*batch, n, 1, dtype=torch.float64, generator=g)
+    first = torch.arange(0, n, 2).expand(*batch, m)
+    u = torch.sin(6 * X[..., 0])
+    wins = u.gather(-1, first) >= u.gather(-1, first + 1)
+    second = first + 1
+    comps = torch.stack([torch.where(wins, first, second), torch.where(wins, second, first)], -1)
+    kernel = default_covar_module(1)
+    kernel.outputscale = 400.0
+    kernel.base_kernel.lengthscale = 0.3
+    weights = torch.ones(*batch, m, dtype=torch.float64)
+    weights[..., -10:] = 0.0  # padding rows are flat too
+    model = PreferenceGP(X, comps, covar_module=kernel, weights=weights).eval()
+    return model, g
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_flat_comparisons_left_out_of_the_solve_change_nothing(batch):
+    model, g = _saturated_model(batch)
+    state = model.laplace_state()
+    share = state.sqrt_lam.square() * state.gram.diagonal(dim1=-2, dim2=-1)
+    assert (share <= laplace._FLAT_SHARE).double().mean() > 0.3  # the reduction is taken
+    Xt = torch.rand(*batch, 200, 1, dtype=torch.float64, generator=g)
+    with torch.no_grad():
+        post = model.posterior(Xt)
+        V = post.distribution.lazy_covariance_matrix.V
+        # the textbook formula with every comparison: K** - C^T S B^-1 S C
+        obs = model._observations()
+        C = obs.cross(model.prior_covariance(model.datapoints, Xt))
+        S = torch.diag_embed(state.sqrt_lam)
+        B = torch.eye(80, dtype=torch.float64) + S @ state.gram @ S
+        cov = model.prior_covariance(Xt, Xt) - C.mT @ S @ torch.linalg.solve(B, S @ C)
+    assert V.shape[-2] < 80  # rows were left out (in a batch: flat in every member)
+    scale = cov.diagonal(dim1=-2, dim2=-1).abs().max()
+    assert torch.allclose(post.mean.squeeze(-1), (C.mT @ state.beta.unsqueeze(-1)).squeeze(-1))
+    assert (post.variance.squeeze(-1) - cov.diagonal(dim1=-2, dim2=-1)).abs().max() < 1e-9 * scale
+    assert (post.distribution.covariance_matrix - cov).abs().max() < 1e-9 * scale
