@@ -221,6 +221,38 @@ def _safe_sqrt(x: Tensor) -> Tensor:
     return torch.where(x > 0, x.clamp_min(1e-300).sqrt(), torch.zeros_like(x))
 
 
+# The solvers' loops run a few dozen small tensor ops per step; for m in the
+# hundreds each op's dispatch costs more than its arithmetic. The helpers below
+# keep the hot loops short: unbatched (0-d) tests are done on Python floats.
+
+
+def _mv(M: Tensor, v: Tensor) -> Tensor:
+    """``M v``: `batch x m x m` times `batch x m` (a plain matrix-vector product unbatched)."""
+    if M.dim() == 2 and v.dim() == 1:
+        return M @ v
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _psi(beta: Tensor, z: Tensor, weights: Tensor, log_g: Tensor) -> Tensor:
+    r""":math:`\Psi = \sum_k w_k \log g(z_k) - \tfrac12 \beta^\top z` (`batch`)."""
+    return torch.linalg.vecdot(weights, log_g) - 0.5 * torch.linalg.vecdot(beta, z)
+
+
+def _not_lower(new: Tensor, old: Tensor) -> bool:
+    """Whether ``new`` is finite and not below ``old`` (to rounding) for every batch member."""
+    if new.dim() == 0:
+        n, o = float(new), float(old)
+        return math.isfinite(n) and n >= o - 1e-12 * abs(o)
+    return bool((torch.isfinite(new) & (new >= old - 1e-12 * old.abs())).all())
+
+
+def _flat(gain: Tensor, psi: Tensor) -> bool:
+    r"""Whether every gain of :math:`\Psi` is at its floating-point resolution."""
+    if gain.dim() == 0:
+        return float(gain) <= 1e-15 * (1.0 + abs(float(psi)))
+    return bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
+
+
 def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
     B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))  # batch x m x m
@@ -231,7 +263,7 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     # (:func:`chol_solve`, :func:`chol_inverse`).
     U, info = torch.linalg.cholesky_ex(B, upper=True)
     jitter = 1e-10
-    while bool((info > 0).any()):
+    while int(info.max()) > 0:
         if jitter > 1e-4 or not torch.isfinite(B).all():
             raise ModelFittingError(
                 "Cholesky of I + Lam^1/2 M Lam^1/2 failed (M is not positive "
@@ -261,10 +293,8 @@ def _objective(
     M: Tensor, beta: Tensor, likelihood: ComparisonLikelihood, weights: Tensor
 ) -> tuple[Tensor, Tensor]:
     """``(Psi(beta), z)`` with ``z = M beta``; both batched."""
-    z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
-    log_g = likelihood.link_terms(z)[0]
-    psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
-    return psi, z
+    z = _mv(M, beta)  # batch x m
+    return _psi(beta, z, weights, likelihood.link_terms(z)[0]), z
 
 
 def newton_step(
@@ -334,14 +364,14 @@ def _chord_steps(
     assert M_old is not None
 
     def residual(b: Tensor) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
-        z = (M @ b.unsqueeze(-1)).squeeze(-1)
+        z = _mv(M, b)
         terms = likelihood.link_terms(z)
         F = weights * terms[1] - b
-        return F, F.abs().amax(-1) / (1.0 + b.abs().amax(-1)), z, terms
+        return F, _max_abs(F) / (1.0 + _max_abs(b)), z, terms
 
     F, r, z, terms = residual(beta)
     for _ in range(max_steps):
-        if bool((r <= tol).all()):
+        if float(r.max()) <= tol:
             break
         MF = M_old @ F.unsqueeze(-1)  # batch x m x 1
         if Q is not None:
@@ -349,17 +379,21 @@ def _chord_steps(
         else:
             trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
         F_t, r_t, z_t, terms_t = residual(trial)
-        ok = (r_t <= rate * r) | (r_t <= tol)
-        if psi is not None:
-            psi_t = -0.5 * (trial * z_t).sum(-1) + (weights * terms_t[0]).sum(-1)
-            ok = ok & (psi_t >= psi - 1e-12 * psi.abs())
-        if not bool(ok.all()):
+        psi_t = None if psi is None else _psi(trial, z_t, weights, terms_t[0])
+        if r_t.dim() == 0:  # one problem: the tests on floats
+            rt, r0 = float(r_t), float(r)
+            ok = rt <= rate * r0 or rt <= tol
+            worst, contraction = rt, (rt / max(r0, 1e-300) if rt > tol else 0.0)
+        else:
+            ok = bool(((r_t <= rate * r) | (r_t <= tol)).all())
+            open_ = r_t > tol  # the batch members still to converge contract by <= rate
+            worst = float(r_t.max())
+            contraction = float(torch.where(open_, r_t / r.clamp_min(1e-300), 0.0).max())
+        if psi is not None and psi_t is not None:
+            ok = ok and _not_lower(psi_t, psi)
+        if not ok:
             break  # not contracting fast enough (or not finite): leave it to Newton
-        if psi is not None:
-            psi = psi_t
-        open_ = r_t > tol  # the batch members still to converge contract by <= rate
-        worst = float(r_t.max())
-        contraction = float(torch.where(open_, r_t / r.clamp_min(1e-300), 0.0).max())
+        psi = psi_t
         beta, F, r, z, terms = trial, F_t, r_t, z_t, terms_t
         if (
             worst > tol
@@ -401,9 +435,17 @@ def _ray_start(
     return best * beta, best * z
 
 
+def _max_abs(x: Tensor) -> Tensor:
+    """``max |x|`` over the last dim (`batch`), in one op."""
+    return torch.linalg.vector_norm(x, math.inf, -1)
+
+
 def _converged(resid: Tensor, beta: Tensor, tol: float) -> bool:
     """Whether ``max |resid| <= tol (1 + max |beta|)`` for every batch element."""
-    return bool((resid.abs().amax(-1) <= tol * (1.0 + beta.abs().amax(-1))).all())
+    r, b = _max_abs(resid), _max_abs(beta)
+    if r.dim() == 0:
+        return float(r) <= tol * (1.0 + float(b))
+    return bool((r <= tol * (1.0 + b)).all())
 
 
 def _backtrack(
@@ -501,10 +543,10 @@ def find_mode(
                 log_g, g1, g2 = likelihood.link_terms(z)
         else:
             unchanged = False
-            z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
+            z = _mv(M, beta)  # batch x m
             log_g, g1, g2 = likelihood.link_terms(z)
         exact = True  # z (and the link terms) are exactly those of M beta
-        psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)  # batch
+        psi = _psi(beta, z, weights, log_g)  # batch
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
             if _converged(weights * g1 - beta, beta, tol):
                 converged = True
@@ -512,16 +554,17 @@ def find_mode(
             lam = weights * g2
             sqrt_lam = lam.sqrt()
             L = _cholesky_B(M, sqrt_lam)
-            c = lam * z + weights * g1  # batch x m
-            Mc = (M @ c.unsqueeze(-1)).squeeze(-1)
+            c = torch.addcmul(weights * g1, lam, z)  # batch x m
+            Mc = _mv(M, c)
             corr = chol_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
-            d_beta = c - sqrt_lam * corr - beta  # Newton direction
-            d_z = (M @ d_beta.unsqueeze(-1)).squeeze(-1)  # M is linear: z(t) = z + t d_z
+            new_beta = torch.addcmul(c, sqrt_lam, corr, value=-1.0)  # the Newton point
+            d_beta = new_beta - beta
+            d_z = _mv(M, d_beta)  # M is linear: z(t) = z + t d_z
             # the full step first (almost always accepted): its link terms are reused
-            new_beta, new_z = beta + d_beta, z + d_z
+            new_z = z + d_z
             terms = likelihood.link_terms(new_z)
-            new_psi = -0.5 * (new_beta * new_z).sum(-1) + (weights * terms[0]).sum(-1)
-            if not bool((torch.isfinite(new_psi) & (new_psi >= psi - 1e-12 * psi.abs())).all()):
+            new_psi = _psi(new_beta, new_z, weights, terms[0])
+            if not _not_lower(new_psi, psi):
                 new_beta, new_z, new_psi = _backtrack(
                     beta, z, psi, d_beta, d_z, likelihood, weights
                 )
@@ -542,11 +585,10 @@ def find_mode(
                     max_remaining=math.inf,
                     psi=psi,
                 )
-                psi = -0.5 * (beta * z).sum(-1) + (weights * log_g).sum(-1)
+                psi = _psi(beta, z, weights, log_g)
                 exact = True
             # At the floating-point resolution of Psi, steps stop paying: the mode.
-            flat = bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
-            num_flat = num_flat + 1 if flat else 0
+            num_flat = num_flat + 1 if _flat(gain, psi) else 0
             if num_flat >= 3:
                 converged = True
                 break
@@ -558,7 +600,7 @@ def find_mode(
                 stacklevel=2,
             )
         if not exact:  # z + t d_z accumulates rounding: the exact z at the returned beta
-            z = (M @ beta.unsqueeze(-1)).squeeze(-1)
+            z = _mv(M, beta)
             g2 = likelihood.link_terms(z)[2]
         if unchanged and num_iter == 1 and previous is not None:
             sqrt_lam, L = previous.sqrt_lam, previous.chol
