@@ -49,6 +49,7 @@ __all__ = [
     "PairObservations",
     "chol_inverse",
     "chol_solve",
+    "curved_rows",
     "evidence_gradient",
     "evidence_value",
     "find_mode",
@@ -58,6 +59,7 @@ __all__ = [
     "posterior_moments",
     "posterior_root",
     "state_at",
+    "whiten",
 ]
 
 
@@ -650,7 +652,10 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
     r"""Laplace predictive mean and the whitened cross-covariance at test points.
 
     The predictive covariance is :math:`K_{**} - V^\top V` with
-    :math:`V = L^{-1} \Lambda^{1/2} \tilde A K(X, X_*)`.
+    :math:`V = L^{-1} \Lambda^{1/2} \tilde A K(X, X_*)`; the rows of comparisons
+    the mode has saturated (and of padding) are left out of ``V`` where that
+    shrinks the triangular solve (they change the covariance by less than double
+    rounding; :func:`curved_rows`).
 
     Args:
         state: The mode (from :func:`find_mode` or :func:`differentiable_state`).
@@ -658,15 +663,33 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
             the factor and are folded into the columns of one triangular solve).
 
     Returns:
-        ``(mean, V)`` of shapes `... x batch x q` and `... x batch x m x q`.
+        ``(mean, V)`` of shapes `... x batch x q` and `... x batch x m' x q`, where
+        :math:`m' \le m`.
     """
     mean = (cross.transpose(-1, -2) @ state.beta.unsqueeze(-1)).squeeze(-1)  # batch x q
-    sqrt_lam, upper = state.sqrt_lam, state.chol.mT  # upper: B = U^T U, LAPACK's layout
-    rows = _curved_rows(state, cross.shape[-1] * cross.shape[:-2].numel())
+    sqrt_lam = state.sqrt_lam
+    rows = curved_rows(state, cross.shape[-1] * cross.shape[:-2].numel())
     if rows is not None:
         sqrt_lam, cross = sqrt_lam.index_select(-1, rows), cross.index_select(-2, rows)
+    return mean, whiten(state, sqrt_lam.unsqueeze(-1) * cross, rows)
+
+
+def whiten(state: LaplaceState, rhs: Tensor, rows: Tensor | None = None) -> Tensor:
+    r""":math:`V = L^{-1} \cdot` ``rhs``, with the factor restricted to ``rows``.
+
+    Args:
+        state: The mode.
+        rhs: `... x batch x m' x q` right-hand sides :math:`\Lambda^{1/2} \tilde A
+            K(X, X_*)` on the rows ``rows`` (all ``m`` if ``None``; see
+            :func:`curved_rows`). Leading t-batches share the factor and are
+            folded into the columns of one triangular solve.
+
+    Returns:
+        `... x batch x m' x q`.
+    """
+    upper = state.chol.mT  # B = U^T U in LAPACK's layout
+    if rows is not None:
         upper = upper.index_select(-2, rows).index_select(-1, rows)
-    rhs = sqrt_lam.unsqueeze(-1) * cross  # t x batch x m' x q
     extra = rhs.dim() - upper.dim()
     if extra > 0 and rhs.shape[extra:-2] == upper.shape[:-2]:
         # t-batches (e.g. EUBO's candidate pairs) share the factor: fold them into
@@ -676,19 +699,17 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
         folded = folded.reshape(*upper.shape[:-1], -1)  # batch x m' x (t q)
         V = torch.linalg.solve_triangular(upper.mT, folded, upper=False)
         V = V.reshape(*upper.shape[:-1], *t_shape, q)  # batch x m' x t x q
-        V = V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x batch x m' x q
-    else:
-        # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
-        V = torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
-    return mean, V
+        return V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x b x m' x q
+    # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
+    return torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
 
 
 # a comparison whose curvature share s_k^2 M_kk of B is at most this is left out
-# of the whitened cross-covariance (see _curved_rows)
+# of the whitened cross-covariance (see curved_rows)
 _FLAT_SHARE = 1e-18
 
 
-def _curved_rows(state: LaplaceState, columns: int) -> Tensor | None:
+def curved_rows(state: LaplaceState, columns: int) -> Tensor | None:
     r"""The comparisons that carry likelihood curvature, or ``None`` for all of them.
 
     A comparison the mode has saturated (a clear winner: :math:`\lambda_k \approx 0`)

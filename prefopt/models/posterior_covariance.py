@@ -8,7 +8,7 @@ Most callers only want the variance (plots, UCB-type acquisitions) or a
 sample. :class:`LaplacePosteriorCovariance` keeps the two factors:
 
 - ``diagonal()`` (hence ``MultivariateNormal.variance``) is
-  :math:`\mathrm{diag}\,K_{**} - \sum_k V_{k\cdot}^2`: `O(m q)`;
+  :math:`\mathrm{diag}\,K_{**} - \sum_k V_{k\cdot}^2` (column norms): `O(m q)`;
 - matrix products are :math:`K_{**} r - V^\top (V r)`;
 - everything else (``to_dense``, indexing, batch reshapes) materializes the
   exact dense matrix, and root decompositions always use its Cholesky
@@ -36,7 +36,8 @@ class LaplacePosteriorCovariance(LinearOperator):
         prior: `batch x q x q` prior covariance at the test points, a tensor or a
             (lazy) linear operator whose ``diagonal()`` is cheap (e.g. a GPyTorch
             kernel evaluated lazily).
-        V: `batch x m x q` whitened cross-covariance.
+        V: `batch x m' x q` whitened cross-covariance (:math:`m'` rows: the
+            comparisons that carry curvature, see :func:`~prefopt.models.laplace.posterior_root`).
         X: `batch x q x d` the test points, for the nugget term.
         nugget: :math:`\sigma_n^2` added where two test points are equal.
     """

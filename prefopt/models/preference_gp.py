@@ -42,7 +42,7 @@ from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
-from prefopt.models.rbf_gram import fused_pair_cross, fused_pair_gram, rbf_laplace_evidence
+from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -486,10 +486,11 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Xtrain = self._transform(self._datapoints)
         state = self.laplace_state(differentiable=self.training)
         obs = self._observations()
-        cross = fused_pair_cross(self.covar_module, Xtrain, Xt, obs, self.nugget)
-        if cross is None:  # any kernel: GPyTorch
+        root = fused_posterior_root(self.covar_module, Xtrain, Xt, obs, self.nugget, state)
+        if root is None:  # any kernel: GPyTorch
             cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
-        mean, V = laplace.posterior_root(state, cross)
+            root = laplace.posterior_root(state, cross)
+        mean, V = root
         # lazy K** - V^T V: the variance costs O(mq); samples use its exact Cholesky
         cov = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
         return MultivariateNormal(mean, cov)

@@ -34,13 +34,22 @@ from torch import Tensor
 from prefopt.models.laplace import (
     LaplaceState,
     PairObservations,
+    curved_rows,
     evidence_gradient,
     evidence_value,
     find_mode,
+    posterior_root,
+    whiten,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood
 
-__all__ = ["fused_pair_cross", "fused_pair_gram", "rbf_laplace_evidence", "rbf_pair_gram"]
+__all__ = [
+    "fused_pair_cross",
+    "fused_pair_gram",
+    "fused_posterior_root",
+    "rbf_laplace_evidence",
+    "rbf_pair_gram",
+]
 
 
 def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
@@ -288,6 +297,62 @@ def _scaled_rbf(covar_module: Any, X: Tensor) -> tuple[Tensor, Tensor] | None:
     return ls, covar_module.outputscale
 
 
+_CrossInputs = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
+
+
+def _pair_cross_inputs(
+    covar_module: Any, X: Tensor, Xt: Tensor, obs: PairObservations
+) -> _CrossInputs | None:
+    """What the cross blocks need, or ``None`` (the kernel is not a plain RBF).
+
+    ``(Z_w, Z_l, Z_t, log_s, inv_scale, X_w, X_l)``: the scaled and shifted
+    winner and loser inputs (`batch x m x d`) and test inputs, the log
+    outputscale (`batch x 1`), the comparisons' :math:`1/c_k` (`batch x m`) and
+    the unscaled winner and loser inputs (for the nugget).
+    """
+    hyper = _scaled_rbf(covar_module, X)
+    if hyper is None or X.requires_grad:
+        return None
+    ls, s = hyper
+    Z, Zt = X / ls, Xt / ls
+    shift = Z.mean(-2, keepdim=True)  # same shift for both sides: better conditioned
+    Z, Zt = Z - shift, Zt - shift
+    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
+    batch = torch.broadcast_shapes(batch, obs.winners.shape[:-1])
+    Z, Xb = Z.expand(*batch, *Z.shape[-2:]), X.expand(*batch, *X.shape[-2:])
+    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    Zw, Zl, Xw, Xl = Z.gather(-2, w), Z.gather(-2, l_), Xb.gather(-2, w), Xb.gather(-2, l_)
+    return Zw, Zl, Zt, s.log().unsqueeze(-1), obs.inv_scale, Xw, Xl
+
+
+def _pair_cross_blocks(
+    inputs: _CrossInputs,
+    Xt: Tensor,
+    nugget: float,
+    rows: Tensor | None = None,
+    row_factor: Tensor | None = None,
+) -> Tensor:
+    r"""Rows ``rows`` (all if ``None``) of :math:`\tilde A K(X, X_*)`, `batch x m' x q`.
+
+    Each row is multiplied by ``row_factor`` (`batch x m'`, positive), whose log
+    joins the exponent of the kernel blocks, with the outputscale and
+    :math:`1/c_k`.
+    """
+    Zw, Zl, Zt, log_s, inv_scale, Xw, Xl = inputs
+    if rows is not None:
+        Zw, Zl, Xw, Xl = (t.index_select(-2, rows) for t in (Zw, Zl, Xw, Xl))
+        inv_scale = inv_scale.index_select(-1, rows)
+    row = inv_scale if row_factor is None else inv_scale * row_factor  # batch x m'
+    log_row = log_s + row.log()
+    C = _rbf_block(Zw, Zt, log_row) - _rbf_block(Zl, Zt, log_row)
+    if nugget > 0:
+        Xq = Xt.unsqueeze(-3)  # batch' x 1 x q x d
+        delta = (Xw.unsqueeze(-2) == Xq).all(-1).to(C) - (Xl.unsqueeze(-2) == Xq).all(-1).to(C)
+        C = C + nugget * delta * row.unsqueeze(-1)
+    return C
+
+
 def fused_pair_cross(
     covar_module: Any, X: Tensor, Xt: Tensor, obs: PairObservations, nugget: float
 ) -> Tensor | None:
@@ -304,27 +369,57 @@ def fused_pair_cross(
         obs: The pair observations.
         nugget: Constant added where a training and a test input are equal.
     """
-    hyper = _scaled_rbf(covar_module, X)
-    if hyper is None or X.requires_grad:
+    inputs = _pair_cross_inputs(covar_module, X, Xt, obs)
+    return None if inputs is None else _pair_cross_blocks(inputs, Xt, nugget)
+
+
+def fused_posterior_root(
+    covar_module: Any,
+    X: Tensor,
+    Xt: Tensor,
+    obs: PairObservations,
+    nugget: float,
+    state: LaplaceState,
+) -> tuple[Tensor, Tensor] | None:
+    r""":func:`~prefopt.models.laplace.posterior_root` of :func:`fused_pair_cross`, or ``None``.
+
+    The whitening's right-hand side :math:`S \tilde A K(X, X_*)` comes straight from
+    the kernel blocks, :math:`\log s_k` joining their exponents (one `m x q` pass
+    and tensor fewer than scaling the cross-covariance), and the mean
+    :math:`K(X_*, X) \tilde A^\top \beta` is then that right-hand side times
+    :math:`\beta_k / s_k`, plus the plain blocks of the comparisons the mode has
+    saturated (:func:`~prefopt.models.laplace.curved_rows`), which the whitening
+    leaves out. Where some :math:`s_k = 0` and no rows are left out, the plain
+    path is taken.
+
+    Args:
+        covar_module, X, Xt, obs, nugget: As :func:`fused_pair_cross`.
+        state: The mode.
+
+    Returns:
+        ``(mean, V)`` as :func:`~prefopt.models.laplace.posterior_root`.
+    """
+    inputs = _pair_cross_inputs(covar_module, X, Xt, obs)
+    if inputs is None:
         return None
-    ls, s = hyper
-    Z, Zt = X / ls, Xt / ls
-    shift = Z.mean(-2, keepdim=True)  # same shift for both sides: better conditioned
-    Z, Zt = Z - shift, Zt - shift
-    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
-    batch = torch.broadcast_shapes(batch, obs.winners.shape[:-1])
-    Z = Z.expand(*batch, *Z.shape[-2:])
-    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    log_c = s.log().unsqueeze(-1) + obs.inv_scale.log()  # batch x m: s c_k folded in
-    C = _rbf_block(Z.gather(-2, w), Zt, log_c) - _rbf_block(Z.gather(-2, l_), Zt, log_c)
-    if nugget > 0:
-        Xb = X.expand(*batch, *X.shape[-2:])
-        Xw, Xl = Xb.gather(-2, w), Xb.gather(-2, l_)
-        Xq = Xt.unsqueeze(-3)  # batch' x 1 x q x d
-        delta = (Xw.unsqueeze(-2) == Xq).all(-1).to(C) - (Xl.unsqueeze(-2) == Xq).all(-1).to(C)
-        C = C + nugget * delta * obs.inv_scale.unsqueeze(-1)
-    return C
+    m = state.sqrt_lam.shape[-1]
+    lead = torch.broadcast_shapes(Xt.shape[:-2], inputs[0].shape[:-2], state.sqrt_lam.shape[:-1])
+    rows = curved_rows(state, Xt.shape[-2] * lead.numel())
+    s, beta = state.sqrt_lam, state.beta
+    if rows is None:
+        if not bool((s > 0).all()):
+            return posterior_root(state, _pair_cross_blocks(inputs, Xt, nugget))
+        rhs = _pair_cross_blocks(inputs, Xt, nugget, row_factor=s)
+        mean = (rhs.mT @ (beta / s).unsqueeze(-1)).squeeze(-1)
+        return mean, whiten(state, rhs)
+    s_c, beta_c = s.index_select(-1, rows), beta.index_select(-1, rows)
+    rhs = _pair_cross_blocks(inputs, Xt, nugget, rows, row_factor=s_c)
+    mean = (rhs.mT @ (beta_c / s_c).unsqueeze(-1)).squeeze(-1)
+    flat = torch.ones(m, dtype=torch.bool, device=rows.device).index_fill(0, rows, False)
+    flat = flat.nonzero().squeeze(-1)
+    C_f = _pair_cross_blocks(inputs, Xt, nugget, flat)
+    mean = mean + (C_f.mT @ beta.index_select(-1, flat).unsqueeze(-1)).squeeze(-1)
+    return mean, whiten(state, rhs, rows)
 
 
 def fused_pair_gram(

@@ -6,7 +6,7 @@ from gpytorch.kernels import MaternKernel, ScaleKernel
 
 from prefopt.models import PreferenceGP, default_covar_module, laplace
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
-from prefopt.models.rbf_gram import fused_pair_cross
+from prefopt.models.rbf_gram import fused_pair_cross, fused_posterior_root
 
 
 def _model(n=40, m=60, d=2, seed=0, nugget=1e-6, covar_module=None, batch=()):
@@ -72,6 +72,48 @@ def test_fused_cross_equals_gpytorch_with_batches_nuggets_and_gradients():
     (g1,) = torch.autograd.grad((fused * w).sum(), Xt)
     (g2,) = torch.autograd.grad((dense * w).sum(), Xt)
     assert torch.allclose(g1, g2, atol=1e-11)
+
+
+@pytest.mark.parametrize("case", ["curved", "padding", "saturated"])
+def test_fused_root_equals_the_generic_root_with_gradients(case):
+    """The curvature folded into the blocks' exponents: the same mean, V^T V, gradients."""
+    if case == "saturated":  # rows left out of the solve
+        model, g = _saturated_model(batch=(2,))
+        X = model.datapoints
+    else:
+        model, X, g = _model(nugget=1e-3, batch=(2,))
+        if case == "padding":  # s_k = 0 rows, too few to be left out: the plain path
+            model = PreferenceGP(
+                X,
+                model.comparisons,
+                covar_module=model.covar_module,
+                nugget=1e-3,
+                weights=torch.ones(2, 60, dtype=torch.float64).index_fill(
+                    -1, torch.tensor([3]), 0.0
+                ),
+            ).eval()
+    d = X.shape[-1]
+    Xt = torch.cat(
+        [torch.rand(4, 2, 40, d, dtype=torch.float64, generator=g), X[:, :3].expand(4, 2, 3, d)], -2
+    )  # t-batches and training points
+    Xt.requires_grad_(True)
+    state, obs = model.laplace_state(), model._observations()
+    fused = fused_posterior_root(model.covar_module, X, Xt, obs, model.nugget, state)
+    cross = fused_pair_cross(model.covar_module, X, Xt, obs, model.nugget)
+    generic = laplace.posterior_root(state, cross)
+    assert fused is not None
+    cov_f, cov_g = (V.mT @ V for V in (fused[1], generic[1]))
+    assert torch.allclose(fused[0], generic[0], atol=1e-11)
+    assert torch.allclose(cov_f, cov_g, atol=1e-11)
+    w1 = torch.randn(fused[0].shape, dtype=torch.float64, generator=g)
+    w2 = torch.randn(cov_f.shape, dtype=torch.float64, generator=g)
+    ls = model.covar_module.base_kernel.raw_lengthscale
+    grads = [
+        torch.autograd.grad((mu * w1).sum() + (cov * w2).sum(), (Xt, ls))
+        for mu, cov in ((fused[0], cov_f), (generic[0], cov_g))
+    ]
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-9)
 
 
 def test_other_kernels_take_the_generic_path_with_the_same_answer():
