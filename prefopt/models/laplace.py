@@ -531,16 +531,18 @@ def find_mode(
         ):
             start = beta
             beta, z, (log_g, g1, g2) = _chord_steps(M, previous, likelihood, weights, beta, tol)
-            # the previous problem itself, already solved (e.g. a fit's first evaluation
-            # at the hyperparameters of the model's cached mode): its factor is this one's
-            unchanged = (
-                beta is start
-                and torch.equal(beta, previous.beta)
-                and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
-                and torch.equal(M, previous.gram)
-            )
-            if not _converged(weights * g1 - beta, beta, tol):
+            if _converged(weights * g1 - beta, beta, tol):
+                # the previous problem itself, already solved (e.g. a fit's first evaluation
+                # at the hyperparameters of the model's cached mode): its factor is this one's
+                unchanged = (
+                    beta is start
+                    and torch.equal(beta, previous.beta)
+                    and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
+                    and torch.equal(M, previous.gram)
+                )
+            else:
                 # the hyperparameters jumped (chord steps stalled): rescale the start
+                unchanged = False
                 beta, z = _ray_start(beta, z, likelihood, weights)
                 log_g, g1, g2 = likelihood.link_terms(z)
         else:
