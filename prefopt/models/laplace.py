@@ -391,7 +391,8 @@ def _chord_steps(
             open_ = r_t > tol  # the batch members still to converge contract by <= rate
             worst = float(r_t.max())
             contraction = float(torch.where(open_, r_t / r.clamp_min(1e-300), 0.0).max())
-        if psi is not None and psi_t is not None:
+        if psi is not None:
+            assert psi_t is not None
             ok = ok and _not_lower(psi_t, psi)
         if not ok:
             break  # not contracting fast enough (or not finite): leave it to Newton
@@ -465,7 +466,7 @@ def _backtrack(
     new_beta, new_z, new_psi = beta, z, psi
     for _ in range(40):
         tb, tz = beta + t.unsqueeze(-1) * d_beta, z + t.unsqueeze(-1) * d_z
-        psi_t = -0.5 * (tb * tz).sum(-1) + (weights * likelihood.link_terms(tz)[0]).sum(-1)
+        psi_t = _psi(tb, tz, weights, likelihood.link_terms(tz)[0])
         ok = ~accepted & torch.isfinite(psi_t) & (psi_t >= psi - 1e-12 * psi.abs())
         new_beta = torch.where(ok.unsqueeze(-1), tb, new_beta)
         new_z = torch.where(ok.unsqueeze(-1), tz, new_z)
@@ -521,6 +522,7 @@ def find_mode(
         beta = beta + init.detach().to(M)
     converged = m == 0
     num_iter = num_flat = 0
+    solved: LaplaceState | None = None  # set when ``previous`` is this very problem, solved
     with torch.no_grad():
         if (
             previous is not None
@@ -534,19 +536,18 @@ def find_mode(
             if _converged(weights * g1 - beta, beta, tol):
                 # the previous problem itself, already solved (e.g. a fit's first evaluation
                 # at the hyperparameters of the model's cached mode): its factor is this one's
-                unchanged = (
+                same = (
                     beta is start
                     and torch.equal(beta, previous.beta)
                     and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
                     and torch.equal(M, previous.gram)
                 )
+                solved = previous if same else None
             else:
                 # the hyperparameters jumped (chord steps stalled): rescale the start
-                unchanged = False
                 beta, z = _ray_start(beta, z, likelihood, weights)
                 log_g, g1, g2 = likelihood.link_terms(z)
         else:
-            unchanged = False
             z = _mv(M, beta)  # batch x m
             log_g, g1, g2 = likelihood.link_terms(z)
         exact = True  # z (and the link terms) are exactly those of M beta
@@ -606,8 +607,8 @@ def find_mode(
         if not exact:  # z + t d_z accumulates rounding: the exact z at the returned beta
             z = _mv(M, beta)
             g2 = likelihood.link_terms(z)[2]
-        if unchanged and num_iter == 1 and previous is not None:
-            sqrt_lam, L = previous.sqrt_lam, previous.chol
+        if solved is not None:  # converged before any step: the previous factor
+            sqrt_lam, L = solved.sqrt_lam, solved.chol
         else:
             sqrt_lam = (weights * g2).sqrt()
             L = _cholesky_B(M, sqrt_lam)
@@ -799,7 +800,7 @@ def evidence_value(
     beta: Tensor, z: Tensor, chol: Tensor, weights: Tensor, likelihood: ComparisonLikelihood
 ) -> Tensor:
     r""":math:`\Psi(\hat\beta) - \log|L|` at the mode (`batch`), all inputs `batch x m (x m)`."""
-    psi = -0.5 * (beta * z).sum(-1) + (weights * likelihood.link_terms(z)[0]).sum(-1)
+    psi = _psi(beta, z, weights, likelihood.link_terms(z)[0])
     return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 

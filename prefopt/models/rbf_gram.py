@@ -75,16 +75,32 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     return E.exp_()
 
 
+def _scaled_pairs(
+    X: Tensor, lengthscale: Tensor, obs: PairObservations
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    r"""``(Z_w, Z_l, shift, X_w, X_l)``: the winners' and losers' inputs, scaled and centred.
+
+    :math:`z = x / \ell - \bar z` (as GPyTorch: better conditioned distances), the
+    shift :math:`\bar z` (`batch x 1 x d`, for other points on the same scale) and
+    the unscaled winner and loser inputs (for the nugget); all `batch x m x d`.
+    """
+    Z = X / lengthscale  # batch x n x d
+    shift = Z.mean(-2, keepdim=True)
+    Z = Z - shift
+    batch = torch.broadcast_shapes(Z.shape[:-2], obs.winners.shape[:-1])
+    m, d = obs.winners.shape[-1], Z.shape[-1]
+    Z, X = Z.expand(*batch, *Z.shape[-2:]), X.expand(*batch, *X.shape[-2:])
+    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
+    return Z.gather(-2, w), Z.gather(-2, l_), shift, X.gather(-2, w), X.gather(-2, l_)
+
+
 def _scaled_blocks(
     X: Tensor, lengthscale: Tensor, outputscale: Tensor, obs: PairObservations, nugget: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``(M, Z_w, Z_l, E)``: the Gram matrix, the scaled inputs and the 3 scaled blocks."""
-    Z = X / lengthscale  # batch x n x d
-    Z = Z - Z.mean(-2, keepdim=True)  # as GPyTorch: better conditioned distances
-    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
-    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    Zw, Zl = Z.gather(-2, w), Z.gather(-2, l_)  # batch x m x d
+    Zw, Zl, _, Xw, Xl = _scaled_pairs(X, lengthscale, obs)  # batch x m x d
+    batch, m = Zw.shape[:-2], Zw.shape[-2]
     # log of each row's factor sqrt(s) c_k: the exponent of block (a, b) at (k, l)
     # is z_a,k . z_b,l + a_k + b_l with a_k = log(sqrt(s) c_k) - |z_a,k|^2 / 2
     log_c = obs.inv_scale.log() + 0.5 * outputscale.log().unsqueeze(-1)  # batch x m
@@ -104,7 +120,6 @@ def _scaled_blocks(
     M.sub_(E[1].mT).add_(E[2])
     if nugget > 0:
         inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
-        Xw, Xl = X.gather(-2, w), X.gather(-2, l_)
         same = [
             (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
             for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))
@@ -314,15 +329,8 @@ def _pair_cross_inputs(
     if hyper is None or X.requires_grad:
         return None
     ls, s = hyper
-    Z, Zt = X / ls, Xt / ls
-    shift = Z.mean(-2, keepdim=True)  # same shift for both sides: better conditioned
-    Z, Zt = Z - shift, Zt - shift
-    batch, m, d = Z.shape[:-2], obs.winners.shape[-1], Z.shape[-1]
-    batch = torch.broadcast_shapes(batch, obs.winners.shape[:-1])
-    Z, Xb = Z.expand(*batch, *Z.shape[-2:]), X.expand(*batch, *X.shape[-2:])
-    w = obs.winners.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    l_ = obs.losers.expand(*batch, m).unsqueeze(-1).expand(*batch, m, d)
-    Zw, Zl, Xw, Xl = Z.gather(-2, w), Z.gather(-2, l_), Xb.gather(-2, w), Xb.gather(-2, l_)
+    Zw, Zl, shift, Xw, Xl = _scaled_pairs(X, ls, obs)
+    Zt = Xt / ls - shift  # the same shift for both sides
     return Zw, Zl, Zt, s.log().unsqueeze(-1), obs.inv_scale, Xw, Xl
 
 
@@ -402,23 +410,20 @@ def fused_posterior_root(
     inputs = _pair_cross_inputs(covar_module, X, Xt, obs)
     if inputs is None:
         return None
-    m = state.sqrt_lam.shape[-1]
-    lead = torch.broadcast_shapes(Xt.shape[:-2], inputs[0].shape[:-2], state.sqrt_lam.shape[:-1])
-    rows = curved_rows(state, Xt.shape[-2] * lead.numel())
     s, beta = state.sqrt_lam, state.beta
-    if rows is None:
-        if not bool((s > 0).all()):
-            return posterior_root(state, _pair_cross_blocks(inputs, Xt, nugget))
-        rhs = _pair_cross_blocks(inputs, Xt, nugget, row_factor=s)
-        mean = (rhs.mT @ (beta / s).unsqueeze(-1)).squeeze(-1)
-        return mean, whiten(state, rhs)
-    s_c, beta_c = s.index_select(-1, rows), beta.index_select(-1, rows)
-    rhs = _pair_cross_blocks(inputs, Xt, nugget, rows, row_factor=s_c)
-    mean = (rhs.mT @ (beta_c / s_c).unsqueeze(-1)).squeeze(-1)
-    flat = torch.ones(m, dtype=torch.bool, device=rows.device).index_fill(0, rows, False)
-    flat = flat.nonzero().squeeze(-1)
-    C_f = _pair_cross_blocks(inputs, Xt, nugget, flat)
-    mean = mean + (C_f.mT @ beta.index_select(-1, flat).unsqueeze(-1)).squeeze(-1)
+    lead = torch.broadcast_shapes(Xt.shape[:-2], inputs[0].shape[:-2], s.shape[:-1])
+    rows = curved_rows(state, Xt.shape[-2] * lead.numel())
+    if rows is None and not bool((s > 0).all()):
+        return posterior_root(state, _pair_cross_blocks(inputs, Xt, nugget))
+    if rows is not None:
+        s, beta = s.index_select(-1, rows), beta.index_select(-1, rows)
+    rhs = _pair_cross_blocks(inputs, Xt, nugget, rows, row_factor=s)
+    mean = (rhs.mT @ (beta / s).unsqueeze(-1)).squeeze(-1)
+    if rows is not None:  # the flat rows' share of the mean, from their plain blocks
+        flat = torch.ones(state.sqrt_lam.shape[-1], dtype=torch.bool, device=rows.device)
+        flat = flat.index_fill(0, rows, False).nonzero().squeeze(-1)
+        C_f = _pair_cross_blocks(inputs, Xt, nugget, flat)
+        mean = mean + (C_f.mT @ state.beta.index_select(-1, flat).unsqueeze(-1)).squeeze(-1)
     return mean, whiten(state, rhs, rows)
 
 

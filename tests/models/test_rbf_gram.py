@@ -16,7 +16,7 @@ def _data(batch=(), n=30, m=45, d=3, seed=0, duplicates=False, uniform=False):
     first = torch.randint(0, n, (*batch, m), generator=g)
     comps = torch.stack([first, (first + torch.randint(1, n, (*batch, m), generator=g)) % n], -1)
     scale = 0.5 + torch.rand(*batch, m, dtype=torch.float64, generator=g)
-    if uniform:  # one noise for every comparison: the scalar-factor path
+    if uniform:  # one noise for every comparison
         scale = torch.full_like(scale, 0.7)
     return X, comps, scale, g
 
