@@ -255,14 +255,28 @@ def _flat(gain: Tensor, psi: Tensor) -> bool:
     return bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
 
 
+def _form_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
+    """``I + S M S`` (``S = diag(sqrt_lam)``), a new row-major `batch x m x m` tensor."""
+    B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))
+    B.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    return B
+
+
 def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     """Lower Cholesky of ``I + S M S`` (``S = diag(sqrt_lam)``), with a jitter fallback."""
-    B = (M * sqrt_lam.unsqueeze(-1)).mul_(sqrt_lam.unsqueeze(-2))  # batch x m x m
-    B.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    B = _form_B(M, sqrt_lam)
     # The upper factor in LAPACK's (column-major) layout is the cheaper one to
     # compute; its transpose, returned, is the lower factor as a row-major view,
     # and ``L.mT`` with ``upper=True`` hands the solvers their native layout
     # (:func:`chol_solve`, :func:`chol_inverse`).
+    if not (torch.is_grad_enabled() and B.requires_grad):
+        # factored in B's own memory: B is symmetric, so B.mT is B in LAPACK's layout,
+        # and the factor needs no m x m buffer of its own, nor a copy into it
+        info = torch.empty(B.shape[:-2], dtype=torch.int32, device=B.device)
+        U, info = torch.linalg.cholesky_ex(B.mT, upper=True, out=(B.mT, info))
+        if int(info.max()) == 0:
+            return U.mT
+        B = _form_B(M, sqrt_lam)  # overwritten by the failed factorization
     U, info = torch.linalg.cholesky_ex(B, upper=True)
     jitter = 1e-10
     while int(info.max()) > 0:
@@ -277,12 +291,40 @@ def _cholesky_B(M: Tensor, sqrt_lam: Tensor) -> Tensor:
     return U.mT
 
 
+# A float32 factor gives Newton directions to a relative error of about
+# kappa(B) * eps32, and kappa(B) <= trace(B) because B's eigenvalues are >= 1:
+# it is used only while that bound stays below this.
+_LOW_PRECISION_ERROR = 1e-3
+
+
+def _cholesky_B_low(M: Tensor, sqrt_lam: Tensor) -> Tensor | None:
+    r"""A float32 lower factor of ``I + S M S`` for Newton directions, or ``None``.
+
+    It costs about half a float64 factorization. The solver still tests every
+    iterate in float64 (ascent, stationarity), so the mode found is the same to the
+    tolerance; only the direction of a step is approximate, by at most
+    ``_LOW_PRECISION_ERROR`` relative. ``None`` where that bound does not hold or
+    the float32 factorization fails.
+    """
+    B = _form_B(M.to(torch.float32), sqrt_lam.to(torch.float32))
+    bound = B.diagonal(dim1=-2, dim2=-1).sum(-1).max()
+    if not float(bound) * torch.finfo(torch.float32).eps <= _LOW_PRECISION_ERROR:
+        return None
+    info = torch.empty(B.shape[:-2], dtype=torch.int32, device=B.device)
+    U, info = torch.linalg.cholesky_ex(B.mT, upper=True, out=(B.mT, info))
+    return U.mT if int(info.max()) == 0 else None
+
+
 def chol_solve(rhs: Tensor, L: Tensor) -> Tensor:
     """``B^-1 rhs`` from the lower factor ``L`` of :class:`LaplaceState` (`... x m x k`).
 
     Equal to ``torch.cholesky_solve(rhs, L)``, without the copy of ``L`` that the
     state's row-major layout would cost there.
+    A float32 factor (:func:`_cholesky_B_low`) solves in float32 and returns ``rhs``'s
+    dtype.
     """
+    if L.dtype != rhs.dtype:
+        return torch.cholesky_solve(rhs.to(L.dtype), L.mT, upper=True).to(rhs.dtype)
     return torch.cholesky_solve(rhs, L.mT, upper=True)
 
 
@@ -503,10 +545,14 @@ def find_mode(
             hyperparameters, e.g. the last evaluation of a fit. Its factor drives
             cheap chord steps from ``init`` before any Newton step; the mode found
             is the same (to ``tol``), only the work differs.
-        reuse_factor_above: From this many observations on, each Newton step is
-            followed by up to four chord steps with its factor, kept only while
-            they raise the objective and halve the residual (a Shamanskii method:
-            fewer factorizations, which dominate the cost for large ``m``).
+        reuse_factor_above: From this many observations on, factorizations
+            dominate the cost, and each Newton step saves on them: its direction
+            comes from a float32 factor where that is accurate to 1e-3
+            (:func:`_cholesky_B_low`; every iterate is still tested in float64,
+            and the returned factor is float64), and it is followed by up to ten
+            chord steps with its factor, kept only while they raise the objective
+            and halve the residual, and stopped when, at the contraction seen,
+            more than six more would be needed (a Shamanskii method).
 
     Returns:
         The :class:`LaplaceState` at the mode (detached).
@@ -558,7 +604,11 @@ def find_mode(
                 break
             lam = weights * g2
             sqrt_lam = lam.sqrt()
-            L = _cholesky_B(M, sqrt_lam)
+            # for large m the directions come from a float32 factor where it is accurate
+            # (the final factor, below, is float64)
+            L = _cholesky_B_low(M, sqrt_lam) if m >= reuse_factor_above else None
+            if L is None:
+                L = _cholesky_B(M, sqrt_lam)
             c = torch.addcmul(weights * g1, lam, z)  # batch x m
             Mc = _mv(M, c)
             corr = chol_solve((sqrt_lam * Mc).unsqueeze(-1), L).squeeze(-1)
@@ -586,8 +636,8 @@ def find_mode(
                     weights,
                     beta,
                     tol,
-                    max_steps=4,
-                    max_remaining=math.inf,
+                    max_steps=10,
+                    max_remaining=6.0,
                     psi=psi,
                 )
                 psi = _psi(beta, z, weights, log_g)

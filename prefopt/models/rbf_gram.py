@@ -222,7 +222,8 @@ def _block_gradients(
     aug = torch.cat([Zb.mT, (Zb * Zb).mT, ones.mT], -2)  # 3 x batch x (2d+1) x m
     # computed as (aug^T B^T)^T: the same product, but MKL runs a skinny matrix on
     # the left of a transposed square one about twice as fast as the other way round
-    P = (aug @ (E * W).mT).mT  # 3 x batch x m x (2d+1)
+    # one block at a time: an m x m temporary, reused, instead of three at once
+    P = torch.stack([(aug[b] @ (E[b] * W).mT).mT for b in range(3)])  # 3 x batch x m x (2d+1)
     Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
     quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
     total = B1.sum((-2, -1))  # 3 x batch

@@ -114,14 +114,16 @@ def test_batch_equals_loop_and_padding_is_inert():
 @pytest.mark.parametrize("ls", [1e-3, 1e-1, 1e1, 1e3])
 @pytest.mark.parametrize("noise", [1e-4, 1e-2, 1.0, 10.0])
 @pytest.mark.parametrize("link", [ProbitLikelihood, LogisticLikelihood])
-def test_newton_converges_over_extreme_hyperparameters(ls, noise, link):
+@pytest.mark.parametrize("reuse", [500, 0])  # 0: the large-m path (float32 directions)
+def test_newton_converges_over_extreme_hyperparameters(ls, noise, link, reuse):
     K, comps = _problem(n=30, m=45, ls=ls, nugget=1e-8)
     lik = link(noise=noise)
     m = comps.shape[-2]
     w = torch.ones(m, dtype=torch.float64)
     obs = laplace.PairObservations(comps, lik.scale(torch.zeros(m, dtype=torch.long)))
     M = obs.gram(K)
-    state = laplace.find_mode(M, lik, w)
+    state = laplace.find_mode(M, lik, w, reuse_factor_above=reuse)
+    assert state.chol.dtype == torch.float64
     mean, cov = laplace.posterior_moments(state, obs.cross(K), K)
     assert state.converged
     assert torch.isfinite(mean).all() and torch.isfinite(cov).all()
@@ -251,4 +253,39 @@ def test_reusing_the_newton_factor_reaches_the_same_mode_with_fewer_factorizatio
     reuse = laplace.find_mode(M, lik, w, reuse_factor_above=0)  # on for any m
     assert reuse.converged and reuse.num_iter < plain.num_iter
     assert torch.allclose(reuse.beta, exact.beta, rtol=0, atol=1e-10)
-    assert torch.allclose(reuse.chol, exact.chol, rtol=1e-8, atol=1e-10)
+    # both modes are within tol of the exact one; the factor follows z = M beta
+    assert torch.allclose(reuse.chol, exact.chol, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_float32_newton_directions_reach_the_float64_mode(batch, monkeypatch):
+    M, lik, w = _padded_probit_problem(batch)
+    low = []
+    factor = laplace._cholesky_B_low
+    monkeypatch.setattr(laplace, "_cholesky_B_low", lambda *a: low.append(factor(*a)) or low[-1])
+    exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)
+    assert not low  # below reuse_factor_above every factor is float64
+    mixed = laplace.find_mode(M, lik, w, reuse_factor_above=0)
+    assert low and all(f is not None and f.dtype == torch.float32 for f in low)
+    assert mixed.converged
+    resid = w * lik.link_terms(mixed.z)[1] - mixed.beta
+    assert resid.abs().max() <= 1e-10 * (1 + mixed.beta.abs().max())
+    assert torch.allclose(mixed.beta, exact.beta, rtol=0, atol=1e-10)
+    # the state's factor is the float64 one at the returned mode
+    assert mixed.chol.dtype == torch.float64
+    assert torch.equal(mixed.chol, laplace._cholesky_B(M, mixed.sqrt_lam))
+
+
+def test_float32_factor_solves_in_float64_and_is_refused_when_inaccurate():
+    M, _, _ = _padded_probit_problem(())
+    s = torch.rand(40, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    L64, L32 = laplace._cholesky_B(M, s), laplace._cholesky_B_low(M, s)
+    assert L32 is not None and L32.dtype == torch.float32
+    rhs = torch.randn(40, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    x64, x32 = laplace.chol_solve(rhs, L64), laplace.chol_solve(rhs, L32)
+    assert x32.dtype == torch.float64
+    assert (x32 - x64).norm() <= laplace._LOW_PRECISION_ERROR * x64.norm()
+    # trace(B) * eps32 above the bound (a huge curvature): no float32 factor
+    assert laplace._cholesky_B_low(M, 1e4 * s) is None
+    # not positive definite in float32: no factor either
+    assert laplace._cholesky_B_low(-M, s) is None
