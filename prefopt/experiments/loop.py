@@ -35,6 +35,7 @@ from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.experiments.reference_numerics import apply_reference_numerics
 from prefopt.models import PreferenceGP
+from prefopt.models.laplace import LaplaceState
 from prefopt.models.presets import GPPreset
 from prefopt.models.sampling import CandidatePrior
 from prefopt.random import GeneratorLike, RunGenerators, make_run_generators
@@ -274,6 +275,7 @@ class _LoopBase:
     def __init__(self, preset: GPPreset, user: object, n: int, b: int) -> None:
         self.preset, self.user, self.n, self.b = preset, user, n, b
         self.likelihood = preset.likelihood()
+        self.warm_state: LaplaceState | None = None  # the last model's mode (see warm)
 
     def run(
         self, T: int, generator: RunGenerators, progress: Callable[[int, int], None] | None
@@ -335,7 +337,8 @@ class _LoopBase:
     def warm(self, previous: PreferenceGP | None) -> Tensor | None:
         if previous is None:
             return None
-        beta = previous.laplace_state().beta
+        self.warm_state = previous.laplace_state()  # its factor, bordered, for the next
+        beta = self.warm_state.beta
         extra = self.data.comps.shape[1] - beta.shape[-1]
         return torch.cat([beta, beta.new_zeros(self.R, extra)], dim=-1)
 
@@ -352,6 +355,7 @@ class _LoopBase:
             likelihood=self.likelihood,
             nugget=self.preset.nugget,
             warm_start=warm,
+            warm_state=self.warm_state if warm is not None else None,
             newton_tol=1e-6,
         )
 

@@ -520,6 +520,53 @@ def _backtrack(
     return new_beta, new_z, new_psi
 
 
+def _bordered(
+    previous: LaplaceState,
+    M: Tensor,
+    likelihood: ComparisonLikelihood,
+    weights: Tensor,
+    init: Tensor,
+) -> LaplaceState | None:
+    r"""``previous``, a mode of the leading ``m0`` comparisons, extended to all ``m``.
+
+    With the new rows' curvature :math:`s_n` at ``init`` and the previous one
+    :math:`s_o`, the factor of
+    :math:`\tilde B = I + \tilde S M \tilde S`, :math:`\tilde S = \mathrm{diag}(s_o, s_n)`,
+    whose leading block is ``previous``'s :math:`B` (when ``M``'s leading block is
+    ``previous.gram``), is the previous factor bordered by
+    :math:`\ell = s_n M_{no} s_o L_0^{-\top}` and the Cholesky factor of
+    :math:`I + s_n M_{nn} s_n - \ell\ell^\top`: `m0^2 k` work for ``k`` new rows,
+    not a factorization. Its chord steps (:func:`_chord_steps`) then solve the
+    new problem when a few comparisons were appended (a preference loop's next
+    iteration). ``None`` if the shapes do not fit or the border is not positive
+    definite.
+    """
+    m0, m = previous.sqrt_lam.shape[-1], M.shape[-1]
+    batch = M.shape[:-2]
+    if not (
+        0 < m0 < m
+        and previous.chol.shape == (*batch, m0, m0)
+        and previous.sqrt_lam.shape[:-1] == batch
+        and init.shape == (*batch, m)
+    ):
+        return None
+    L0, s_o = previous.chol, previous.sqrt_lam
+    z_n = (M[..., m0:, :] @ init.unsqueeze(-1)).squeeze(-1)  # batch x k
+    s_n = _safe_sqrt(weights[..., m0:] * likelihood.link_terms(z_n)[2])
+    C = M[..., m0:, :m0] * s_n.unsqueeze(-1) * s_o.unsqueeze(-2)  # batch x k x m0
+    ell = torch.linalg.solve_triangular(L0.mT, C, upper=True, left=False)  # C L0^-T
+    D = M[..., m0:, m0:] * s_n.unsqueeze(-1) * s_n.unsqueeze(-2) - ell @ ell.mT
+    D.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    delta, info = torch.linalg.cholesky_ex(D)
+    if int(info.max()) > 0:
+        return None
+    L = M.new_zeros(*batch, m, m)
+    L[..., :m0, :m0] = L0
+    L[..., m0:, :m0] = ell
+    L[..., m0:, m0:] = delta
+    return LaplaceState(init, init, torch.cat([s_o, s_n], -1), L, gram=M)
+
+
 def find_mode(
     M: Tensor,
     likelihood: ComparisonLikelihood,
@@ -542,7 +589,9 @@ def find_mode(
         max_iter: Newton iteration limit (a :class:`ConvergenceWarning` is issued
             if it is reached).
         previous: The state of the same comparisons under other (nearby)
-            hyperparameters, e.g. the last evaluation of a fit. Its factor drives
+            hyperparameters, e.g. the last evaluation of a fit, or of the leading
+            comparisons of these (answers appended since; its factor is then
+            bordered with the new rows, :func:`_bordered`). Its factor drives
             cheap chord steps from ``init`` before any Newton step; the mode found
             is the same (to ``tol``), only the work differs.
         reuse_factor_above: From this many observations on, factorizations
@@ -570,10 +619,15 @@ def find_mode(
     num_iter = num_flat = 0
     solved: LaplaceState | None = None  # set when ``previous`` is this very problem, solved
     with torch.no_grad():
+        bordered = previous is not None and init is not None and previous.sqrt_lam.shape[-1] < m
+        if bordered:
+            assert previous is not None
+            previous = _bordered(previous, M, likelihood, weights, beta)
         if (
             previous is not None
             and previous.gram is not None
             and init is not None
+            and m > 0
             and previous.chol.shape == M.shape
             and previous.sqrt_lam.shape == beta.shape
         ):
@@ -583,7 +637,8 @@ def find_mode(
                 # the previous problem itself, already solved (e.g. a fit's first evaluation
                 # at the hyperparameters of the model's cached mode): its factor is this one's
                 same = (
-                    beta is start
+                    not bordered  # (its leading block need not be this M's)
+                    and beta is start
                     and torch.equal(beta, previous.beta)
                     and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
                     and torch.equal(M, previous.gram)

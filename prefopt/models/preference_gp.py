@@ -125,6 +125,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     _cache_key: Tensor | None
     _state: laplace.LaplaceState | None
     _warm_beta: Tensor | None
+    _warm_state: laplace.LaplaceState | None
     _prior_gram: Tensor | None
     _candidate_prior: Any
     _candidate_index: Tensor | None
@@ -146,6 +147,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         candidate_prior: Any = None,
         candidate_index: Tensor | None = None,
         warm_start: Tensor | None = None,
+        warm_state: laplace.LaplaceState | None = None,
         prior_gram: Tensor | None = None,
         candidate_rows: Tensor | None = None,
     ) -> None:
@@ -176,6 +178,11 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 ``candidate_prior.candidates`` (located by exact match if omitted).
             warm_start: `batch_shape x m` dual variable to start Newton from
                 (see :mod:`prefopt.models.laplace`).
+            warm_state: The Laplace state of a model of the leading comparisons of
+                these (e.g. the previous iteration's model of a loop that appends
+                answers) under the same hyperparameters; its factor, bordered with
+                the new rows, drives cheap chord steps from ``warm_start`` (see
+                :func:`~prefopt.models.laplace.find_mode`). Only the work differs.
             prior_gram: `batch_shape x m x m` precomputed
                 :math:`\tilde A K \tilde A^\top` for exactly these comparisons, kinds
                 and (fixed) hyperparameters, e.g. updated incrementally by a loop;
@@ -213,6 +220,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             _cache_key=None,
             _state=None,
             _warm_beta=warm_start,
+            _warm_state=warm_state,
             _prior_gram=prior_gram,
             _candidate_prior=None,
             _candidate_index=None,
@@ -426,7 +434,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                     init=self._warm_beta,
                     tol=self.newton_tol,
                     max_iter=self.max_newton_iter,
-                    previous=self._state,
+                    previous=self._state if self._state is not None else self._warm_state,
                 )
                 self._warm_beta = self._state.beta
                 self._cache_key = key
@@ -474,6 +482,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._comparisons = fn(self._comparisons)
         self._kinds = fn(self._kinds)
         self._state, self._cache_key, self._warm_beta = None, None, None
+        self._warm_state = None
         self._prior_gram = None
         self._candidate_prior, self._candidate_index = None, None
         self._rows_cache = None
@@ -594,8 +603,11 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             max_newton_iter=self.max_newton_iter,
         )
         if self._state is not None or self._warm_beta is not None:
-            beta = self.laplace_state().beta.expand(*batch, -1)
+            state = self.laplace_state()
+            beta = state.beta.expand(*batch, -1)
             new._warm_beta = torch.cat([beta, torch.zeros_like(ones)], dim=-1)
+            if state.chol.shape[:-2] == beta.shape[:-1]:  # its factor, bordered (find_mode)
+                new._warm_state = state
         new.train(self.training)
         return new
 

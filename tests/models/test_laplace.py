@@ -289,3 +289,45 @@ def test_float32_factor_solves_in_float64_and_is_refused_when_inaccurate():
     assert laplace._cholesky_B_low(M, 1e4 * s) is None
     # not positive definite in float32: no factor either
     assert laplace._cholesky_B_low(-M, s) is None
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_bordered_factor_of_appended_comparisons_is_the_exact_factor(batch):
+    M, lik, w = _padded_probit_problem(batch)
+    m0 = 33
+    old = laplace.find_mode(M[..., :m0, :m0], lik, w[..., :m0])
+    init = torch.cat([old.beta, torch.zeros(*batch, 40 - m0, dtype=torch.float64)], -1)
+    ext = laplace._bordered(old, M, lik, w, init)
+    assert ext is not None and ext.chol.shape == M.shape
+    # the Cholesky factor of I + S M S with the old rows' curvature and the new rows' at init
+    z = (M @ init.unsqueeze(-1)).squeeze(-1)
+    s_new = (w * lik.link_terms(z)[2]).sqrt()[..., m0:]
+    assert torch.equal(ext.sqrt_lam[..., :m0], old.sqrt_lam)
+    assert torch.allclose(ext.sqrt_lam[..., m0:], s_new, rtol=1e-12, atol=0)
+    assert torch.allclose(ext.chol, laplace._cholesky_B(M, ext.sqrt_lam), rtol=0, atol=1e-12)
+    # nothing appended, or shapes that do not fit: no border
+    assert laplace._bordered(old, M[..., :m0, :m0], lik, w[..., :m0], old.beta) is None
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("m0", [30, 39])
+def test_appended_comparisons_reach_the_same_mode_from_the_bordered_factor(batch, m0, monkeypatch):
+    M, lik, w = _padded_probit_problem(batch)
+    old = laplace.find_mode(M[..., :m0, :m0], lik, w[..., :m0])
+    init = torch.cat([old.beta, torch.zeros(*batch, 40 - m0, dtype=torch.float64)], -1)
+    exact = laplace.find_mode(M, lik, w, tol=1e-14)
+    calls = []
+    factor = laplace._cholesky_B
+    monkeypatch.setattr(laplace, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
+    laplace.find_mode(M, lik, w, init=init)
+    newton = len(calls)
+    calls.clear()
+    warm = laplace.find_mode(M, lik, w, init=init, previous=old)
+    assert warm.converged
+    assert torch.allclose(warm.beta, exact.beta, rtol=0, atol=1e-10)
+    if m0 == 39:  # one answer appended: chord steps replace a Newton step
+        assert len(calls) < newton
+    # a previous state that does not match (other hyperparameters) costs work, not accuracy
+    other = laplace.find_mode(5.0 * M[..., :m0, :m0], lik, w[..., :m0])
+    far = laplace.find_mode(M, lik, w, init=init, previous=other)
+    assert far.converged and torch.allclose(far.beta, exact.beta, rtol=0, atol=1e-10)

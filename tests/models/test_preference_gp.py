@@ -253,3 +253,21 @@ def test_cache_notices_hyperparameters_written_through_data():
     fresh.covar_module.outputscale = 40.0
     with torch.no_grad():
         assert torch.allclose(after, fresh.eval().posterior(X[:3]).mean, atol=1e-8)
+
+
+def test_warm_state_of_the_leading_comparisons_gives_the_same_model():
+    X, comps = _data(30, 2, 40, seed=4)
+    Xt = torch.rand(7, 2, dtype=DT, generator=torch.Generator().manual_seed(5))
+    old = PreferenceGP(X, comps[:37], covar_module=_kernel(2)).eval()
+    state = old.laplace_state()
+    init = torch.cat([state.beta, torch.zeros(3, dtype=DT)])
+    warm = PreferenceGP(
+        X, comps, covar_module=_kernel(2), warm_start=init, warm_state=state
+    ).eval()
+    fresh = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
+    with torch.no_grad():
+        pw, pf = warm.posterior(Xt), fresh.posterior(Xt)
+        assert torch.allclose(pw.mean, pf.mean, atol=1e-9)
+        assert torch.allclose(pw.variance, pf.variance, atol=1e-9)
+    assert warm.laplace_state().num_iter < fresh.laplace_state().num_iter
+    assert old.laplace_state() is state  # the old model is untouched
