@@ -225,13 +225,20 @@ def _safe_sqrt(x: Tensor) -> Tensor:
 
 # The solvers' loops run a few dozen small tensor ops per step; for m in the
 # hundreds each op's dispatch costs more than its arithmetic. The helpers below
-# keep the hot loops short: unbatched (0-d) tests are done on Python floats.
+# keep the hot loops short: the tests of one problem (unbatched, or a batch of
+# one) are done on Python floats.
 
 
 def _mv(M: Tensor, v: Tensor) -> Tensor:
-    """``M v``: `batch x m x m` times `batch x m` (a plain matrix-vector product unbatched)."""
+    """``M v``: `batch x k x m` times `batch x m` (a plain matrix-vector product unbatched).
+
+    One batch dim of equal size goes straight to ``bmm`` (``matmul`` would add four
+    reshaping ops around it).
+    """
     if M.dim() == 2 and v.dim() == 1:
         return M @ v
+    if M.dim() == 3 and v.dim() == 2 and M.shape[0] == v.shape[0]:
+        return torch.bmm(M, v.unsqueeze(-1)).squeeze(-1)
     return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -242,7 +249,7 @@ def _psi(beta: Tensor, z: Tensor, weights: Tensor, log_g: Tensor) -> Tensor:
 
 def _not_lower(new: Tensor, old: Tensor) -> bool:
     """Whether ``new`` is finite and not below ``old`` (to rounding) for every batch member."""
-    if new.dim() == 0:
+    if new.numel() == 1:
         n, o = float(new), float(old)
         return math.isfinite(n) and n >= o - 1e-12 * abs(o)
     return bool((torch.isfinite(new) & (new >= old - 1e-12 * old.abs())).all())
@@ -250,7 +257,7 @@ def _not_lower(new: Tensor, old: Tensor) -> bool:
 
 def _flat(gain: Tensor, psi: Tensor) -> bool:
     r"""Whether every gain of :math:`\Psi` is at its floating-point resolution."""
-    if gain.dim() == 0:
+    if gain.numel() == 1:
         return float(gain) <= 1e-15 * (1.0 + abs(float(psi)))
     return bool((gain <= 1e-15 * (1.0 + psi.abs())).all())
 
@@ -417,14 +424,14 @@ def _chord_steps(
     for _ in range(max_steps):
         if float(r.max()) <= tol:
             break
-        MF = M_old @ F.unsqueeze(-1)  # batch x m x 1
+        MF = _mv(M_old, F)  # batch x m
         if Q is not None:
-            trial = beta + F - (Q @ MF).squeeze(-1)
+            trial = beta + F - _mv(Q, MF)
         else:
-            trial = beta + F - s * chol_solve(s.unsqueeze(-1) * MF, L).squeeze(-1)
+            trial = beta + F - s * chol_solve((s * MF).unsqueeze(-1), L).squeeze(-1)
         F_t, r_t, z_t, terms_t = residual(trial)
         psi_t = None if psi is None else _psi(trial, z_t, weights, terms_t[0])
-        if r_t.dim() == 0:  # one problem: the tests on floats
+        if r_t.numel() == 1:  # one problem: the tests on floats
             rt, r0 = float(r_t), float(r)
             ok = rt <= rate * r0 or rt <= tol
             worst, contraction = rt, (rt / max(r0, 1e-300) if rt > tol else 0.0)
@@ -488,7 +495,7 @@ def _max_abs(x: Tensor) -> Tensor:
 def _converged(resid: Tensor, beta: Tensor, tol: float) -> bool:
     """Whether ``max |resid| <= tol (1 + max |beta|)`` for every batch element."""
     r, b = _max_abs(resid), _max_abs(beta)
-    if r.dim() == 0:
+    if r.numel() == 1:
         return float(r) <= tol * (1.0 + float(b))
     return bool((r <= tol * (1.0 + b)).all())
 
@@ -551,7 +558,7 @@ def _bordered(
     ):
         return None
     L0, s_o = previous.chol, previous.sqrt_lam
-    z_n = (M[..., m0:, :] @ init.unsqueeze(-1)).squeeze(-1)  # batch x k
+    z_n = _mv(M[..., m0:, :], init)  # batch x k
     s_n = _safe_sqrt(weights[..., m0:] * likelihood.link_terms(z_n)[2])
     C = M[..., m0:, :m0] * s_n.unsqueeze(-1) * s_o.unsqueeze(-2)  # batch x k x m0
     ell = torch.linalg.solve_triangular(L0.mT, C, upper=True, left=False)  # C L0^-T

@@ -208,7 +208,7 @@ def _padded_probit_problem(batch):
     return obs.gram(K), lik, w
 
 
-@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("batch", [(), (1,), (3,)])
 def test_chord_steps_from_a_previous_mode_reach_the_same_mode(batch):
     M, lik, w = _padded_probit_problem(batch)
     old = laplace.find_mode(M, lik, w)
@@ -309,7 +309,7 @@ def test_bordered_factor_of_appended_comparisons_is_the_exact_factor(batch):
     assert laplace._bordered(old, M[..., :m0, :m0], lik, w[..., :m0], old.beta) is None
 
 
-@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("batch", [(), (1,), (3,)])
 @pytest.mark.parametrize("m0", [30, 39])
 def test_appended_comparisons_reach_the_same_mode_from_the_bordered_factor(batch, m0, monkeypatch):
     M, lik, w = _padded_probit_problem(batch)
@@ -331,3 +331,25 @@ def test_appended_comparisons_reach_the_same_mode_from_the_bordered_factor(batch
     other = laplace.find_mode(5.0 * M[..., :m0, :m0], lik, w[..., :m0])
     far = laplace.find_mode(M, lik, w, init=init, previous=other)
     assert far.converged and torch.allclose(far.beta, exact.beta, rtol=0, atol=1e-10)
+
+
+def test_a_batch_of_one_takes_the_single_problem_path_to_the_same_mode():
+    """A batch of one runs the Python-float tests of a single problem: same iterates."""
+    M, lik, w = _padded_probit_problem(())
+    m0 = 35
+    old = laplace.find_mode(M[:m0, :m0], lik, w[:m0])
+    init = torch.cat([old.beta, torch.zeros(40 - m0, dtype=torch.float64)])
+    one = laplace.LaplaceState(
+        old.beta[None], old.z[None], old.sqrt_lam[None], old.chol[None], gram=old.gram[None]
+    )
+    for kwargs, kwargs1 in [
+        ({}, {}),  # Newton from zero
+        ({"reuse_factor_above": 0}, {"reuse_factor_above": 0}),  # with chord steps
+        ({"init": init, "previous": old}, {"init": init[None], "previous": one}),  # bordered
+    ]:
+        single = laplace.find_mode(M, lik, w, **kwargs)
+        batched = laplace.find_mode(M[None], lik, w[None], **kwargs1)
+        assert batched.beta.shape == (1, 40) and batched.num_iter == single.num_iter
+        # (batched and unbatched BLAS kernels round differently)
+        assert torch.allclose(batched.beta[0], single.beta, rtol=0, atol=1e-12)
+        assert torch.allclose(batched.chol[0], single.chol, rtol=1e-12, atol=1e-12)
