@@ -25,7 +25,9 @@ so the time is the minimum over up to ``--repeats`` - 1 further runs without it
 (a fresh model per fit), repeating only while a call's runs total less than
 ``--repeat-budget`` seconds; a call too slow to repeat (PairwiseGP's fits at
 2000 points, 6-10 minutes each, made of large LAPACK calls that the sampler
-does not slow) keeps the time of its sampled run.
+does not slow) keeps the time of its sampled run. On a shared machine the
+time of a call of 50 ms varies by 30-50% from run to run, so the default takes
+the minimum of up to 9 runs (``--repeats 10``), for both models alike.
 
 Usage (a few minutes without the large PairwiseGP fits)::
 
@@ -118,7 +120,7 @@ class PeakRSS:
 class Timing:
     """How calls are timed (set from the command line)."""
 
-    repeats: int = 3
+    repeats: int = 10
     repeat_budget: float = 30.0
 
 
