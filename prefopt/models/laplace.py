@@ -786,10 +786,12 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
     rows = curved_rows(state, cross.shape[-1] * cross.shape[:-2].numel())
     if rows is not None:
         sqrt_lam, cross = sqrt_lam.index_select(-1, rows), cross.index_select(-2, rows)
-    return mean, whiten(state, sqrt_lam.unsqueeze(-1) * cross, rows)
+    return mean, whiten(state, sqrt_lam.unsqueeze(-1) * cross, rows, overwrite_rhs=True)
 
 
-def whiten(state: LaplaceState, rhs: Tensor, rows: Tensor | None = None) -> Tensor:
+def whiten(
+    state: LaplaceState, rhs: Tensor, rows: Tensor | None = None, *, overwrite_rhs: bool = False
+) -> Tensor:
     r""":math:`V = L^{-1} \cdot` ``rhs``, with the factor restricted to ``rows``.
 
     Args:
@@ -798,9 +800,12 @@ def whiten(state: LaplaceState, rhs: Tensor, rows: Tensor | None = None) -> Tens
             K(X, X_*)` on the rows ``rows`` (all ``m`` if ``None``; see
             :func:`curved_rows`). Leading t-batches share the factor and are
             folded into the columns of one triangular solve.
+        overwrite_rhs: ``rhs`` is a temporary of the caller's: solve in its memory
+            where no gradient is needed (no `m' x q` output buffer to allocate
+            and fill; for a 1000 x 1000 solve 1-4 ms of page faults and copying).
 
     Returns:
-        `... x batch x m' x q`.
+        `... x batch x m' x q` (``rhs`` itself when solved in place).
     """
     upper = state.chol.mT  # B = U^T U in LAPACK's layout
     if rows is not None:
@@ -816,6 +821,14 @@ def whiten(state: LaplaceState, rhs: Tensor, rows: Tensor | None = None) -> Tens
         V = V.reshape(*upper.shape[:-1], *t_shape, q)  # batch x m' x t x q
         return V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x b x m' x q
     # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
+    if (
+        overwrite_rhs
+        and not (torch.is_grad_enabled() and (rhs.requires_grad or upper.requires_grad))
+        and rhs.is_contiguous()
+        and rhs.shape[:-2] == upper.shape[:-2]
+    ):
+        torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
+        return rhs
     return torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
 
 

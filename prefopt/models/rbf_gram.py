@@ -425,7 +425,7 @@ def fused_posterior_root(
         flat = flat.index_fill(0, rows, False).nonzero().squeeze(-1)
         C_f = _pair_cross_blocks(inputs, Xt, nugget, flat)
         mean = mean + (C_f.mT @ state.beta.index_select(-1, flat).unsqueeze(-1)).squeeze(-1)
-    return mean, whiten(state, rhs, rows)
+    return mean, whiten(state, rhs, rows, overwrite_rhs=True)
 
 
 def fused_pair_gram(

@@ -353,3 +353,25 @@ def test_a_batch_of_one_takes_the_single_problem_path_to_the_same_mode():
         # (batched and unbatched BLAS kernels round differently)
         assert torch.allclose(batched.beta[0], single.beta, rtol=0, atol=1e-12)
         assert torch.allclose(batched.chol[0], single.chol, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_whitening_in_the_right_hand_sides_memory_equals_the_plain_solve(batch):
+    M, lik, w = _padded_probit_problem(batch)
+    state = laplace.find_mode(M, lik, w)
+    gen = torch.Generator().manual_seed(3)
+    rhs = torch.randn(*batch, 40, 7, dtype=torch.float64, generator=gen)
+    plain = laplace.whiten(state, rhs)
+    assert not torch.equal(plain, rhs)  # the default leaves rhs alone
+    expected = torch.linalg.solve_triangular(state.chol, rhs, upper=False)
+    assert torch.allclose(plain, expected, rtol=1e-12, atol=1e-12)
+    work = rhs.clone()
+    inplace = laplace.whiten(state, work, overwrite_rhs=True)
+    assert inplace is work and torch.allclose(inplace, plain, rtol=1e-12, atol=1e-14)
+    # a right-hand side in the autograd graph is never overwritten
+    leaf = rhs.clone().requires_grad_(True)
+    graph = leaf * 1.0
+    out = laplace.whiten(state, graph, overwrite_rhs=True)
+    assert out is not graph and torch.allclose(out, plain, rtol=1e-12, atol=1e-14)
+    out.sum().backward()
+    assert leaf.grad is not None and torch.isfinite(leaf.grad).all()
