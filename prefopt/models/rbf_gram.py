@@ -52,6 +52,23 @@ __all__ = [
 ]
 
 
+def _left(Za: Tensor, log_row: Tensor | None) -> Tensor:
+    r""":math:`[z_a, \log c - \tfrac12|z_a|^2, 1]` (`batch x m x (d + 2)`)."""
+    na = -0.5 * (Za * Za).sum(-1, keepdim=True)  # batch x m x 1
+    if log_row is not None:
+        na = na + log_row.unsqueeze(-1)
+    return torch.cat([Za, na, torch.ones_like(na)], -1)
+
+
+def _right(Zb: Tensor) -> Tensor:
+    r""":math:`[z_b, 1, -\tfrac12|z_b|^2]` (`batch x q x (d + 2)`).
+
+    ``_left(Z_a) @ _right(Z_b).mT`` is the exponent of the kernel block.
+    """
+    nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
+    return torch.cat([Zb, torch.ones_like(nb), nb], -1)
+
+
 def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     r""":math:`c_k \exp(-\tfrac12 \|z_{a,k} - z_{b,l}\|^2)`: `... x m x q` blocks.
 
@@ -63,16 +80,69 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     is not clamped at 0: where :math:`z_a = z_b` its rounding error is
     :math:`O(|z|^2 \epsilon)` either way.
     """
-    na = -0.5 * (Za * Za).sum(-1, keepdim=True)  # batch x m x 1
-    if log_row is not None:
-        na = na + log_row.unsqueeze(-1)
-    nb = -0.5 * (Zb * Zb).sum(-1, keepdim=True)  # batch x q x 1
-    left = torch.cat([Za, na, torch.ones_like(na)], -1)
-    right = torch.cat([Zb, torch.ones_like(nb), nb], -1)
-    E = left @ right.transpose(-1, -2)
+    E = _left(Za, log_row) @ _right(Zb).transpose(-1, -2)
     if E.requires_grad:  # e.g. posterior at test points that need gradients
         return E.exp()
     return E.exp_()
+
+
+# elements of each cross block computed at a time (a slab of rows, 2 MB)
+_SLAB_ELEMENTS = 1 << 18
+
+
+def _slab_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -> Tensor:
+    """The block difference of :func:`_rbf_block_difference`, slab by slab (no autograd)."""
+    left_w, left_l = _left(Zw, log_row), _left(Zl, log_row)  # m x (d + 2)
+    right_t = _right(Zb).mT.contiguous()  # (d + 2) x q
+    m, q = left_w.shape[0], right_t.shape[1]
+    rows = max(1, min(m, _SLAB_ELEMENTS // max(q, 1)))
+    C = left_w.new_empty(m, q)
+    buf = left_w.new_empty(rows, q)
+    for i in range(0, m, rows):
+        j = min(i + rows, m)
+        out, other = C[i:j], buf[: j - i]
+        torch.mm(left_w[i:j], right_t, out=out).exp_()
+        torch.mm(left_l[i:j], right_t, out=other).exp_()
+        out.sub_(other)
+    return C
+
+
+class _BlockDifference(torch.autograd.Function):
+    """Slabs forward; backward recomputes the blocks (it saves only the inputs)."""
+
+    @staticmethod
+    def forward(ctx, Zw, Zl, Zb, log_row):  # type: ignore[override]
+        ctx.save_for_backward(Zw, Zl, Zb, log_row)
+        return _slab_difference(Zw, Zl, Zb, log_row)
+
+    @staticmethod
+    def backward(ctx, G):  # type: ignore[override]
+        Zw, Zl, Zb, log_row = saved = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        # the saved inputs themselves: with create_graph, the gradient stays
+        # connected to them (second derivatives)
+        with torch.enable_grad():
+            C = _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)
+            wanted = [t for t, n in zip(saved, need) if n]
+            grads = iter(torch.autograd.grad(C, wanted, G, create_graph=torch.is_grad_enabled()))
+        return tuple(next(grads) if n else None for n in need)
+
+
+def _rbf_block_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -> Tensor:
+    r"""``_rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)`` (`m x q`, or batched).
+
+    Unbatched, it is computed in slabs of rows, each slab's two blocks in a reused
+    buffer: the product, ``exp`` and difference of a slab run in cache, and no
+    `m x q` temporaries are allocated (the right-hand side of the posterior's
+    whitening 2-3x faster at m = q = 1000). Where gradients are needed (by default
+    for a model's hyperparameters) the backward pass recomputes the blocks.
+    """
+    if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1:
+        return _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)
+    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (Zw, Zl, Zb, log_row))
+    if needs_grad:
+        return _BlockDifference.apply(Zw, Zl, Zb, log_row)
+    return _slab_difference(Zw, Zl, Zb, log_row)
 
 
 def _scaled_pairs(
@@ -354,7 +424,7 @@ def _pair_cross_blocks(
         inv_scale = inv_scale.index_select(-1, rows)
     row = inv_scale if row_factor is None else inv_scale * row_factor  # batch x m'
     log_row = log_s + row.log()
-    C = _rbf_block(Zw, Zt, log_row) - _rbf_block(Zl, Zt, log_row)
+    C = _rbf_block_difference(Zw, Zl, Zt, log_row)
     if nugget > 0:
         Xq = Xt.unsqueeze(-3)  # batch' x 1 x q x d
         delta = (Xw.unsqueeze(-2) == Xq).all(-1).to(C) - (Xl.unsqueeze(-2) == Xq).all(-1).to(C)

@@ -153,3 +153,51 @@ def test_fused_evidence_backward_leaves_the_dual_covariance_intact():
     S = torch.diag(state.sqrt_lam)
     B = torch.eye(M.shape[-1], dtype=M.dtype) + S @ M @ S
     assert torch.allclose(state.dual_cov, S @ torch.linalg.inv(B) @ S, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("slab", [1 << 18, 7 * 11])  # one slab; slabs of 7 rows, a short last one
+def test_block_difference_in_slabs_equals_the_two_blocks(slab, monkeypatch):
+    from prefopt.models import rbf_gram
+
+    monkeypatch.setattr(rbf_gram, "_SLAB_ELEMENTS", slab)
+    gen = torch.Generator().manual_seed(4)
+    Zw, Zl, Zb = (0.7 * torch.randn(k, 3, generator=gen, dtype=torch.float64) for k in (45, 45, 11))
+    log_row = 0.1 * torch.randn(45, generator=gen, dtype=torch.float64)
+    plain = rbf_gram._rbf_block(Zw, Zb, log_row) - rbf_gram._rbf_block(Zl, Zb, log_row)
+    with torch.no_grad():
+        slabs = rbf_gram._rbf_block_difference(Zw, Zl, Zb, log_row)
+    assert torch.allclose(slabs, plain, rtol=1e-13, atol=1e-15)
+    # with gradients: the blocks recomputed in the backward pass, same gradients
+    leaves = [t.clone().requires_grad_(True) for t in (Zw, Zl, Zb, log_row)]
+    G = torch.randn(45, 11, generator=gen, dtype=torch.float64)
+    out = rbf_gram._rbf_block_difference(*leaves)
+    assert out.grad_fn is not None and torch.allclose(out, plain, rtol=1e-13, atol=1e-15)
+    grads = torch.autograd.grad(out, leaves, G)
+    ref = [t.clone().requires_grad_(True) for t in (Zw, Zl, Zb, log_row)]
+    expect = torch.autograd.grad(
+        rbf_gram._rbf_block(ref[0], ref[2], ref[3]) - rbf_gram._rbf_block(ref[1], ref[2], ref[3]),
+        ref,
+        G,
+    )
+    for g, e in zip(grads, expect):
+        assert torch.allclose(g, e, rtol=1e-12, atol=1e-14)
+    # only some inputs need gradients; second derivatives through the recomputation
+    Zb_only = Zb.clone().requires_grad_(True)
+    (g1,) = torch.autograd.grad(
+        (rbf_gram._rbf_block_difference(Zw, Zl, Zb_only, log_row) * G).sum(),
+        Zb_only,
+        create_graph=True,
+    )
+    Zb_ref = Zb.clone().requires_grad_(True)
+    (e1,) = torch.autograd.grad(
+        (
+            (rbf_gram._rbf_block(Zw, Zb_ref, log_row) - rbf_gram._rbf_block(Zl, Zb_ref, log_row))
+            * G
+        ).sum(),
+        Zb_ref,
+        create_graph=True,
+    )
+    assert torch.allclose(g1, e1, rtol=1e-12, atol=1e-14)
+    (h,) = torch.autograd.grad(g1.square().sum(), Zb_only)
+    (e,) = torch.autograd.grad(e1.square().sum(), Zb_ref)
+    assert torch.allclose(h, e, rtol=1e-10, atol=1e-12)
