@@ -206,6 +206,9 @@ class LaplaceState:
         dual_cov: `batch x m x m` :math:`S B^{-1} S`, filled in by the evidence's
             backward pass (which computes :math:`B^{-1}` anyway); it turns each
             chord step into two matrix-vector products.
+        restricted: ``(rows, U)``: the upper factor restricted to the comparisons
+            ``rows`` (:func:`curved_rows`), filled in by the first posterior that
+            leaves rows out (:func:`whiten`) and reused by the next ones.
     """
 
     beta: Tensor
@@ -216,6 +219,7 @@ class LaplaceState:
     converged: bool = True
     gram: Tensor | None = None
     dual_cov: Tensor | None = None
+    restricted: tuple[Tensor, Tensor] | None = None
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -789,6 +793,17 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
     return mean, whiten(state, sqrt_lam.unsqueeze(-1) * cross, rows, overwrite_rhs=True)
 
 
+def _restricted_upper(state: LaplaceState, rows: Tensor) -> Tensor:
+    """The upper factor on ``rows``, cached on ``state`` where no gradient flows."""
+    cached = state.restricted
+    if cached is not None and cached[0].shape == rows.shape and torch.equal(cached[0], rows):
+        return cached[1]
+    upper = state.chol.mT.index_select(-2, rows).index_select(-1, rows)
+    if not upper.requires_grad:  # (a detached mode: the model's cached state)
+        state.restricted = (rows, upper)
+    return upper
+
+
 def whiten(
     state: LaplaceState, rhs: Tensor, rows: Tensor | None = None, *, overwrite_rhs: bool = False
 ) -> Tensor:
@@ -809,7 +824,7 @@ def whiten(
     """
     upper = state.chol.mT  # B = U^T U in LAPACK's layout
     if rows is not None:
-        upper = upper.index_select(-2, rows).index_select(-1, rows)
+        upper = _restricted_upper(state, rows)
     extra = rhs.dim() - upper.dim()
     if extra > 0 and rhs.shape[extra:-2] == upper.shape[:-2]:
         # t-batches (e.g. EUBO's candidate pairs) share the factor: fold them into

@@ -167,3 +167,10 @@ def test_flat_comparisons_left_out_of_the_solve_change_nothing(batch):
     assert torch.allclose(post.mean.squeeze(-1), (C.mT @ state.beta.unsqueeze(-1)).squeeze(-1))
     assert (post.variance.squeeze(-1) - cov.diagonal(dim1=-2, dim2=-1)).abs().max() < 1e-9 * scale
     assert (post.distribution.covariance_matrix - cov).abs().max() < 1e-9 * scale
+    # the restricted factor is kept on the state: a second posterior reuses it
+    assert state.restricted is not None and state.restricted[1].shape[-1] == V.shape[-2]
+    kept = state.restricted[1]
+    with torch.no_grad():
+        again = model.posterior(Xt)
+    assert state.restricted[1] is kept
+    assert torch.equal(again.variance, post.variance) and torch.equal(again.mean, post.mean)
