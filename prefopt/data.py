@@ -21,7 +21,13 @@ from torch import Tensor
 
 from prefopt.exceptions import InputDataError, InputDataWarning
 
-__all__ = ["ComparisonKind", "PreferenceData", "validate_comparisons", "validate_points"]
+__all__ = [
+    "ComparisonKind",
+    "PreferenceData",
+    "equal_points",
+    "validate_comparisons",
+    "validate_points",
+]
 
 
 class ComparisonKind(IntEnum):
@@ -34,6 +40,30 @@ class ComparisonKind(IntEnum):
 
 
 NUM_KINDS = len(ComparisonKind)
+
+
+def equal_points(A: Tensor, B: Tensor) -> Tensor:
+    r"""Which points of ``A`` equal which points of ``B`` exactly (the nugget's :math:`\delta`).
+
+    Args:
+        A: `batch x n1 x d`; B: `batch' x n2 x d` (batch dims broadcast).
+
+    Returns:
+        `batch x n1 x n2` bool.
+
+    All coordinates are compared, but only for the pairs whose first coordinates
+    agree: one `n1 x n2` pass instead of ``d`` passes and an `n1 x n2 x d`
+    temporary, and nothing more where no first coordinates coincide (new test
+    points).
+    """
+    first = A[..., :, None, 0] == B[..., None, :, 0]  # batch x n1 x n2
+    if A.shape[-1] == 1 or not bool(first.any()):
+        return first
+    batch = first.shape[:-2]
+    idx = first.nonzero(as_tuple=True)  # (batch indices..., i, j) of the candidates
+    A_rows = A.expand(*batch, *A.shape[-2:])[idx[:-1]]  # candidates x d
+    B_rows = B.expand(*batch, *B.shape[-2:])[(*idx[:-2], idx[-1])]
+    return first.index_put_(idx, (A_rows == B_rows).all(-1))
 
 
 def validate_points(X: Tensor, name: str = "datapoints", *, min_points: int = 1) -> Tensor:

@@ -26,6 +26,8 @@ from linear_operator.operators import LinearOperator, TriangularLinearOperator
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
+from prefopt.data import equal_points
+
 __all__ = ["LaplacePosteriorCovariance"]
 
 
@@ -65,7 +67,7 @@ class LaplacePosteriorCovariance(LinearOperator):
         if self.nugget <= 0 or self.X is None:
             return None
         if self._nugget_cache is None:
-            same = (self.X.unsqueeze(-2) == self.X.unsqueeze(-3)).all(-1)  # batch x q x q
+            same = equal_points(self.X, self.X)  # batch x q x q
             self._nugget_cache = self.nugget * same.to(self.V)
         return self._nugget_cache
 

@@ -37,7 +37,12 @@ from gpytorch.models import GP
 from gpytorch.priors import GammaPrior
 from torch import Tensor
 
-from prefopt.data import check_weights_and_kinds, validate_comparisons, validate_points
+from prefopt.data import (
+    check_weights_and_kinds,
+    equal_points,
+    validate_comparisons,
+    validate_points,
+)
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
@@ -335,7 +340,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         """
         K = self.covar_module(X1, X2).to_dense()
         if self.nugget > 0:
-            same = (X1.unsqueeze(-2) == X2.unsqueeze(-3)).all(-1)  # batch x n1 x n2
+            same = equal_points(X1, X2)  # batch x n1 x n2
             K = K + self.nugget * same.to(K)
         return K
 

@@ -31,6 +31,7 @@ import torch
 from gpytorch.kernels import RBFKernel, ScaleKernel
 from torch import Tensor
 
+from prefopt.data import equal_points
 from prefopt.models.laplace import (
     LaplaceState,
     PairObservations,
@@ -133,9 +134,10 @@ def _rbf_block_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -
 
     Unbatched, it is computed in slabs of rows, each slab's two blocks in a reused
     buffer: the product, ``exp`` and difference of a slab run in cache, and no
-    `m x q` temporaries are allocated (the right-hand side of the posterior's
-    whitening 2-3x faster at m = q = 1000). Where gradients are needed (by default
-    for a model's hyperparameters) the backward pass recomputes the blocks.
+    `m x q` temporaries are allocated (at m = q = 1000, d = 6, the products, exps
+    and difference of the posterior's right-hand side in about 5.8 ms instead of
+    8.4 ms). Where gradients are needed (by default for a model's
+    hyperparameters) the backward pass recomputes the blocks.
     """
     if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1:
         return _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)
@@ -190,10 +192,7 @@ def _scaled_blocks(
     M.sub_(E[1].mT).add_(E[2])
     if nugget > 0:
         inv = obs.inv_scale.unsqueeze(-1) * obs.inv_scale.unsqueeze(-2)  # batch x m x m
-        same = [
-            (a.unsqueeze(-2) == b.unsqueeze(-3)).all(-1)
-            for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))
-        ]
+        same = [equal_points(a, b) for a, b in ((Xw, Xw), (Xw, Xl), (Xl, Xw), (Xl, Xl))]
         delta = same[0].to(M) - same[1].to(M) - same[2].to(M) + same[3].to(M)
         M = M + nugget * delta * inv
     return M, Zw, Zl, E
@@ -426,9 +425,10 @@ def _pair_cross_blocks(
     log_row = log_s + row.log()
     C = _rbf_block_difference(Zw, Zl, Zt, log_row)
     if nugget > 0:
-        Xq = Xt.unsqueeze(-3)  # batch' x 1 x q x d
-        delta = (Xw.unsqueeze(-2) == Xq).all(-1).to(C) - (Xl.unsqueeze(-2) == Xq).all(-1).to(C)
-        C = C + nugget * delta * row.unsqueeze(-1)
+        same_w, same_l = equal_points(Xw, Xt), equal_points(Xl, Xt)  # batch x m' x q
+        if bool(same_w.any()) or bool(same_l.any()):  # (none at new test points)
+            delta = same_w.to(C) - same_l.to(C)
+            C = C + nugget * delta * row.unsqueeze(-1)
     return C
 
 

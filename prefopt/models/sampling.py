@@ -33,6 +33,7 @@ import torch
 from botorch.models.model import Model
 from torch import Tensor
 
+from prefopt.data import equal_points
 from prefopt.exceptions import InputDataError
 from prefopt.models import laplace
 from prefopt.models.preference_gp import PreferenceGP
@@ -101,7 +102,7 @@ def _psd_cholesky(K: Tensor) -> Tensor:
 
 def locate(datapoints: Tensor, candidates: Tensor) -> Tensor:
     """Index of each datapoint in ``candidates`` (-1 if absent): `batch x n`."""
-    eq = (datapoints.unsqueeze(-2) == candidates.unsqueeze(-3)).all(-1)  # batch x n x N
+    eq = equal_points(datapoints, candidates)  # batch x n x N
     found = eq.any(-1)
     idx = eq.to(torch.int8).argmax(-1)
     return torch.where(found, idx, torch.full_like(idx, -1))

@@ -1,0 +1,31 @@
+from __future__ import annotations
+
+import pytest
+import torch
+
+from prefopt.data import equal_points
+
+
+def _dense(A, B):
+    return (A.unsqueeze(-2) == B.unsqueeze(-3)).all(-1)
+
+
+@pytest.mark.parametrize(
+    ("shape_a", "shape_b"),
+    [((30, 3), (20, 3)), ((2, 30, 3), (20, 3)), ((2, 1, 30, 3), (4, 20, 3)), ((30, 1), (20, 1))],
+)
+def test_equal_points_matches_the_comparison_of_all_coordinates(shape_a, shape_b):
+    gen = torch.Generator().manual_seed(0)
+    # coordinates on a coarse grid: many first coordinates agree, some whole points do
+    A = torch.randint(0, 3, shape_a, generator=gen).double() / 2
+    B = torch.randint(0, 3, shape_b, generator=gen).double() / 2
+    out = equal_points(A, B)
+    expected = _dense(A, B)
+    assert out.shape == expected.shape and out.dtype == torch.bool
+    assert torch.equal(out, expected)
+    assert expected.any() and not expected.all()  # the case is not trivial
+    # no first coordinate in common: all False
+    C = torch.rand(*shape_b, dtype=torch.float64, generator=gen) + 5.0
+    assert torch.equal(equal_points(A, C), _dense(A, C)) and not equal_points(A, C).any()
+    # a point set against itself: at least the diagonal
+    assert torch.equal(equal_points(A, A), _dense(A, A))
