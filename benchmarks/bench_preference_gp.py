@@ -24,7 +24,7 @@ competes for the GIL and slows a call made of many small operations by 10-20%,
 so the time is the minimum over up to ``--repeats`` - 1 further runs without it
 (a fresh model per fit), repeating only while a call's runs total less than
 ``--repeat-budget`` seconds; a call too slow to repeat (PairwiseGP's fits at
-2000 points, 6-10 minutes each, made of large LAPACK calls that the sampler
+2000 points, 3-10 minutes each, made of large LAPACK calls that the sampler
 does not slow) keeps the time of its sampled run. On a shared machine the
 time of a call of 50 ms varies by 30-50% from run to run, so the default takes
 the minimum of up to 9 runs (``--repeats 10``), for both models alike.
