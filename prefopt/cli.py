@@ -91,83 +91,107 @@ def demo_gp(
     console.print(run_gp_demo(out, seed=seed))
 
 
+# the study options and the studies they apply to (anything else is refused)
+_STUDY_OPTIONS: dict[str, tuple[str, ...]] = {
+    "trials": PREFERENCE_STUDIES,
+    "iterations": (*RL_STUDIES, "dps-bandit"),
+    "variant": ("cospar-2d", "linecospar-hartmann"),
+    "function": ("linecospar-hartmann",),
+    "coactive": ("linecospar-hartmann", "exo-polynomials"),
+    "redraws": ("linecospar-hartmann",),
+    "reference_numerics": ("cospar-2d",),
+    "credit": (*RL_STUDIES, "dps-bandit"),
+    "noise": (*RL_STUDIES, "dps-bandit"),
+    "method": RL_STUDIES,
+}
+
+
 @app.command()
 def study(
     name: str = typer.Argument(..., help=f"One of: {', '.join(ALL_STUDIES)}."),
     out: Path = typer.Option(None, help="Output folder (default prefopt-out/NAME)."),
     runs: int = typer.Option(None, help="Independent runs (default: the study's)."),
     trials: int = typer.Option(None, help="Trials per run (preference studies)."),
-    iterations: int = typer.Option(200, help="Iterations per run (RL and bandit studies)."),
+    iterations: int = typer.Option(
+        None, help="Iterations per run (RL and bandit studies; default 200)."
+    ),
     variant: str = typer.Option(
         None,
-        help="cospar-2d: n2_b0 ... n1_b1_coactive or 'all'; linecospar-hartmann: n1_b1 | n3_b0.",
+        help="cospar-2d: n2_b0 ... n1_b1_coactive (default) or 'all'; "
+        "linecospar-hartmann: n1_b1 (default) | n3_b0.",
     ),
-    function: str = typer.Option("h6", help="linecospar-hartmann: h3 | h6."),
+    function: str = typer.Option(None, help="linecospar-hartmann: h3 | h6 (default)."),
     coactive: bool = typer.Option(
-        True, help="With coactive feedback (linecospar-hartmann, exo-polynomials)."
+        None,
+        "--coactive/--no-coactive",
+        help="With coactive feedback (linecospar-hartmann, exo-polynomials; default on).",
     ),
     credit: str = typer.Option(
-        "blr", help="DPS credit model: blr | logistic | gpr | gp-preference."
+        None, help="DPS credit model: blr (default) | logistic | gpr | gp-preference."
     ),
     noise: str = typer.Option(
-        "logistic:1", help="Simulated noise: logistic:SLOPE | linear:SLOPE | deterministic."
+        None,
+        help="Simulated noise (RL, bandit): logistic:SLOPE (default logistic:1) | "
+        "linear:SLOPE | deterministic.",
     ),
     method: str = typer.Option(None, help="RL method: dps | epmc | psrl (default from NAME)."),
     seed: int = typer.Option(0, help="Seed of the whole study."),
     redraws: int = typer.Option(
-        0, help="linecospar-hartmann: Thompson redraws of repeated actions (POLAR: 50)."
+        None, help="linecospar-hartmann: Thompson redraws of repeated actions (POLAR: 50)."
     ),
     reference_numerics: bool = typer.Option(
-        False,
+        None,
+        "--reference-numerics",
         help="cospar-2d: reproduce the reference code's silent MAP failure (not a fix).",
     ),
 ) -> None:
-    """Run a named study; writes results.csv, a plot and summary.txt to the output folder."""
+    """Run a named study; writes results.csv, a plot and summary.txt to the output folder.
+
+    An option that the study does not use is refused (exit code 2), not ignored.
+    """
     _threads()
     from prefopt.exceptions import PrefoptError
 
+    given = dict(
+        trials=trials,
+        iterations=iterations,
+        variant=variant,
+        function=function,
+        coactive=coactive,
+        redraws=redraws,
+        reference_numerics=reference_numerics,
+        credit=credit,
+        noise=noise,
+        method=method,
+    )
     try:
-        _study(
-            name,
-            out,
-            runs,
-            trials,
-            iterations,
-            variant,
-            function,
-            coactive,
-            credit,
-            noise,
-            method,
-            seed,
-            redraws,
-            reference_numerics,
-        )
+        _study(name, out, runs, seed, {k: v for k, v in given.items() if v is not None})
     except PrefoptError as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from err
 
 
 def _study(
-    name: str,
-    out: Path | None,
-    runs: int | None,
-    trials: int | None,
-    iterations: int,
-    variant: str | None,
-    function: str,
-    coactive: bool,
-    credit: str,
-    noise: str,
-    method: str | None,
-    seed: int,
-    redraws: int = 0,
-    reference_numerics: bool = False,
+    name: str, out: Path | None, runs: int | None, seed: int, given: dict[str, object]
 ) -> None:
+    """Run study ``name`` with the options the user ``given`` (validated against it)."""
     from prefopt.exceptions import InputDataError
 
     if name not in ALL_STUDIES:
         raise InputDataError(f"unknown study {name!r}; expected one of {', '.join(ALL_STUDIES)}")
+    for key in given:
+        if name not in _STUDY_OPTIONS[key]:
+            flag = "--" + key.replace("_", "-")
+            raise InputDataError(
+                f"{flag} does not apply to study {name!r}; it applies to: "
+                f"{', '.join(_STUDY_OPTIONS[key])}"
+            )
+    if runs is not None and runs < 1:
+        raise InputDataError(f"--runs must be >= 1, got {runs}")
+    for key in ("trials", "iterations"):
+        value = given.get(key)
+        if isinstance(value, int) and value < 1:
+            raise InputDataError(f"--{key} must be >= 1, got {value}")
     out = out or Path("prefopt-out") / name
     options: dict[str, object] = {"seed": seed, "out": out}
     if runs is not None:
@@ -175,34 +199,36 @@ def _study(
     if name in PREFERENCE_STUDIES:
         from prefopt.experiments.studies import run_study
 
-        if trials is not None:
-            options["trials"] = trials
+        if "trials" in given:
+            options["trials"] = given["trials"]
         if name == "cospar-2d":
-            options["variant"] = variant or "n1_b1_coactive"
-            options["reference_numerics"] = reference_numerics
+            options["variant"] = given.get("variant", "n1_b1_coactive")
+            options["reference_numerics"] = bool(given.get("reference_numerics", False))
         if name == "linecospar-hartmann":
             options.update(
-                function=function,
-                variant=variant or "n1_b1",
-                coactive=coactive,
-                max_redraws=redraws,
+                function=given.get("function", "h6"),
+                variant=given.get("variant", "n1_b1"),
+                coactive=given.get("coactive", True),
+                max_redraws=given.get("redraws", 0),
             )
         if name == "exo-polynomials":
-            options["coactive"] = coactive
+            options["coactive"] = given.get("coactive", True)
         with _progress(name) as update:
             result = run_study(name, progress=update, **options)
         console.print(result.summary)
-    elif name == "dps-bandit":
+        console.print(f"[green]wrote {out}")
+        return
+    common = dict(
+        credit=given.get("credit", "blr"),
+        noise=given.get("noise", "logistic:1"),
+        iterations=given.get("iterations", 200),
+        out_dir=out,
+        seed=seed,
+    )
+    if name == "dps-bandit":
         from prefopt.rl.bandit_study import run_bandit_study
 
-        res = run_bandit_study(
-            credit=credit,
-            noise=noise,
-            runs=runs or 100,
-            iterations=iterations,
-            out_dir=out,
-            seed=seed,
-        )
+        res = run_bandit_study(runs=runs or 100, **common)  # type: ignore[arg-type]
         console.print(getattr(res, "summary", res))
     else:
         from prefopt.rl.study import STUDIES, run_rl_study
@@ -210,13 +236,9 @@ def _study(
         spec = STUDIES[name]
         run_rl_study(
             env=spec["env"],
-            credit=credit,
-            noise=noise,
             runs=runs or 20,
-            iterations=iterations,
-            out_dir=out,
-            seed=seed,
-            method=method or spec["method"],
+            method=given.get("method", spec["method"]),  # type: ignore[arg-type]
+            **common,  # type: ignore[arg-type]
         )
         summary = out / "summary.txt"
         if summary.exists():

@@ -110,9 +110,11 @@ class DiscreteEUBO(QueryStrategy):
 
         Args:
             model: A one-output preference model.
-            chunk_size: Pairs evaluated per EUBO call.
+            chunk_size: Pairs evaluated per EUBO call (an int >= 1).
         """
         super().__init__(model)
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            raise InputDataError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
         self.chunk_size = chunk_size
 
     def __call__(
@@ -191,12 +193,17 @@ class ContinuousQEUBO(QueryStrategy):
         seed = int(prandom.randint(0, 2**31 - 1, (2,), generator)[0])
         sampler = SobolQMCNormalSampler(torch.Size([self.mc_samples]), seed=seed)
         acqf = qExpectedUtilityOfBestOption(pref_model=self.model, sampler=sampler)
-        points, _ = optimize_acqf(
-            acqf,
-            bounds=self.bounds,
-            q=2,
-            num_restarts=self.num_restarts,
-            raw_samples=self.raw_samples,
-            options={"seed": seed + 1},
-        )
+        # parts of optimize_acqf draw from torch's global RNG: run it on a forked,
+        # seeded copy, so the caller's global state is untouched and the result
+        # depends on ``generator`` only
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed + 2)
+            points, _ = optimize_acqf(
+                acqf,
+                bounds=self.bounds,
+                q=2,
+                num_restarts=self.num_restarts,
+                raw_samples=self.raw_samples,
+                options={"seed": seed + 1},
+            )
         return _pair_query(points.detach(), None)

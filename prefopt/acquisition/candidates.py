@@ -35,6 +35,31 @@ def check_bounds(bounds: Tensor, dim: int | None = None) -> Tensor:
     return bounds.to(torch.float64)
 
 
+def check_step(step: float | Tensor, dim: int) -> Tensor:
+    """Validate a per-dimension line step: a scalar or `d` values, finite and positive."""
+    t = torch.as_tensor(step, dtype=torch.float64)
+    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, dim)):
+        raise InputDataError(f"step must be a scalar or `{dim}` values, got shape {tuple(t.shape)}")
+    t = t.expand(dim).clone()
+    if not (torch.isfinite(t).all() and (t > 0).all()):
+        raise InputDataError(f"step must be positive and finite in every dimension, got {step}")
+    return t
+
+
+def check_in_box(X: Tensor, bounds: Tensor, name: str) -> None:
+    """Raise unless the `... x d` points are finite and inside the box (to 1e-9 of its span)."""
+    if X.numel() == 0:
+        return
+    if not torch.isfinite(X).all():
+        raise InputDataError(f"{name} must be finite (got NaN or inf)")
+    tol = 1e-9 * (bounds[1] - bounds[0])
+    outside = (bounds[0] - tol > X) | (bounds[1] + tol < X)
+    if bool(outside.any()):
+        raise InputDataError(
+            f"{name} must lie inside the box bounds; {int(outside.any(-1).sum())} point(s) do not"
+        )
+
+
 def grid_candidates(bounds: Tensor, num_per_dim: int | list[int]) -> Tensor:
     """A full grid over the box: `prod(num_per_dim) x d`, last dimension fastest.
 
@@ -85,9 +110,8 @@ def random_line_candidates(
         The anchor is row ``L // 2``.
     """
     bounds = check_bounds(bounds, anchor.shape[-1])
-    step = torch.as_tensor(step, dtype=torch.float64).expand(anchor.shape[-1])
-    if not (torch.isfinite(step).all() and (step > 0).all()):
-        raise InputDataError("step must be positive and finite in every dimension")
+    step = check_step(step, anchor.shape[-1])
+    check_in_box(anchor, bounds, "anchor")
     batch, d = anchor.shape[:-1], anchor.shape[-1]
     if coordinate_aligned:
         axis = prandom.randint(0, d, batch, generator)

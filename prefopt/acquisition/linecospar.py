@@ -35,7 +35,13 @@ from torch import Tensor
 
 from prefopt import random as prandom
 from prefopt.acquisition.base import Query, QueryStrategy
-from prefopt.acquisition.candidates import check_bounds, random_line_candidates, snap_to_grid
+from prefopt.acquisition.candidates import (
+    check_bounds,
+    check_in_box,
+    check_step,
+    random_line_candidates,
+    snap_to_grid,
+)
 from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
 from prefopt.data import validate_points
 from prefopt.exceptions import InputDataError
@@ -152,9 +158,7 @@ class LineCoSpar(QueryStrategy):
         super().__init__(model)
         self.bounds = check_bounds(bounds)
         d = self.bounds.shape[-1]
-        self.step = torch.as_tensor(step, dtype=torch.float64).expand(d).clone()
-        if not (torch.isfinite(self.step).all() and (self.step > 0).all()):
-            raise InputDataError(f"step must be positive in every dimension, got {step}")
+        self.step = check_step(step, d)
         self._cospar = CoSpar(model, num_samples=num_samples, buffer_size=buffer_size)
         if not (isinstance(max_redraws, int) and max_redraws >= 0):
             raise InputDataError(f"max_redraws must be an int >= 0, got {max_redraws!r}")
@@ -229,6 +233,14 @@ class LineCoSpar(QueryStrategy):
             )
         if visited.shape[-2] > 0:
             validate_points(visited, "visited")
+            valid = (
+                visited
+                if visited_mask is None
+                else visited[visited_mask.expand(*visited.shape[:-1])]
+            )
+            check_in_box(valid, self.bounds, "visited actions")
+        if buffer is not None:
+            self._cospar.check_buffer(buffer, d)
         batch = self.model.batch_shape
         x_best = self.incumbent(visited, visited_mask, generator=generator)
         line, line_mask, _ = random_line_candidates(

@@ -147,12 +147,21 @@ class CoSpar(QueryStrategy):
     @staticmethod
     def check_schedule(num_samples: object, buffer_size: object) -> None:
         """Validate ``n >= 1`` and ``b >= 0`` (and that some question is asked)."""
-        if not isinstance(num_samples, int) or num_samples < 1:
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise InputDataError(f"num_samples (n) must be an int >= 1, got {num_samples!r}")
-        if not isinstance(buffer_size, int) or buffer_size < 0:
+        if isinstance(buffer_size, bool) or not isinstance(buffer_size, int) or buffer_size < 0:
             raise InputDataError(f"buffer_size (b) must be an int >= 0, got {buffer_size!r}")
         if num_samples == 1 and buffer_size == 0:
             raise InputDataError("n = 1 with b = 0 asks no question: use b >= 1 or n >= 2")
+
+    @staticmethod
+    def check_buffer(buffer: Tensor, dim: int) -> None:
+        """Validate the recently executed actions: a finite `batch x b' x d` tensor."""
+        if not isinstance(buffer, Tensor) or buffer.dim() < 2 or buffer.shape[-1] != dim:
+            shape = tuple(buffer.shape) if isinstance(buffer, Tensor) else type(buffer).__name__
+            raise InputDataError(f"buffer must be `batch x b x {dim}`, got {shape}")
+        if not torch.isfinite(buffer).all():
+            raise InputDataError("buffer must be finite (got NaN or inf)")
 
     @classmethod
     def self_sparring(cls, model: Model, num_samples: int = 2, **kwargs: object) -> CoSpar:
@@ -175,10 +184,8 @@ class CoSpar(QueryStrategy):
     ) -> Query:
         """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
         candidates = check_candidates(candidates, self.model)
-        if buffer is not None and buffer.shape[-1] != candidates.shape[-1]:
-            raise InputDataError(
-                f"buffer must be `batch x b x {candidates.shape[-1]}`, got {tuple(buffer.shape)}"
-            )
+        if buffer is not None:
+            self.check_buffer(buffer, candidates.shape[-1])
         samples = joint_samples(
             self.model,
             candidates,

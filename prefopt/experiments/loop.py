@@ -294,8 +294,7 @@ class _LoopBase:
             buf_idx = self.buffer_indices()  # R x b'
             items_idx = torch.cat([new_idx, buf_idx], dim=1)  # R x (n + b')
             values = self.values(items_idx)
-            pairs = query.pairs[..., : self.num_pairs(buf_idx.shape[1]), :]
-            mask = query.pair_mask[..., : pairs.shape[-2]]
+            pairs, mask = self.asked_pairs(query, buf_idx.shape[1])
             ans = self.user.compare_values(values, pairs, generator=generator)  # type: ignore[attr-defined]
             comps = items_idx.gather(1, ans.comparisons.reshape(self.R, -1)).view(self.R, -1, 2)
             self.data.add(comps, ans.weights * mask, ComparisonKind.PREFERENCE)
@@ -325,9 +324,21 @@ class _LoopBase:
             out["x"], out["v"], out["vn"], out["iv"], out["ivn"], out["np"], out["ns"], model, extra
         )
 
-    def num_pairs(self, num_buffer: int) -> int:
-        n = self.n
-        return n * (n - 1) // 2 + n * min(num_buffer, self.b)
+    def asked_pairs(self, query: Query, num_buffer: int) -> tuple[Tensor, Tensor]:
+        """The query's pairs (`R x p x 2`) and mask (`R x p`) over ``[new..., buffered...]``.
+
+        The strategy pads a buffer of ``b' < b`` actions (the first iterations) on
+        the left to ``b`` masked slots; the loop's items have no padding, so the
+        pairs that involve a padding slot are dropped and the later buffer slots
+        renumbered (the same for every run, which all have ``b'`` buffered actions).
+        """
+        pad = self.b - num_buffer
+        if pad <= 0:
+            return query.pairs, query.pair_mask
+        pattern = query.pairs.reshape(-1, *query.pairs.shape[-2:])[0]  # p x 2, shared
+        keep = ((pattern < self.n) | (pattern >= self.n + pad)).all(-1)
+        pattern = torch.where(pattern >= self.n + pad, pattern - pad, pattern)[keep]
+        return pattern.expand(self.R, -1, 2), query.pair_mask[..., keep]
 
     def buffer_indices(self) -> Tensor:
         if self.b == 0 or not self.history_idx:

@@ -348,6 +348,9 @@ def exo_polynomials(
     the range. Values are normalized by each polynomial's exact min and max.
     """
     gen = torch.Generator().manual_seed(seed)
+    # the loop's stream is seeded first, so that run r (its polynomial and its
+    # answers) is the same whatever the number of runs
+    loop_gen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
     polys = sample_exo_polynomials(runs, generator=gen)
     lo = torch.tensor(EXO_LOWER, dtype=torch.float64)
     hi = torch.tensor(EXO_UPPER, dtype=torch.float64)
@@ -375,7 +378,7 @@ def exo_polynomials(
         num_samples=1,
         buffer_size=1,
         runs=runs,
-        generator=gen,
+        generator=loop_gen,
         progress=progress,
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
@@ -398,4 +401,10 @@ def run_study(name: str, **options: object) -> StudyResult:
     """Run a named study (see :data:`STUDIES`) with its options."""
     if name not in STUDIES:
         raise InputDataError(f"unknown study {name!r}; expected one of {sorted(STUDIES)}")
+    for key in ("runs", "trials"):
+        value = options.get(key)
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, int) or value < 1
+        ):
+            raise InputDataError(f"{key} must be an int >= 1, got {value!r}")
     return STUDIES[name](**options)

@@ -1,9 +1,11 @@
 from __future__ import annotations
 
+import pytest
 import torch
 from botorch.acquisition.preference import AnalyticExpectedUtilityOfBestOption
 
 from prefopt.acquisition import ContinuousQEUBO, DiscreteEUBO, RandomQuery
+from prefopt.exceptions import InputDataError
 from prefopt.models import PreferenceGP
 
 DT = torch.float64
@@ -40,3 +42,20 @@ def test_continuous_qeubo_returns_two_points_in_the_box():
         generator=torch.Generator().manual_seed(0)
     )
     assert q.points.shape == (2, 2) and ((q.points >= 0) & (q.points <= 1)).all()
+
+
+def test_continuous_qeubo_leaves_the_global_rng_alone_and_follows_the_generator():
+    bounds = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=DT)
+    strategy = ContinuousQEUBO(_model(), bounds, num_restarts=2, raw_samples=16, mc_samples=16)
+    torch.manual_seed(123)
+    before = torch.random.get_rng_state()
+    first = strategy(generator=torch.Generator().manual_seed(5)).points
+    assert torch.equal(torch.random.get_rng_state(), before)
+    torch.manual_seed(999)  # another global state: the same answer
+    assert torch.equal(strategy(generator=torch.Generator().manual_seed(5)).points, first)
+
+
+@pytest.mark.parametrize("chunk_size", [0, -3, 2.5, True])
+def test_discrete_eubo_refuses_a_bad_chunk_size(chunk_size):
+    with pytest.raises(InputDataError, match="chunk_size"):
+        DiscreteEUBO(_model(), chunk_size=chunk_size)

@@ -77,6 +77,36 @@ def test_bad_input():
         LineCoSpar(model, torch.tensor([[1.0] * 4, [0.0] * 4], dtype=DT), 0.1)
     with pytest.raises(InputDataError, match="x 4"):
         LineCoSpar(model, BOX, 0.1)(torch.rand(3, 5, dtype=DT))
+    with pytest.raises(InputDataError, match="step must be a scalar or `4` values"):
+        LineCoSpar(model, BOX, torch.tensor([0.1, 0.1, 0.1], dtype=DT))
+    with pytest.raises(InputDataError, match="buffer must be `batch x b x 4`"):
+        LineCoSpar(model, BOX, 0.1)(torch.rand(3, 4, dtype=DT), buffer=torch.rand(1, 1, 3))
+    with pytest.raises(InputDataError, match="buffer must be finite"):
+        LineCoSpar(model, BOX, 0.1)(
+            torch.rand(3, 4, dtype=DT), buffer=torch.full((1, 4), float("nan"), dtype=DT)
+        )
+    outside = torch.rand(3, 4, dtype=DT)
+    outside[1, 2] = 1.5
+    with pytest.raises(InputDataError, match="inside the box"):
+        LineCoSpar(model, BOX, 0.1)(outside)
+    # a padding row outside the box is ignored
+    mask = torch.tensor([True, False, True])
+    q = LineCoSpar(model, BOX, 0.1)(outside, visited_mask=mask, buffer=outside[:1])
+    assert ((q.points >= 0) & (q.points <= 1)).all()
+
+
+@pytest.mark.parametrize(
+    ("anchor", "step", "match"),
+    [
+        (torch.full((2, 4), float("nan"), dtype=DT), 0.1, "anchor must be finite"),
+        (torch.full((2, 4), 2.0, dtype=DT), 0.1, "inside the box"),
+        (torch.rand(2, 4, dtype=DT), torch.ones(2, 4, dtype=DT), "scalar or `4` values"),
+        (torch.rand(2, 4, dtype=DT), -0.1, "positive"),
+    ],
+)
+def test_bad_line_input(anchor, step, match):
+    with pytest.raises(InputDataError, match=match):
+        random_line_candidates(anchor, BOX, step)
 
 
 def test_redraws_skip_repeated_actions_on_handmade_samples():

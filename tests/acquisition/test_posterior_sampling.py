@@ -111,7 +111,9 @@ def test_dps_works_with_the_gp_and_linear_models():
     assert q.points.shape == (2, 3)
 
 
-@pytest.mark.parametrize(("n", "b"), [(0, 1), (-1, 0), (2, -1), (1, 0), (1.5, 1)])
+@pytest.mark.parametrize(
+    ("n", "b"), [(0, 1), (-1, 0), (2, -1), (1, 0), (1.5, 1), (True, 1), (2, False)]
+)
 def test_bad_n_and_b(n, b):
     with pytest.raises(InputDataError):
         CoSpar(_model(), num_samples=n, buffer_size=b)
@@ -125,6 +127,11 @@ def test_bad_candidates():
         strategy(torch.rand(5, 3, dtype=DT))
     with pytest.raises(InputDataError, match="NaN"):
         strategy(torch.full((5, 2), float("nan"), dtype=DT))
+    buffered = CoSpar(_model(), 1, 1)
+    with pytest.raises(InputDataError, match="buffer must be finite"):
+        buffered(GRID, buffer=torch.full((1, 2), float("nan"), dtype=DT))
+    with pytest.raises(InputDataError, match="buffer must be `batch x b x 2`"):
+        buffered(GRID, buffer=torch.rand(1, 3, dtype=DT))
 
 
 def test_precomputed_candidate_rows_give_the_same_means_and_samples():

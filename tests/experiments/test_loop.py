@@ -1,8 +1,11 @@
 from __future__ import annotations
 
+from collections import Counter
+
 import pytest
 import torch
 
+from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.models.presets import COSPAR_2D, LINECOSPAR
@@ -79,6 +82,46 @@ def test_box_batch_equals_loop_of_single_runs():
             generator=[torch.Generator().manual_seed(SEEDS[r])],
         )
         assert torch.allclose(single.points[0], batched.points[r], atol=1e-12)
+
+
+def _expected_pairs(executed, n, b):
+    """Per iteration, the pairs CoSpar asks (new x new, new x last b executed), distinct items."""
+    out, history = [], []
+    for it in range(len(executed) // n):
+        new = executed[it * n : (it + 1) * n]
+        buf = history[-b:] if b else []
+        pairs = [(new[i], new[j]) for i in range(n) for j in range(i + 1, n)]
+        pairs += [(x, y) for x in new for y in buf]
+        out.append(Counter(frozenset(p) for p in pairs if p[0] != p[1]))
+        history += new
+    return out
+
+
+@pytest.mark.parametrize("n, b", [(1, 2), (1, 3), (2, 3), (2, 4), (3, 2)])
+@pytest.mark.parametrize("domain", ["grid", "box"])
+def test_buffer_larger_than_history_asks_the_right_pairs(domain, n, b):
+    # while fewer than b actions were executed the strategy pads the buffer; each
+    # new action must still meet every executed action of the buffer so far
+    kw = dict(num_trials=4 * n, num_samples=n, buffer_size=b)
+    gen = torch.Generator().manual_seed(1)
+    if domain == "grid":
+        h = run_preference_loop(_grid([0, 1]), COSPAR_2D, USER, generator=gen, **kw)
+    else:
+        h = run_preference_loop(_box(2), LINECOSPAR, USER, runs=2, generator=gen, **kw)
+    coords, comps = h.model.datapoints, h.model.comparisons
+    for r in range(2):
+        expected = _expected_pairs([tuple(x.tolist()) for x in h.points[r]], n, b)
+        asked = [
+            frozenset(tuple(coords[r, i].tolist()) for i in c)
+            for c, w, k in zip(comps[r], h.model.weights[r], h.model.kinds[r])
+            if w > 0 and k == ComparisonKind.PREFERENCE
+        ]
+        sizes = [sum(e.values()) for e in expected]
+        assert len(asked) == sum(sizes)
+        chunks = torch.tensor([0, *sizes]).cumsum(0).tolist()
+        for it, e in enumerate(expected):
+            assert Counter(asked[chunks[it] : chunks[it + 1]]) == e
+        assert h.num_preferences[r, n - 1 :: n].tolist() == chunks[1:]
 
 
 def test_history_bookkeeping_and_tidy_frame():

@@ -36,6 +36,9 @@ def test_cospar_summary_has_the_reference_numbers(tmp_path):
         ("nope", {}, "unknown study"),
         ("cospar-2d", {"variant": "n9_b9"}, "unknown cospar-2d variant"),
         ("cospar-2d", {"runs": 101}, "runs"),
+        ("compass-gait", {"runs": -1}, "runs"),
+        ("exo-polynomials", {"runs": 0}, "runs"),
+        ("linecospar-hartmann", {"trials": 0}, "trials"),
         ("linecospar-hartmann", {"function": "h4"}, "h3"),
         ("linecospar-hartmann", {"variant": "n2_b2"}, "variant"),
     ],
@@ -67,3 +70,19 @@ def test_linecospar_redraws_avoid_repeating_the_last_action():
     step = xs.groupby("run")[["x0", "x1", "x2"]].diff().dropna()  # first trials have no step
     assert len(step) == 3 * 14
     assert bool((step.abs().sum(axis=1) > 0).all())  # no action repeats the one before
+
+
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [
+        ("cospar-2d", {"variant": "n1_b1_coactive", "trials": 6}),
+        ("compass-gait", {"trials": 6}),
+        ("linecospar-hartmann", {"function": "h3", "variant": "n1_b1", "trials": 6}),
+        ("exo-polynomials", {"trials": 6}),
+    ],
+)
+def test_a_run_does_not_depend_on_the_number_of_runs(name, options):
+    one = run_study(name, runs=1, **options).frame
+    three = run_study(name, runs=3, **options).frame
+    first = three[three["run"] == 0].reset_index(drop=True)
+    pd.testing.assert_frame_equal(one.reset_index(drop=True), first)
