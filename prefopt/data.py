@@ -175,6 +175,11 @@ class PreferenceData:
             self.weights = torch.ones(m, dtype=X.dtype, device=X.device)
         if self.kinds is None:
             self.kinds = torch.zeros(m, dtype=torch.long, device=X.device)
+        if not isinstance(self.comparisons, Tensor) or self.comparisons.dim() != 2:
+            got = getattr(self.comparisons, "shape", type(self.comparisons).__name__)
+            raise InputDataError(f"comparisons must be `m x 2`, got {tuple(got)}")
+        self.weights = per_comparison(self.weights, (m,), "weights").to(X).contiguous()
+        self.kinds = per_comparison(self.kinds, (m,), "kinds").long().contiguous()
         self.comparisons = validate_comparisons(self.comparisons, X.shape[0], self.weights)
         if self.comparisons.dim() != 2:
             raise InputDataError(
@@ -219,6 +224,9 @@ class PreferenceData:
                 f"new_points must be `k x {self.datapoints.shape[-1]}`, got "
                 f"{tuple(new_points.shape)}"
             )
+        if not isinstance(new_comparisons, Tensor) or new_comparisons.dim() != 2:
+            got = getattr(new_comparisons, "shape", type(new_comparisons).__name__)
+            raise InputDataError(f"new_comparisons must be `p x 2`, got {tuple(got)}")
         p = new_comparisons.shape[0]
         if isinstance(kinds, ComparisonKind | int):
             kinds = torch.full((p,), int(kinds), dtype=torch.long)
@@ -226,7 +234,9 @@ class PreferenceData:
         assert self.weights is not None and self.kinds is not None
         return PreferenceData(
             datapoints=X,
-            comparisons=torch.cat([self.comparisons, new_comparisons.long()], dim=0),
+            comparisons=torch.cat(
+                [self.comparisons, validate_comparisons(new_comparisons, len(X), None)], dim=0
+            ),
             weights=torch.cat(
                 [self.weights, torch.ones(p).to(self.weights) if weights is None else weights]
             ),
@@ -239,6 +249,43 @@ class PreferenceData:
         """Index of the first datapoint equal to ``x`` (within ``atol``), or None."""
         hit = ((self.datapoints - x).abs() <= atol).all(dim=-1).nonzero()
         return int(hit[0]) if hit.numel() else None
+
+
+def check_new_observations(X: Tensor, Y: Tensor, dim: int) -> None:
+    """Validate ``condition_on_observations`` input: `... x q x d` points, `... x m x 2` indices.
+
+    Raises:
+        InputDataError: On points of another dimension or not finite, or indices of
+            ``Y`` outside ``[0, q)`` (they index the new points only).
+    """
+    validate_points(X, "X", min_points=0)
+    if X.shape[-1] != dim:
+        raise InputDataError(f"X must be `... x q x {dim}`, got shape {tuple(X.shape)}")
+    q = X.shape[-2]
+    if Y.numel() and (int(Y.min()) < 0 or int(Y.max()) >= q):
+        raise InputDataError(
+            f"Y must index the {q} new points of X, in [0, {q}); got indices in "
+            f"[{int(Y.min())}, {int(Y.max())}]"
+        )
+
+
+def per_comparison(t: Tensor, shape: torch.Size | tuple[int, ...], name: str) -> Tensor:
+    """``t`` (weights or kinds) expanded to `batch_shape x m`, or a clear error.
+
+    Kinds must be integers (a float kind would be truncated), weights numbers
+    (not bool); either may broadcast (e.g. one value for all comparisons).
+    """
+    if not isinstance(t, Tensor) or t.dtype == torch.bool:
+        got = t.dtype if isinstance(t, Tensor) else type(t).__name__
+        raise InputDataError(f"{name} must be a numeric tensor of shape {tuple(shape)}, got {got}")
+    if name == "kinds" and t.is_floating_point():
+        raise InputDataError(f"kinds must be integer ComparisonKind values (long), got {t.dtype}")
+    try:
+        return t.expand(*shape)
+    except RuntimeError:
+        raise InputDataError(
+            f"{name} must have shape {tuple(shape)} (one per comparison), got {tuple(t.shape)}"
+        ) from None
 
 
 def check_weights_and_kinds(weights: Tensor, kinds: Tensor, shape: torch.Size) -> None:

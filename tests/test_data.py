@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from prefopt.data import equal_points
+from prefopt.exceptions import InputDataError
 
 
 def _dense(A, B):
@@ -29,3 +30,22 @@ def test_equal_points_matches_the_comparison_of_all_coordinates(shape_a, shape_b
     assert torch.equal(equal_points(A, C), _dense(A, C)) and not equal_points(A, C).any()
     # a point set against itself: at least the diagonal
     assert torch.equal(equal_points(A, A), _dense(A, A))
+
+
+def test_preference_data_refuses_bad_weights_kinds_and_appended_comparisons():
+    from prefopt.data import PreferenceData
+
+    X = torch.rand(4, 2, dtype=torch.float64)
+    with pytest.raises(InputDataError, match="integer"):
+        PreferenceData(X, torch.tensor([[0, 1]]), kinds=torch.tensor([0.5]))
+    with pytest.raises(InputDataError, match=r"weights must have shape \(2,\)"):
+        PreferenceData(
+            X, torch.tensor([[0, 1], [2, 3]]), weights=torch.ones(3, dtype=torch.float64)
+        )
+    data = PreferenceData(X, torch.tensor([[0, 1]]))
+    with pytest.raises(InputDataError, match="long"):  # not truncated to [4, 0]
+        data.append(torch.rand(1, 2, dtype=torch.float64), torch.tensor([[4.7, 0.2]]))
+    assert (
+        data.append(torch.rand(1, 2, dtype=torch.float64), torch.tensor([[4, 0]])).num_comparisons
+        == 2
+    )

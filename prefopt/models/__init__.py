@@ -5,6 +5,7 @@ r"""Utility models with posteriors, as BoTorch models.
 - Bayesian linear utilities (DPS credit assignment): :class:`BayesianLinearRegressionUtility`,
   :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
 - Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood`.
+- :class:`KroneckerDeltaKernel`: the lengthscale-0 kernel of the DPS presets.
 - :mod:`prefopt.models.laplace`: the pure batched Laplace kernels.
 - :mod:`prefopt.models.rbf_gram`: the fused pair Gram / cross-covariance of the
   default ``ScaleKernel(RBFKernel)`` with analytic hyperparameter gradients.
@@ -14,6 +15,7 @@ r"""Utility models with posteriors, as BoTorch models.
 
 from __future__ import annotations
 
+from prefopt.models.kernels import KroneckerDeltaKernel
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
     LogisticLikelihood,
@@ -40,6 +42,7 @@ __all__ = [
     "BayesianLogisticUtility",
     "ComparisonLikelihood",
     "GPRegressionCreditUtility",
+    "KroneckerDeltaKernel",
     "LaplaceMarginalLogLikelihood",
     "LinearPosterior",
     "LogisticLikelihood",

@@ -969,6 +969,8 @@ def evidence_gradient(
     Returns:
         `batch x m x m`.
     """
+    if chol.shape[-1] == 0:  # no comparisons: the evidence is 0 for any M
+        return chol.new_zeros(chol.shape)
     B_inv = chol_inverse(chol)  # batch x m x m
     curv, d_curv = likelihood.curvature_terms(z)
     active = (weights > 0) & (s > 0)

@@ -39,7 +39,13 @@ from gpytorch.distributions import MultivariateNormal
 from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
-from prefopt.data import check_weights_and_kinds, validate_comparisons, validate_points
+from prefopt.data import (
+    check_new_observations,
+    check_weights_and_kinds,
+    per_comparison,
+    validate_comparisons,
+    validate_points,
+)
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
 from prefopt.models.linear import (
@@ -118,6 +124,8 @@ class BayesianLinearUtility(Model, FantasizeMixin):
             kinds = torch.zeros(shape, dtype=torch.long, device=X.device)
         if not isinstance(weights, Tensor) or not weights.is_floating_point():
             raise InputDataError("weights must be a floating tensor, one per comparison")
+        if isinstance(kinds, Tensor) and kinds.is_floating_point():
+            raise InputDataError(f"kinds must be integer ComparisonKind values, got {kinds.dtype}")
         if comparisons.dim() < 2 or comparisons.shape[-1] != 2:
             validate_comparisons(comparisons, X.shape[-2])  # raises the shape error
         check_weights_and_kinds(weights, kinds, comparisons.shape[:-1])
@@ -208,7 +216,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         """
         if output_indices is not None and list(output_indices) != [0]:
             raise UnsupportedError(f"one output only; got output_indices={output_indices}")
-        Phi = self.features(X)  # batch x q x p
+        Phi = self.features(validate_points(X, "X"))  # batch x q x p
         mean = (Phi @ self.weight_mean.unsqueeze(-1)).squeeze(-1)  # batch x q
         root = Phi @ self.weight_scale_tril  # batch x q x p
         mean = mean.expand(root.shape[:-1])
@@ -250,6 +258,8 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         Args:
             X: `batch_shape x n' x d` new points.
             Y: `batch_shape' x m' x 2` long comparisons indexing ``X``.
+            weights, kinds: Optional `m'` (broadcastable) weights and kinds of the
+                new comparisons (default 1 and preference).
 
         Returns:
             A new model of the same class and hyperparameters.
@@ -257,13 +267,14 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         Raises:
             UnsupportedError: If ``Y`` is real-valued or not `... x 2`.
         """
-        if Y.is_floating_point() or Y.dim() < 2 or Y.shape[-1] != 2:
+        if Y.is_floating_point() or Y.dtype == torch.bool or Y.dim() < 2 or Y.shape[-1] != 2:
             raise UnsupportedError(
                 f"{type(self).__name__}.condition_on_observations expects "
                 f"`... x m x 2` long comparison indices, got {Y.dtype} of shape "
                 f"{tuple(Y.shape)}"
             )
-        X = validate_points(X, "X", min_points=0).to(self.datapoints)
+        check_new_observations(X, Y, self.datapoints.shape[-1])
+        X = X.to(self.datapoints)
         batch = torch.broadcast_shapes(self.batch_shape, X.shape[:-2], Y.shape[:-2])
         n, m_new = self.datapoints.shape[-2], Y.shape[-2]
         data = torch.cat(
@@ -277,11 +288,15 @@ class BayesianLinearUtility(Model, FantasizeMixin):
             -2,
         )
         ones = torch.ones(*batch, m_new, dtype=self.weights.dtype, device=X.device)
-        weights = torch.cat([self.weights.expand(*batch, -1), ones], -1)
-        kinds = torch.cat(
-            [self.kinds.expand(*batch, -1), torch.zeros_like(ones, dtype=torch.long)],
-            -1,
+        new_w, new_k = kwargs.get("weights"), kwargs.get("kinds")
+        new_w = ones if new_w is None else per_comparison(new_w, ones.shape, "weights").to(ones)
+        new_k = (
+            torch.zeros_like(ones, dtype=torch.long)
+            if new_k is None
+            else per_comparison(new_k, ones.shape, "kinds").long()
         )
+        weights = torch.cat([self.weights.expand(*batch, -1), new_w], -1)
+        kinds = torch.cat([self.kinds.expand(*batch, -1), new_k], -1)
         return type(self)(
             data,
             comps,

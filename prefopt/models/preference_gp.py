@@ -22,6 +22,8 @@ their own noise), no consolidation of near-duplicate points, warm starts in
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Any
 
 import torch
@@ -38,12 +40,14 @@ from gpytorch.priors import GammaPrior
 from torch import Tensor
 
 from prefopt.data import (
+    check_new_observations,
     check_weights_and_kinds,
     equal_points,
+    per_comparison,
     validate_comparisons,
     validate_points,
 )
-from prefopt.exceptions import InputDataError, UnsupportedError
+from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
@@ -92,9 +96,10 @@ def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> Sc
         outputscale_prior=GammaPrior(2.0, 0.2),
         outputscale_constraint=_log_positive(),
     )
-    kernel.base_kernel.lengthscale = 0.5
-    kernel.outputscale = 4.0
-    return kernel.to(torch.float64)
+    kernel = kernel.to(torch.float64)  # first: the setters round Python floats to the dtype
+    kernel.base_kernel.lengthscale = torch.tensor(0.5, dtype=torch.float64)
+    kernel.outputscale = torch.tensor(4.0, dtype=torch.float64)
+    return kernel
 
 
 def _to(module: Any, like: Tensor) -> Any:
@@ -135,6 +140,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     _candidate_prior: Any
     _candidate_index: Tensor | None
     _rows_cache: Tensor | None
+    _fixed_key: Tensor | None
 
     def __init__(
         self,
@@ -203,14 +209,16 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             raise InputDataError(
                 f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"
             )
-        if not (isinstance(nugget, int | float) and nugget >= 0):
-            raise InputDataError(f"nugget must be a float >= 0, got {nugget!r}")
+        if not (isinstance(nugget, int | float) and 0 <= nugget < math.inf):
+            raise InputDataError(f"nugget must be a finite float >= 0, got {nugget!r}")
         batch_shape = torch.broadcast_shapes(datapoints.shape[:-2], comparisons.shape[:-2])
         m = comparisons.shape[-2]
         if weights is None:
             weights = torch.ones(*batch_shape, m, dtype=datapoints.dtype, device=datapoints.device)
         if kinds is None:
             kinds = torch.zeros(*batch_shape, m, dtype=torch.long, device=datapoints.device)
+        weights = per_comparison(weights, (*batch_shape, m), "weights")
+        kinds = per_comparison(kinds, (*batch_shape, m), "kinds")
         comparisons = validate_comparisons(comparisons, datapoints.shape[-2], weights)
         # plain attributes (no parameters, buffers or modules) set in one go:
         # nn.Module.__setattr__ is slow, and loops build a model every iteration
@@ -230,6 +238,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             _candidate_prior=None,
             _candidate_index=None,
             _rows_cache=None,
+            _fixed_key=None,
         )
         check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
         self.likelihood = _to(likelihood or ProbitLikelihood(noise=1.0), datapoints)
@@ -251,6 +260,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                     f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
                 )
             self._rows_cache = candidate_rows
+        if prior_gram is not None or candidate_rows is not None:
+            self._fixed_key = self._key()
 
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
@@ -274,6 +285,27 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             )
         self._candidate_prior, self._candidate_index = prior, index
         self._rows_cache = None
+        self._fixed_key = self._key()
+
+    def _drop_stale_fixed(self, key: Tensor) -> None:
+        """Stop using what was given for fixed hyperparameters once they changed.
+
+        ``prior_gram``, ``candidate_rows`` and an attached candidate prior hold
+        kernel values of the hyperparameters at the time they were given; after a
+        fit or an assignment they would be silently wrong, so they are dropped (with
+        an :class:`~prefopt.exceptions.InputDataWarning`) and the kernel is used.
+        """
+        if self._fixed_key is None or torch.equal(key, self._fixed_key):
+            return
+        warnings.warn(
+            "the model's hyperparameters changed after prior_gram, candidate_rows or a "
+            "candidate prior was given for them; those are no longer used (attach a "
+            "CandidatePrior computed for the new values to read covariances from it again)",
+            InputDataWarning,
+            stacklevel=3,
+        )
+        self._prior_gram, self._rows_cache, self._fixed_key = None, None, None
+        self._candidate_prior, self._candidate_index = None, None
 
     # ----------------------------------------------------------------- data API
     @property
@@ -376,6 +408,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
         With few comparisons the ``m`` rows of the candidate covariance they touch
         are gathered once per model and reused (posterior mean and every sample).
+        A low-level helper: call :meth:`laplace_state` first (as
+        :meth:`candidate_mean` does), which drops a candidate prior whose
+        hyperparameters are no longer the model's.
         """
         if self._candidate_index is None:
             raise InputDataError("no candidate prior is attached to this model")
@@ -428,6 +463,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 one Newton step (for evidence gradients).
         """
         key = self._key()
+        self._drop_stale_fixed(key)
         valid = self._cache_valid(key)
         if not valid or differentiable:
             _, M, _ = self._gram()
@@ -455,6 +491,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         (:func:`~prefopt.models.laplace.laplace_evidence`).
         """
         key = self._key()
+        self._drop_stale_fixed(key)
         options: dict[str, Any] = dict(
             init=self._state.beta if self._state is not None else self._warm_beta,
             tol=self.newton_tol,
@@ -490,7 +527,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._warm_state = None
         self._prior_gram = None
         self._candidate_prior, self._candidate_index = None, None
-        self._rows_cache = None
+        self._rows_cache, self._fixed_key = None, None
         return self
 
     # -------------------------------------------------------------- prediction
@@ -536,7 +573,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             raise InputDataError(
                 f"X must be `... x q x {self._datapoints.shape[-1]}`, got {tuple(X.shape)}"
             )
-        mvn = self.forward(X)
+        mvn = self.forward(X.to(self._datapoints.dtype))  # (the model's dtype, as BoTorch)
         post = GPyTorchPosterior(mvn)
         return post if posterior_transform is None else posterior_transform(post)
 
@@ -557,11 +594,12 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Raises:
             UnsupportedError: If ``Y`` is not an integer comparison tensor.
         """
-        if Y.is_floating_point() or Y.shape[-1] != 2:
+        if Y.is_floating_point() or Y.dtype == torch.bool or Y.shape[-1] != 2:
             raise UnsupportedError(
                 "PreferenceGP.condition_on_observations expects `... x m x 2` long "
                 f"comparison indices into X, got {Y.dtype} of shape {tuple(Y.shape)}"
             )
+        check_new_observations(X, Y, self._datapoints.shape[-1])
         weights = kwargs.get("weights")
         kinds = kwargs.get("kinds")
         n = self._datapoints.shape[-2]
@@ -603,10 +641,12 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             likelihood=self._copy(self.likelihood),
             covar_module=self._copy(self.covar_module),
             nugget=self.nugget,
-            input_transform=self._copy(getattr(self, "input_transform", None)),
             newton_tol=self.newton_tol,
             max_newton_iter=self.max_newton_iter,
         )
+        transform = self._copy(getattr(self, "input_transform", None))
+        if transform is not None:  # as learned on this model's data: not refitted to X
+            new.input_transform = transform.eval()
         if self._state is not None or self._warm_beta is not None:
             state = self.laplace_state()
             beta = state.beta.expand(*batch, -1)

@@ -18,6 +18,7 @@ import torch
 from gpytorch.kernels import RBFKernel, ScaleKernel
 from torch import Tensor
 
+from prefopt.models.kernels import KroneckerDeltaKernel
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
     LogisticLikelihood,
@@ -73,11 +74,20 @@ class GPPreset:
         return LogisticLikelihood(self.noise, self.coactive_noise)
 
     def covar_module(self, dim: int, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:
-        """A ``ScaleKernel(RBFKernel)`` with the preset values, frozen (no gradients)."""
-        base = RBFKernel(batch_shape=batch_shape)
-        kernel = ScaleKernel(base, batch_shape=batch_shape).to(torch.float64)
-        kernel.base_kernel.lengthscale = self.lengthscale
-        kernel.outputscale = self.outputscale
+        """A ``ScaleKernel(RBFKernel)`` with the preset values, frozen (no gradients).
+
+        Lengthscale 0 means a Kronecker delta (``ScaleKernel(KroneckerDeltaKernel)``).
+        The values are set in float64 (GPyTorch's setters would round a Python
+        float through float32).
+        """
+        f64 = torch.float64
+        base = (
+            KroneckerDeltaKernel() if self.lengthscale == 0 else RBFKernel(batch_shape=batch_shape)
+        )
+        kernel = ScaleKernel(base, batch_shape=batch_shape).to(f64)
+        if self.lengthscale != 0:
+            kernel.base_kernel.lengthscale = torch.tensor(self.lengthscale, dtype=f64)
+        kernel.outputscale = torch.tensor(self.outputscale, dtype=f64)
         for p in kernel.parameters():
             p.requires_grad_(False)
         return kernel

@@ -199,13 +199,23 @@ def test_condition_on_observations(cls):
     X, c = _data()
     m = cls(X[:6], c[:5])
     before = m.weight_mean.clone()
-    new = m.condition_on_observations(X[6:], c[5:] - 6)
-    full = cls(X, c)
+    new = m.condition_on_observations(X[6:], c[6:] - 6)  # Y indexes the new points
+    full = cls(X, torch.cat([c[:5], c[6:]]))
     assert torch.equal(m.weight_mean, before) and m.datapoints.shape == (6, 3)
     assert torch.allclose(new.weight_mean, full.weight_mean, atol=1e-9)
     assert torch.allclose(new.weight_scale_tril, full.weight_scale_tril, atol=1e-9)
     with pytest.raises(UnsupportedError, match="long comparison"):
         m.condition_on_observations(X[6:], torch.rand(3, 1, dtype=D))
+    with pytest.raises(InputDataError, match=r"in \[0, 4\)"):
+        m.condition_on_observations(X[6:], c[5:] - 6)  # -1: an old point, not allowed
+    with pytest.raises(InputDataError, match="x 3"):
+        m.condition_on_observations(X[6:, :2], c[6:] - 6)
+    # weights and kinds of the new comparisons are honoured (weight 0: no information)
+    padded = m.condition_on_observations(X[6:], c[6:] - 6, weights=torch.zeros(3, dtype=D))
+    assert torch.equal(padded.weights[-3:], torch.zeros(3, dtype=D))
+    assert torch.allclose(padded.weight_mean, m.weight_mean, atol=1e-9)
+    kinds = torch.ones(3, dtype=torch.long)
+    assert torch.equal(m.condition_on_observations(X[6:], c[6:] - 6, kinds=kinds).kinds[-3:], kinds)
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")  # numpy use in BoTorch's sampler
@@ -269,3 +279,13 @@ def test_empty_data_gives_prior():
     m = BayesianLinearRegressionUtility(torch.zeros(0, 3, dtype=D))
     assert torch.allclose(m.weight_posterior.covariance, 10.0 * torch.eye(3, dtype=D))
     assert m.posterior(torch.rand(2, 3, dtype=D)).mean.abs().max() == 0
+
+
+@pytest.mark.parametrize("cls", CLASSES)
+def test_posterior_refuses_nan_and_unbatched_points(cls):
+    X, c = _data()
+    m = cls(X, c)
+    with pytest.raises(InputDataError, match="NaN"):
+        m.posterior(torch.full((2, 3), float("nan"), dtype=D))
+    with pytest.raises(InputDataError, match="n x d"):
+        m.posterior(torch.rand(3, dtype=D))

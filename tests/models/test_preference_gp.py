@@ -261,9 +261,7 @@ def test_warm_state_of_the_leading_comparisons_gives_the_same_model():
     old = PreferenceGP(X, comps[:37], covar_module=_kernel(2)).eval()
     state = old.laplace_state()
     init = torch.cat([state.beta, torch.zeros(3, dtype=DT)])
-    warm = PreferenceGP(
-        X, comps, covar_module=_kernel(2), warm_start=init, warm_state=state
-    ).eval()
+    warm = PreferenceGP(X, comps, covar_module=_kernel(2), warm_start=init, warm_state=state).eval()
     fresh = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
     with torch.no_grad():
         pw, pf = warm.posterior(Xt), fresh.posterior(Xt)
@@ -271,3 +269,111 @@ def test_warm_state_of_the_leading_comparisons_gives_the_same_model():
         assert torch.allclose(pw.variance, pf.variance, atol=1e-9)
     assert warm.laplace_state().num_iter < fresh.laplace_state().num_iter
     assert old.laplace_state() is state  # the old model is untouched
+
+
+def test_condition_on_observations_keeps_the_learned_input_transform():
+    # the new model uses the bounds learned on the original data (as BoTorch), not
+    # bounds refitted to the new points
+    X, comps = _data(10, 2, 12)
+    model = PreferenceGP(X, comps, nugget=0.0, input_transform=Normalize(2)).eval()
+    X_new = torch.tensor([[2.0, -1.0], [0.5, 0.5]], dtype=DT)
+    cond = model.condition_on_observations(X_new, torch.tensor([[0, 1]]))
+    assert torch.equal(cond.input_transform.coefficient, model.input_transform.coefficient)
+    fixed = Normalize(2, bounds=torch.stack([X.amin(0), X.amax(0)]))
+    full = PreferenceGP(
+        torch.cat([X, X_new]),
+        torch.cat([comps, torch.tensor([[10, 11]])]),
+        nugget=0.0,
+        input_transform=fixed,
+    ).eval()
+    Xt = torch.rand(5, 2, dtype=DT)
+    with torch.no_grad():
+        assert torch.allclose(cond.posterior(Xt).mean, full.posterior(Xt).mean, atol=1e-8)
+
+
+def test_condition_on_observations_refuses_bad_input():
+    X, comps = _data(8, 2, 10)
+    model = PreferenceGP(X, comps).eval()
+    with pytest.raises(InputDataError, match=r"\[0, 2\)"):  # -1 is not a new point
+        model.condition_on_observations(torch.rand(2, 2, dtype=DT), torch.tensor([[-1, 0]]))
+    with pytest.raises(InputDataError, match="x 2"):
+        model.condition_on_observations(torch.rand(2, 3, dtype=DT), torch.tensor([[1, 0]]))
+    with pytest.raises(UnsupportedError, match="long"):
+        model.condition_on_observations(torch.rand(2, 2, dtype=DT), torch.tensor([[True, False]]))
+
+
+def test_fit_without_comparisons_gives_the_prior_mode():
+    from botorch.fit import fit_gpytorch_mll
+
+    from prefopt.models import LaplaceMarginalLogLikelihood
+
+    model = PreferenceGP(torch.rand(5, 2, dtype=DT), torch.zeros(0, 2, dtype=torch.long))
+    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
+    # the default outputscale prior Gamma(2, 0.2) has its mode at 5
+    assert abs(float(model.covar_module.outputscale.detach()) - 5.0) < 1e-3
+
+
+def test_posterior_takes_the_models_dtype():
+    X, comps = _data(8, 2, 10)
+    with pytest.warns(InputDataWarning):
+        m32 = PreferenceGP(X.float(), comps).eval()
+    with torch.no_grad():
+        post = m32.posterior(torch.rand(3, 2, dtype=DT))
+    assert post.mean.dtype == torch.float32 and torch.isfinite(post.variance).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"weights": torch.ones(2, dtype=DT)}, r"weights must have shape \(3,\)"),
+        ({"kinds": torch.zeros(5, dtype=torch.long)}, r"kinds must have shape \(3,\)"),
+        ({"kinds": torch.tensor([0.9, 0.0, 0.0])}, "integer"),
+        ({"weights": torch.ones(3, dtype=torch.bool)}, "numeric"),
+        ({"nugget": float("inf")}, "finite"),
+        ({"nugget": -1.0}, "finite float >= 0"),
+    ],
+)
+def test_bad_weights_kinds_and_nugget(kwargs, match):
+    with pytest.raises(InputDataError, match=match):
+        PreferenceGP(torch.rand(6, 2, dtype=DT), torch.tensor([[0, 1], [2, 3], [4, 5]]), **kwargs)
+
+
+def test_a_candidate_prior_is_dropped_when_the_hyperparameters_change():
+    from prefopt.models.sampling import CandidatePrior
+
+    g = torch.Generator().manual_seed(0)
+    C = torch.rand(30, 2, dtype=DT, generator=g)
+    comps = torch.tensor([[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]])
+    base = PreferenceGP(C[:10], comps)
+    model = PreferenceGP(C[:10], comps, candidate_prior=CandidatePrior.compute(base, C)).eval()
+    model.candidate_mean()
+    model.covar_module.outputscale = 20.0
+    model.covar_module.base_kernel.lengthscale = 0.1
+    fresh = copy.deepcopy(model)
+    with pytest.warns(InputDataWarning, match="no longer used"), torch.no_grad():
+        mean = model.posterior(C).mean
+    with pytest.raises(InputDataError, match="no candidate prior"):
+        model.candidate_mean()
+    ref = PreferenceGP(C[:10], comps, covar_module=fresh.covar_module).eval()
+    with torch.no_grad():
+        assert torch.allclose(mean, ref.posterior(C).mean, atol=1e-10)
+
+
+def test_preset_values_are_exact_and_lengthscale_zero_is_a_delta_kernel():
+    from prefopt.models import KroneckerDeltaKernel, default_covar_module
+    from prefopt.models.presets import DPS_GP_PREFERENCE
+
+    k = COSPAR_2D.covar_module(2)
+    assert float(k.base_kernel.lengthscale) == 0.15
+    assert abs(float(k.outputscale) - 1e-4) < 1e-19
+    assert float(default_covar_module(2).outputscale) == 4.0
+    X = torch.rand(6, 3, dtype=DT)
+    model = DPS_GP_PREFERENCE.make_model(X, torch.tensor([[0, 1], [2, 3]]))
+    assert isinstance(model.covar_module.base_kernel, KroneckerDeltaKernel)
+    with torch.no_grad():
+        post = model.posterior(X)
+    mean, var = post.mean.squeeze(-1), post.variance.squeeze(-1)
+    # independent utilities: points 4, 5 keep the prior, each pair is symmetric
+    assert torch.allclose(mean[4:], torch.zeros(2, dtype=DT))
+    assert torch.allclose(var[4:], torch.full((2,), 1.0 + 1e-3, dtype=DT))
+    assert mean[0] > 0 and torch.allclose(mean[0], -mean[1]) and torch.allclose(mean[2], -mean[3])
