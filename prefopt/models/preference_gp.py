@@ -251,7 +251,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             input_transform.eval()
             self.input_transform = input_transform
         if candidate_prior is not None:
-            self.attach_candidate_prior(candidate_prior, candidate_index)
+            self._attach(candidate_prior, candidate_index)
         if candidate_rows is not None:
             expected = (*self.batch_shape, m, -1)
             if self._candidate_prior is None or candidate_rows.shape[:-1] != expected[:-1]:
@@ -260,8 +260,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                     f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
                 )
             self._rows_cache = candidate_rows
-        if prior_gram is not None or candidate_rows is not None:
-            self._fixed_key = self._key()
+        if prior_gram is not None or candidate_rows is not None or candidate_prior is not None:
+            self._fixed_key = self._key()  # the values those were given for
 
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
@@ -270,6 +270,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             InputDataError: If a datapoint is not among the prior's candidates or
                 the prior was computed for other hyperparameters.
         """
+        self._attach(prior, index)
+        self._fixed_key = self._key()
+
+    def _attach(self, prior: Any, index: Tensor | None) -> None:
         from prefopt.models.sampling import locate
 
         if not prior.matches_hyperparameters(self):
@@ -285,7 +289,6 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             )
         self._candidate_prior, self._candidate_index = prior, index
         self._rows_cache = None
-        self._fixed_key = self._key()
 
     def _drop_stale_fixed(self, key: Tensor) -> None:
         """Stop using what was given for fixed hyperparameters once they changed.
