@@ -29,6 +29,13 @@ does not slow) keeps the time of its sampled run. On a shared machine the
 time of a call of 50 ms varies by 30-50% from run to run, so the default takes
 the minimum of up to 9 runs (``--repeats 10``), for both models alike.
 
+Because the machine's speed drifts over the minutes between the two models'
+measurements, the target cells are timed once more in alternation (ours,
+theirs, theirs, ours, ...; after the main table, a "Paired" table): the fits
+where PairwiseGP's takes under a third of ``--paired-fit-budget`` (the 100- and
+400-point sizes) and the posterior at the test points, with both models fitted.
+Its ratio of minima compares the two under the same machine state.
+
 Usage (a few minutes without the large PairwiseGP fits)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_preference_gp.py \
@@ -44,8 +51,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse
+import contextlib
 import copy
 import gc
+import io
 import math
 import platform
 import threading
@@ -284,6 +293,7 @@ class Result:
     outputscale: float = math.nan
     warnings: int = 0
     notes: list[str] = field(default_factory=list)
+    model: Any = field(default=None, repr=False)  # the (fitted) model, for the paired timings
 
 
 def run_model(
@@ -325,7 +335,87 @@ def run_model(
     gen = torch.Generator().manual_seed(seed + 7)
     r.accuracy = pair_accuracy(model, X.shape[-1], generator=gen)
     r.outputscale = outputscale(model)
+    r.model = model
     return r
+
+
+# ------------------------------------------------------------ paired timings
+@dataclass
+class Paired:
+    """Interleaved timings of one call of both models: who was faster, side by side."""
+
+    d: int
+    n: int
+    what: str
+    rounds: int
+    ours: float  # minimum over the rounds, s
+    theirs: float
+    median_ratio: float  # median over rounds of theirs / ours
+
+
+def paired(
+    d: int, n: int, what: str, ours: Callable[[], Any], theirs: Callable[[], Any], budget: float
+) -> Paired:
+    """Time ``ours`` and ``theirs`` alternately (after one warm-up call each).
+
+    Both calls then see the same machine: on a shared machine the speed of a
+    call drifts by 30-50% over minutes, so timings of the two models taken minutes
+    apart (the main table) can move their ratio by as much. Rounds go on until
+    ``budget`` seconds are spent (at least 3, at most ``TIMING.repeats``).
+    """
+    ours(), theirs()
+    a: list[float] = []
+    b: list[float] = []
+    spent = 0.0
+    while len(a) < max(3, TIMING.repeats) and (len(a) < 3 or spent < budget):
+        for fn, out in ((ours, a), (theirs, b)) if len(a) % 2 == 0 else ((theirs, b), (ours, a)):
+            t0 = time.perf_counter()
+            fn()
+            dt = time.perf_counter() - t0
+            out.append(dt)
+            spent += dt
+    ratios = sorted(y / x for x, y in zip(a, b))
+    return Paired(d, n, what, len(a), min(a), min(b), ratios[len(ratios) // 2])
+
+
+def paired_targets(
+    d: int,
+    n: int,
+    X: Tensor,
+    comps: Tensor,
+    kernel: ScaleKernel,
+    p: Result,
+    b: Result,
+    Xtest: Tensor,
+    fit_budget: float,
+) -> list[Paired]:
+    """The target cells of size ``n`` timed in alternation: fits (where PairwiseGP's
+    takes under ``fit_budget`` / 3 s) and the posterior at the test points."""
+    out = []
+    if b.fitted and b.fit < fit_budget / 3:
+        with contextlib.redirect_stdout(io.StringIO()):  # fit warnings: reported above
+
+            def fit_ours() -> None:
+                fit(mll_of(build_prefopt(X, comps, kernel)))
+
+            def fit_theirs() -> None:
+                fit(mll_of(build_botorch(X, comps, kernel)))
+
+            out.append(paired(d, n, "fit_gpytorch_mll", fit_ours, fit_theirs, fit_budget))
+
+    def post(model: Any) -> Callable[[], Any]:
+        def call() -> Any:
+            post = model.posterior(Xtest)
+            return post.mean, post.variance
+
+        return call
+
+    out.append(
+        paired(
+            d, n, f"posterior mean+var at {NUM_TEST_POINTS} pts", post(p.model), post(b.model), 30.0
+        )
+    )
+    return out
 
 
 # ------------------------------------------------------------------- batches
@@ -403,6 +493,7 @@ TARGETS = {("fit", 400): "≥ 50x", ("fit", 2000): "≥ 200x", ("posterior", 200
 def report(
     rows: list[tuple[int, int, Result, Result | None]],
     batches: list[tuple[int, BatchResult]],
+    pairs: list[Paired] | None = None,
 ) -> str:
     lines = [
         "### Time (s): PairwiseGP / prefopt ratio (> 1 means prefopt is faster)",
@@ -463,6 +554,21 @@ def report(
                 f"{_ratio(r.loop, r.batch)} | {bcell} | {_ratio(bt, r.batch)} | {r.batch_mem:.0f} | "
                 f"{r.os_rel_diff:.2g} |"
             )
+    if pairs:
+        lines += [
+            "",
+            "### Paired: the two models' calls timed alternately, same machine state",
+            "",
+            "| d | n / m | measurement | rounds | prefopt s (min) | PairwiseGP s (min) | ratio of minima | median ratio per round | target |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for q in pairs:
+            key = "fit" if q.what.startswith("fit") else "posterior"
+            target = TARGETS.get((key, q.n), "no slower (≥ 1x)")
+            lines.append(
+                f"| {q.d} | {q.n} / {q.n // 2} | {q.what} | {q.rounds} | {_f(q.ours)} | {_f(q.theirs)} | "
+                f"{_ratio(q.theirs, q.ours)} | {q.median_ratio:.1f}x | {target} |"
+            )
     return "\n".join(lines)
 
 
@@ -506,6 +612,12 @@ def main(argv: list[str] | None = None) -> None:
         default=TIMING.repeat_budget,
         help="stop repeating a call once its runs total this many seconds",
     )
+    ap.add_argument(
+        "--paired-fit-budget",
+        type=float,
+        default=60.0,
+        help="seconds for the alternating fits of one size (0: no paired timings)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
     args = ap.parse_args(argv)
@@ -522,6 +634,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(header, flush=True)
     rows: list[tuple[int, int, Result, Result | None]] = []
+    pairs: list[Paired] = []
     for d in args.dims:
         for n in args.sizes:
             gen = torch.Generator().manual_seed(args.seed + 1000 * d + n)
@@ -538,6 +651,15 @@ def main(argv: list[str] | None = None) -> None:
                 do_fit = args.skip_botorch_fit_above is None or n <= args.skip_botorch_fit_above
                 b = run_model(build_botorch, X, comps, kernel, do_fit=do_fit, **common)
                 print(f"d={d} n={n} PairwiseGP: {b}", flush=True)
+                if args.paired_fit_budget > 0 and b.fitted:
+                    for q in paired_targets(
+                        d, n, X, comps, kernel, p, b, Xtest, args.paired_fit_budget
+                    ):
+                        print(f"d={d} n={n} paired: {q}", flush=True)
+                        pairs.append(q)
+            p.model = None  # (PairwiseGP at 2000 points holds about 2 GB)
+            if b is not None:
+                b.model = None
             rows.append((d, n, p, b))
     batches = []
     if args.batch_models > 0:
@@ -551,7 +673,7 @@ def main(argv: list[str] | None = None) -> None:
             )
             print(f"d={d} batch: {r}", flush=True)
             batches.append((d, r))
-    table = header + "\n\n" + report(rows, batches)
+    table = header + "\n\n" + report(rows, batches, pairs)
     print("\n" + table, flush=True)
     if args.out:
         with open(args.out, "w") as fh:
