@@ -8,7 +8,7 @@ Part 1 times one CoSpar iteration (new data arrive, warm-started Laplace fit on
 the 900-point grid with 200 comparisons, one joint posterior sample, argmax and
 pairs) against the same iteration with BoTorch's PairwiseGP and
 MaxPosteriorSampling, measured in this process. The reference code needs 7.7 s
-for this step (algorithms.md §6.1).
+for this step (docs/algorithms.md §6.1).
 Part 2 (``--study``) times a 100-run cospar-2d variant; ``--all-variants`` runs
 all six (600 runs).
 """
@@ -87,7 +87,8 @@ def one_iteration(repeats: int) -> tuple[float, float, int]:
     comps = hist.model.comparisons[0][hist.model.weights[0] > 0]
     # the same iteration with BoTorch: PairwiseGP on the grid, a joint sample, its argmax
     k2 = COSPAR_2D.covar_module(2)
-    k2.outputscale = 1e-4 / (2 * 0.01**2)  # BoTorch's probit has unit noise (algorithms.md §6.4)
+    # BoTorch's probit has unit noise (docs/algorithms.md §6.4)
+    k2.outputscale = 1e-4 / (2 * 0.01**2)
     times = []
     for _ in range(3):
         t = time.perf_counter()
@@ -112,7 +113,7 @@ def main() -> None:
     print(
         f"| one CoSpar iteration, N = 900, m = {m} (median of the last {args.repeats}) | "
         f"{ours * 1e3:.2f} ms | {peer * 1e3:.0f} ms | {peer / ours:.0f}x | "
-        "7.7 s (algorithms.md §6.1) |"
+        "7.7 s (docs/algorithms.md §6.1) |"
     )
     sp = ONE_ITERATION_SPLIT
     print(

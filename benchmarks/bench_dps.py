@@ -3,7 +3,7 @@
 Run by hand: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_dps.py``
 (``--runs 100 --iterations 200`` by default; ``--credit blr logistic`` picks models).
 
-Reference timings (algorithms.md §6.1, one BLAS thread, per 200-iteration run):
+Reference timings (docs/algorithms.md §6.1, one BLAS thread, per 200-iteration run):
 BLR 0.8-2.6 s, GP regression about 1.5 s, GP preference 5-7 s, logistic 15-19 s.
 """
 

@@ -127,12 +127,15 @@ def study(
         help="With coactive feedback (linecospar-hartmann, exo-polynomials; default on).",
     ),
     credit: str = typer.Option(
-        None, help="DPS credit model: blr (default) | logistic | gpr | gp-preference."
+        None,
+        help="DPS credit model: blr (default) | logistic | gpr | gp-preference; "
+        "dps-bandit also probit.",
     ),
     noise: str = typer.Option(
         None,
-        help="Simulated noise (RL, bandit): logistic:SLOPE (default logistic:1) | "
-        "linear:SLOPE | deterministic.",
+        help="Simulated noise, default logistic:1. RL studies: logistic:SLOPE | "
+        "linear:SLOPE | deterministic; dps-bandit: logistic:SLOPE | probit:SLOPE | "
+        "gaussian:SD.",
     ),
     method: str = typer.Option(None, help="RL method: dps | epmc | psrl (default from NAME)."),
     seed: int = typer.Option(0, help="Seed of the whole study."),

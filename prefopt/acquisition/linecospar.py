@@ -1,6 +1,6 @@
 r"""LineCoSpar: CoSpar restricted to the visited actions plus a random line.
 
-Each iteration (POLAR / thesis semantics, ``algorithms.md`` §3.1):
+Each iteration (POLAR / thesis semantics, ``docs/algorithms.md`` §3.1):
 
 1. the incumbent :math:`x_{best}` is the argmax of the posterior mean over the
    visited actions :math:`W` (a uniformly random point of the box before any
@@ -14,7 +14,7 @@ Repeated actions are allowed by default, as in the reference Python code and
 the thesis. With ``max_redraws > 0`` a draw whose argmax repeats a buffered
 action or an action already chosen this iteration is redrawn, as POLAR's
 ``ThompsonSampling.m`` does (up to 50 draws per iteration there; after that
-the draw is kept, ``algorithms.md`` §1.3).
+the draw is kept, ``docs/algorithms.md`` §1.3).
 
 The visited actions are the caller's registry of distinct actions keyed by
 their coordinates (e.g. the model's datapoints), so there is one index space.

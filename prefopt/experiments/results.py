@@ -11,7 +11,7 @@ gives mean, standard deviation and standard error per trial,
 of the CoSpar and LineCoSpar figures (saved as PNG with matplotlib's Agg
 canvas; no window is ever opened).
 
-References: algorithms.md §2.3, §3.3; ``prefopt/simulation/data`` (the CoSpar
+References: docs/algorithms.md §2.3, §3.3; ``prefopt/simulation/data`` (the CoSpar
 reference results, MIT licence, ernovoseller/CoSpar).
 """
 
@@ -110,7 +110,7 @@ def aggregate(
     by: str | Sequence[str] = "trial",
     column: str = "normalized_value",
     *,
-    ddof: int = 0,
+    ddof: int = 1,
 ) -> pd.DataFrame:
     r"""Mean, standard deviation and standard error of a column per group.
 
@@ -118,8 +118,10 @@ def aggregate(
         df: A tidy results table.
         by: The grouping column(s), e.g. ``"trial"`` or ``["variant", "trial"]``.
         column: The column to summarize.
-        ddof: Degrees of freedom of the standard deviation (0, numpy's default,
-            reproduces the reference tables); ``sem = std / sqrt(count)``.
+        ddof: Delta degrees of freedom of the standard deviation: 1 (default) is
+            the sample SD, and ``sem = std / sqrt(count)`` the usual standard error
+            (NaN for a single run); 0 gives numpy's population SD, as in the
+            reference tables' "± SD" (a factor sqrt(99/100) at 100 runs).
 
     Returns:
         A DataFrame with the ``by`` columns and ``mean``, ``std``, ``sem``,
@@ -181,12 +183,13 @@ def compare_to_reference(
 
 
 def cospar_2d_reference_results_frame(
-    variants: Sequence[str] | None = None,
+    variants: Sequence[str] | None = None, runs: int = 100
 ) -> pd.DataFrame:
     """The reference CoSpar 2-D results as one tidy table with a ``variant`` column.
 
     Args:
         variants: Which variants (default: all six).
+        runs: The first ``runs`` runs (run ``r`` used function ``r``).
 
     Returns:
         Rows run × trial × variant with raw and per-function normalized values.
@@ -201,30 +204,40 @@ def cospar_2d_reference_results_frame(
     unknown = [v for v in names if v not in COSPAR_2D_VARIANTS]
     if unknown:
         raise InputDataError(f"unknown variants {unknown}; known: {COSPAR_2D_VARIANTS}")
-    objectives = load_cospar_2d_objectives()
+    if not (isinstance(runs, int) and 1 <= runs <= 100):
+        raise InputDataError(f"runs must be an int in [1, 100], got {runs!r}")
+    objectives = load_cospar_2d_objectives()[torch.arange(runs)]
     results = load_cospar_2d_reference_results()
     frames = [
-        results_frame(results[v], objectives.normalize(results[v]), variant=v)
+        results_frame(results[v][:runs], objectives.normalize(results[v][:runs]), variant=v)
         for v in names
     ]
     return pd.concat(frames, ignore_index=True)
 
 
 def cospar_2d_reference_table(
-    trials: Sequence[int] = DEFAULT_TRIALS, statistic: str = "mean"
+    trials: Sequence[int] = DEFAULT_TRIALS,
+    statistic: str = "mean",
+    runs: int = 100,
+    *,
+    ddof: int = 0,
 ) -> pd.DataFrame:
     """The reference table of the CoSpar 2-D study (as in the data README).
 
     Args:
         trials: The trials (1-based) to report.
         statistic: ``"mean"``, ``"std"`` or ``"sem"`` of the normalized value.
+        runs: Over the first ``runs`` runs (functions ``0 .. runs - 1``), to
+            compare with a study of that many runs.
+        ddof: Of ``std`` and ``sem`` (0, numpy's, is the data README's "± SD").
 
     Returns:
         A DataFrame indexed by variant with one column per trial.
     """
     if statistic not in ("mean", "std", "sem"):
         raise InputDataError(f"statistic must be mean, std or sem, got {statistic!r}")
-    agg = aggregate(cospar_2d_reference_results_frame(), ["variant", "trial"])
+    frame = cospar_2d_reference_results_frame(runs=runs)
+    agg = aggregate(frame, ["variant", "trial"], ddof=ddof)
     agg = agg[agg["trial"].isin(list(trials))]
     table = agg.pivot(index="variant", columns="trial", values=statistic)
     from prefopt.simulation.cospar_2d import COSPAR_2D_VARIANTS

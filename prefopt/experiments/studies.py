@@ -5,7 +5,7 @@ Each study runs its runs in lockstep (one batched model), writes
 puts the measured means beside the reference numbers, and returns the tidy
 table. ``t`` counts objective evaluations (trials), 1-based.
 
-- ``cospar-2d``: the 100 CoSpar 2-D functions, six variants (``algorithms.md``
+- ``cospar-2d``: the 100 CoSpar 2-D functions, six variants (``docs/algorithms.md``
   §2.3; reference means in ``cospar_2d_reference_results.npz``).
 - ``compass-gait``: cost of transport over 24 step lengths, ``n = 2, b = 0``,
   150 trials (§2.3, §4).
@@ -30,6 +30,7 @@ from torch import Tensor
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.experiments.results import (
+    DEFAULT_TRIALS,
     compare_to_reference,
     cospar_2d_reference_table,
     plot_learning_curves,
@@ -53,6 +54,8 @@ __all__ = ["STUDIES", "StudyResult", "run_study"]
 
 Progress = Callable[[int, int], None]
 
+REFERENCE_TRIALS = 150  # trials per run in the shipped CoSpar results
+
 COSPAR_VARIANTS = {
     "n2_b0": (2, 0, False),
     "n3_b0": (3, 0, False),
@@ -62,7 +65,7 @@ COSPAR_VARIANTS = {
     "n1_b1_coactive": (1, 1, True),
 }
 
-# algorithms.md §3.3, independent re-implementation over 30 runs: (mean, SD) by trial
+# docs/algorithms.md §3.3, independent re-implementation over 30 runs: (mean, SD) by trial
 _LINECOSPAR_TABLE = {
     "h3_n1_b1": ((0.374, 0.260), (0.633, 0.305), (0.679, 0.323), (0.788, 0.274), (0.879, 0.185)),
     "h3_n1_b1_coactive": (
@@ -117,6 +120,11 @@ def _write(
     return StudyResult(frame, summary, files)
 
 
+def _marks(trials: int, base: tuple[int, ...] = DEFAULT_TRIALS) -> list[int]:
+    """The trials a summary reports: the reference trials up to ``trials``, and the last."""
+    return sorted({t for t in base if t <= trials} | {trials})
+
+
 def _table(cmp: pd.DataFrame, name: str) -> str:
     lines = [f"{name}:", "  trial   mean    sem   reference   difference"]
     for row in cmp.itertuples():
@@ -152,7 +160,10 @@ def cospar_2d(
     if not 1 <= runs <= 100:
         raise InputDataError(f"cospar-2d has 100 functions: runs must be in [1, 100], got {runs}")
     objectives = load_cospar_2d_objectives()[torch.arange(runs)]
-    reference = cospar_2d_reference_table()
+    marks = _marks(trials)
+    ref_marks = [t for t in marks if t <= REFERENCE_TRIALS]
+    # the reference over the same functions (run r used function r)
+    reference = cospar_2d_reference_table(ref_marks, runs=runs)
     frames, parts = [], []
     for v in variants:
         n, b, coactive = COSPAR_VARIANTS[v]
@@ -174,23 +185,20 @@ def cospar_2d(
             reference_numerics=reference_numerics,
         )
         frame = history_frame(hist, variant=v)
-        title = f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results)"
+        which = "" if runs == 100 else f" on functions 0-{runs - 1}"
+        title = f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results{which})"
         if reference_numerics:
             frame["collapsed"] = hist.extra["collapsed"].reshape(-1).numpy()
             share = hist.extra["collapsed"][:, -1].double().mean().item()
             title += f"; reference numerics: {share:.2f} of runs collapsed at the last trial"
         frames.append(frame)
-        ref_map = _reference_map(reference, v, trials)
+        ref_map = {
+            t: float(reference.loc[v, t]) if t in ref_marks else float("nan") for t in marks
+        }
         cmp = compare_to_reference(frame, ref_map, tolerance=0.04)
         parts.append(_table(cmp, title))
     summary = "\n\n".join(parts)
     return _write(pd.concat(frames, ignore_index=True), summary, out, "CoSpar, 2-D functions")
-
-
-def _reference_map(table: pd.DataFrame, variant: str, trials: int) -> dict[int, float]:
-    """Reference means by trial from :func:`cospar_2d_reference_table`."""
-    row = table.loc[variant]
-    return {int(t): float(v) for t, v in row.items() if int(t) <= trials}
 
 
 def compass_gait(
@@ -303,10 +311,10 @@ def _linecospar_summary(frame: pd.DataFrame, name: str, title: str, trials: int)
     """
     ref = LINECOSPAR_REFERENCE.get(name, {})
     ref_sd = LINECOSPAR_REFERENCE_SD.get(name, {})
-    marks = [t for t in (10, 25, 50, 100, 150, 300) if t <= trials]
+    marks = _marks(trials, (10, 25, 50, 100, 150, 300))
     cmp = compare_to_reference(frame, {t: ref.get(t, float("nan")) for t in marks})
     lines = [
-        f"{title}; reference: algorithms.md §3.3, {LINECOSPAR_REFERENCE_RUNS} runs:",
+        f"{title}; reference: docs/algorithms.md §3.3, {LINECOSPAR_REFERENCE_RUNS} runs:",
         "  trial   mean    sem   reference  ref sem   difference      z",
     ]
     for row in cmp.itertuples():
@@ -344,7 +352,7 @@ def exo_polynomials(
     """LineCoSpar (``n = 1, b = 1``) on seeded random polynomials over the exoskeleton box.
 
     Actions are normalized to ``[0, 1]^6`` (the reference applies lengthscale 0.15
-    to raw units, ``algorithms.md`` §6.3); the step is the exoskeleton step over
+    to raw units, ``docs/algorithms.md`` §6.3); the step is the exoskeleton step over
     the range. Values are normalized by each polynomial's exact min and max.
     """
     gen = torch.Generator().manual_seed(seed)
@@ -383,7 +391,7 @@ def exo_polynomials(
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)
-    marks = [t for t in (10, 25, 50, 100, 150) if t <= trials]
+    marks = _marks(trials, (10, 25, 50, 100, 150))
     cmp = compare_to_reference(frame, {t: float("nan") for t in marks})
     summary = _table(cmp, f"exo-polynomials {name} ({runs} runs; no published numbers)")
     return _write(frame, summary, out, "LineCoSpar, exoskeleton polynomials", ylim=(0.0, 1.0))

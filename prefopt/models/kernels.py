@@ -3,7 +3,7 @@ r"""Kernels that GPyTorch does not provide.
 :class:`KroneckerDeltaKernel` is the :math:`\ell \to 0` limit of an RBF kernel,
 :math:`k(x, x') = \mathbb 1[x = x']`: every distinct point is an independent
 utility. The DPS credit models use it over state-action features
-(``algorithms.md`` §5.3: "lengthscale 0"), where it turns a preference GP into
+(``docs/algorithms.md`` §5.3: "lengthscale 0"), where it turns a preference GP into
 Bayesian logistic regression on one weight per feature vector.
 """
 

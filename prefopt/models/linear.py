@@ -317,7 +317,7 @@ def bayesian_logistic_regression(
     :math:`r = L_0 v`); the covariance is :math:`H^{-1}` with
     :math:`H = \Sigma_0^{-1} + X^\top \mathrm{diag}(w\, \kappa / s^2) X` at the
     mode, :math:`\kappa = -(\log g)''`. The labels and the curvature use the
-    same scale, so the reference's label-scale bug (algorithms.md §5.3) is not
+    same scale, so the reference's label-scale bug (docs/algorithms.md §5.3) is not
     reproduced.
 
     Args:

@@ -1,6 +1,6 @@
 r"""The reference hyperparameters of CoSpar, LineCoSpar and DPS as fixed presets.
 
-Values are those hard-coded in the reference code (``algorithms.md`` §1.4 and
+Values are those hard-coded in the reference code (``docs/algorithms.md`` §1.4 and
 §5.3). A GP preset fixes the prior
 :math:`\Sigma[i, j] = \sigma_f^2 \exp(-\tfrac12 \|(x_i - x_j)/l\|^2) + \sigma_n^2 \delta_{ij}`
 and the likelihood (link and noise :math:`c`); nothing is fitted.
@@ -102,7 +102,7 @@ class GPPreset:
 
 @dataclass(frozen=True)
 class LinearPreset:
-    """Fixed hyperparameters of a DPS credit-assignment model (``algorithms.md`` §5.3)."""
+    """Fixed hyperparameters of a DPS credit-assignment model (``docs/algorithms.md`` §5.3)."""
 
     name: str
     params: dict[str, float] = field(default_factory=dict)

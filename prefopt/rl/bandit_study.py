@@ -223,8 +223,9 @@ def run_bandit_study(
 ) -> BanditStudy:
     r"""Compare DPS with Sparring, Self-Sparring and random duels.
 
-    All methods see the same ``runs`` instances (``DuelingBandit.random``) and
-    the same per-run generators; DPS's prior is the distribution of the true
+    All methods see the same ``runs`` instances (``DuelingBandit.random``, one
+    per run from its own seed) and the same per-run generators, so run ``r``
+    does not depend on ``runs``; DPS's prior is the distribution of the true
     weights.
 
     Args:
@@ -255,16 +256,31 @@ def run_bandit_study(
         raise InputDataError(f"info_every must be an int >= 0, got {info_every!r}")
     g = torch.Generator().manual_seed(seed) if generator is None else generator
     v = 1.0 / dim if utility_var is None else utility_var
-    problem = DuelingBandit.random(
-        runs,
-        utility_var=v,
-        num_actions=num_actions,
-        dim=dim,
-        action_set=action_set,
-        feedback=noise,
-        generator=g,
+    # run r's instance and answers come from seeds r of two streams, so that run r
+    # is the same whatever the number of runs (the information-ratio estimates,
+    # one batched draw, are not)
+    streams = torch.randint(0, 2**62, (2,), generator=g).tolist()
+    instance_seeds, run_seeds = (
+        torch.randint(0, 2**62, (runs,), generator=torch.Generator().manual_seed(s)).tolist()
+        for s in streams
     )
-    run_seeds = torch.randint(0, 2**62, (runs,), generator=g).tolist()
+    instances = [
+        DuelingBandit.random(
+            1,
+            utility_var=v,
+            num_actions=num_actions,
+            dim=dim,
+            action_set=action_set,
+            feedback=noise,
+            generator=torch.Generator().manual_seed(int(s)),
+        )
+        for s in instance_seeds
+    ]
+    problem = DuelingBandit(
+        torch.cat([p.actions for p in instances]),
+        torch.cat([p.utility for p in instances]),
+        instances[0].feedback,
+    )
     frames, info_rows = [], []
     for m in methods:
         gens = [torch.Generator().manual_seed(int(s)) for s in run_seeds]

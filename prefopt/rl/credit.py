@@ -1,7 +1,7 @@
 r"""Credit assignment for DPS: from trajectory preferences to a utility posterior.
 
 A thin adapter over the kernels of :mod:`prefopt.models.linear` and
-:mod:`prefopt.models.laplace`, with the reference defaults (algorithms.md §5.3).
+:mod:`prefopt.models.laplace`, with the reference defaults (docs/algorithms.md §5.3).
 Observations are stored as `runs x m x p` visit-count features of the
 preferred (``winners``) and the other (``losers``) trajectory with a weight per
 row (0: padding or a tie).
@@ -52,7 +52,7 @@ and prior (so the same posterior mean) but with the Hessian of labels
 :math:`\pm 1`, 4x the likelihood's curvature: ``curvature_scale=4`` reproduces
 its covariance :math:`(\Sigma_0^{-1} + 4 X^\top W X / c^2)^{-1}` exactly (and
 its posterior to the tolerance of its L-BFGS-B); ``cov_scale=0.25`` (the whole
-covariance divided by 4) is the cruder version (algorithms.md §5.3). Both
+covariance divided by 4) is the cruder version (docs/algorithms.md §5.3). Both
 sample from an overconfident posterior, which in RiverSwim exploits sooner:
 with ``curvature_scale=4`` (100 runs) the regret is 353 ± 9 for slope 1, 405 ±
 16 for slope 0.5 and 898 ± 85 for slope 1000 (reference table, 20 runs: 411,

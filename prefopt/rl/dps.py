@@ -1,6 +1,6 @@
 r"""Dueling Posterior Sampling for preference-based RL, batched over runs.
 
-Per iteration and run (algorithms.md §5.2, [Novoseller2020dps]_):
+Per iteration and run (docs/algorithms.md §5.2, [Novoseller2020dps]_):
 
 1. draw two (dynamics, utility) pairs: :math:`\tilde p(\cdot|s,a) \sim
    \mathrm{Dirichlet}(1 + n_{s,a})` for all state-actions at once and

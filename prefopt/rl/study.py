@@ -10,7 +10,7 @@ r"""Named RL studies: DPS and its baselines, with the reference code's numbers b
 - ``results.png``: mean return and cumulative regret (± one standard error);
 - ``summary.txt``: mean return over iterations 1-20, 21-50, 51-100, 101-200 and
   the cumulative regret over all trajectories, beside the reference numbers of
-  algorithms.md §5.5 where they exist (RiverSwim), with ``z``: the difference in
+  docs/algorithms.md §5.5 where they exist (RiverSwim), with ``z``: the difference in
   units of its standard error (see :func:`summarize`).
 
 The reference cells are means of only 20 runs (10 for GP preference), so they
@@ -54,7 +54,7 @@ __all__ = [
 
 METHODS = ("dps", "epmc", "psrl")
 
-# algorithms.md §5.5: (return 1-20, 21-50, 51-100, 101-200, cumulative regret / 400)
+# docs/algorithms.md §5.5: (return 1-20, 21-50, 51-100, 101-200, cumulative regret / 400)
 REFERENCE_DPS_RIVERSWIM: dict[tuple[str, str], tuple[float, float, float, float, float]] = {
     ("blr", "logistic:1000"): (1.83, 7.26, 8.94, 9.32, 591),
     ("blr", "logistic:1"): (1.96, 7.40, 8.71, 9.14, 635),
@@ -79,7 +79,7 @@ REFERENCE_DPS_RIVERSWIM: dict[tuple[str, str], tuple[float, float, float, float,
 }
 # PSRL, numeric rewards: return over trajectories 1-40, 41-100, 201-400; regret / 400
 REFERENCE_PSRL_RIVERSWIM = (6.55, 9.71, 9.64, 126.0)
-# runs behind each reference cell (algorithms.md §5.5)
+# runs behind each reference cell (docs/algorithms.md §5.5)
 REFERENCE_RUNS = {"blr": 20, "logistic": 20, "gpr": 20, "gp-preference": 10, "psrl": 20}
 
 DPS_BINS = ((1, 20), (21, 50), (51, 100), (101, 200))
@@ -303,13 +303,15 @@ def _row(name: str, per_run: pd.Series, reference: float | None, reference_runs:
 
 
 def _plot(frame: pd.DataFrame, optimal: float, title: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # a figure of its own on the Agg canvas: no pyplot state, and the caller's
+    # matplotlib backend (e.g. a notebook's inline one) is left alone
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     g = frame.groupby("iteration")
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig = Figure(figsize=(10, 3.6))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2)
     for ax, col, lab in (
         (axes[0], "return", "return (mean of the iteration's trajectories)"),
         (axes[1], "cumulative_regret", "cumulative regret"),
@@ -324,4 +326,3 @@ def _plot(frame: pd.DataFrame, optimal: float, title: str, path: Path) -> None:
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)

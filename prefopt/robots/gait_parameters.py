@@ -3,7 +3,7 @@ r"""The six exoskeleton gait parameters, their bounds and discretization.
 Bounds and steps are those of the deployed LineCoSpar exoskeleton study
 (Tucker et al., "Human Preference-Based Learning for High-dimensional
 Optimization of Exoskeleton Walking Gaits", IROS 2020; see
-``algorithms.md`` §3.4). The grid of each parameter is ``lower + k * step`` for
+``docs/algorithms.md`` §3.4). The grid of each parameter is ``lower + k * step`` for
 ``k = 0 .. n - 1`` with ``n = floor((upper - lower) / step) + 1``, which gives
 15 · 10 · 6 · 5 · 6 · 6 = 162,000 gaits. Angles are in degrees here and in
 radians inside the generator.

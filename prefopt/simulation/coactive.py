@@ -6,7 +6,7 @@ for every executed action, possibly a suggested one, recorded as
 model can give suggestions their own noise). All rules are batched over runs:
 rows without feedback are kept and flagged by ``mask`` (weight 0).
 
-- :class:`CoSparGradientFeedback`: the CoSpar 2-D rule (algorithms.md §2.2) on
+- :class:`CoSparGradientFeedback`: the CoSpar 2-D rule (docs/algorithms.md §2.2) on
   a gridded objective, in grid indices.
 - :class:`GradientFeedback`: LineCoSpar's Hartmann rule (§3.2), on points.
 - :class:`BoxFeedback`: POLAR's rule (§3.2) with linear (not squared) distances.
@@ -390,7 +390,7 @@ class BoxFeedback:
 
 
 class RandomStepFeedback:
-    r"""The LineCoSpar random-polynomial rule (``algorithms.md`` §3.2).
+    r"""The LineCoSpar random-polynomial rule (``docs/algorithms.md`` §3.2).
 
     Up to ``num_tries`` times, pick a random dimension :math:`j` and direction
     :math:`\pm 1` and propose :math:`x' = x \pm \delta_j e_j`; give the first

@@ -13,7 +13,7 @@ Indexing follows the reference code: the objective at grid point ``k``
 np.gradient(sample, 1/29, 1/29)`` (central differences inside, one-sided at
 the edges).
 
-References: algorithms.md §2.2, §2.3, §7.1; CoSpar (Tucker, Novoseller et
+References: docs/algorithms.md §2.2, §2.3, §7.1; CoSpar (Tucker, Novoseller et
 al., "Preference-based learning for exoskeleton gait optimization", ICRA 2020,
 arXiv 1909.12316).
 """

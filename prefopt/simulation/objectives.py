@@ -15,7 +15,7 @@ float64 points returns the ``batch_shape`` utilities; it knows its ``bounds``
 - The random separable polynomials over the exoskeleton box are in
   :mod:`prefopt.simulation.polynomials`.
 
-References: algorithms.md §3.3, §4, §7 (CoSpar, Tucker, Novoseller et al.,
+References: docs/algorithms.md §3.3, §4, §7 (CoSpar, Tucker, Novoseller et al.,
 ICRA 2020; LineCoSpar, Tucker, Cheng et al., IROS 2020; the Hartmann tables of
 Surjanovic & Bingham's Virtual Library of Simulation Experiments).
 """
@@ -378,7 +378,7 @@ class BoTorchObjective(Objective):
 
 
 def hartmann(dim: int = 6) -> BoTorchObjective:
-    r"""Hartmann 3 or 6, negated to be maximized (algorithms.md §7.2).
+    r"""Hartmann 3 or 6, negated to be maximized (docs/algorithms.md §7.2).
 
     :math:`u(x) = \sum_{i=1}^4 \alpha_i \exp(-\sum_j A_{ij}(x_j - P_{ij})^2)` on
     :math:`[0, 1]^d` with the standard tables (BoTorch's; H3 with

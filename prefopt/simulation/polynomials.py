@@ -1,4 +1,4 @@
-r"""Random separable polynomials over the exoskeleton gait box (algorithms.md §3.3).
+r"""Random separable polynomials over the exoskeleton gait box (docs/algorithms.md §3.3).
 
 LineCoSpar's 6-D synthetic study draws ``coefs ~ U(-1, 1)^{6 x 2}`` and uses
 :math:`u(x) = \sum_j w_j p(x_j)` with one degree-5 polynomial :math:`p` shared

@@ -25,7 +25,7 @@ Every call draws one `batch_shape x p x 3` block of uniforms from the
 generator, so a batched call equals a loop of per-run calls on the same
 generator, run after run.
 
-References: algorithms.md §1.2, §2.2, §5.4; K. Lee, L. Smith, A. Dragan,
+References: docs/algorithms.md §1.2, §2.2, §5.4; K. Lee, L. Smith, A. Dragan,
 P. Abbeel, "B-Pref: Benchmarking preference-based reinforcement learning",
 NeurIPS Datasets and Benchmarks 2021.
 """

@@ -17,7 +17,7 @@ from prefopt.experiments import (
     runs_by_trials,
 )
 
-# The table of shared/data/README.md (algorithms.md §2.3).
+# The table of shared/data/README.md (docs/algorithms.md §2.3).
 README_TABLE = {
     "n2_b0": [0.502, 0.578, 0.657, 0.752, 0.801, 0.877],
     "n3_b0": [0.561, 0.642, 0.814, 0.866, 0.899, 0.927],
@@ -65,11 +65,14 @@ def test_aggregate_matches_numpy():
     agg = aggregate(results_frame(v, v))
     assert agg["trial"].tolist() == [1, 2, 3, 4, 5]
     assert np.allclose(agg["mean"], v.mean(0))
-    assert np.allclose(agg["std"], v.std(0))
-    assert np.allclose(agg["sem"], v.std(0) / np.sqrt(7))
+    # the sample SD and the usual standard error of the mean
+    assert np.allclose(agg["std"], v.std(0, ddof=1))
+    assert np.allclose(agg["sem"], v.std(0, ddof=1) / np.sqrt(7))
     assert (agg["count"] == 7).all()
-    agg1 = aggregate(results_frame(v, v), ddof=1)
-    assert np.allclose(agg1["std"], v.std(0, ddof=1))
+    agg0 = aggregate(results_frame(v, v), ddof=0)  # numpy's (the reference tables' SD)
+    assert np.allclose(agg0["std"], v.std(0))
+    one = aggregate(results_frame(v[:1], v[:1]))
+    assert one["sem"].isna().all()  # one run: no standard error
 
 
 def test_reference_table_reproduces_readme():
@@ -80,7 +83,7 @@ def test_reference_table_reproduces_readme():
     assert abs(table.loc["n1_b1_coactive", 50] - 0.874) < 5e-4
     assert abs(table.loc["n1_b1_coactive", 150] - 0.932) < 5e-4
     sd = cospar_2d_reference_table(statistic="std")
-    assert abs(sd.loc["n2_b0", 10] - 0.221) < 5e-4  # algorithms.md §2.3
+    assert abs(sd.loc["n2_b0", 10] - 0.221) < 5e-4  # docs/algorithms.md §2.3
     assert abs(sd.loc["n1_b1_coactive", 150] - 0.173) < 5e-4
 
 

@@ -26,8 +26,14 @@ def test_studies_write_results_plot_and_summary(tmp_path, name, options):
 
 
 def test_cospar_summary_has_the_reference_numbers(tmp_path):
-    result = run_study("cospar-2d", variant="n2_b0", runs=2, trials=10, out=tmp_path)
-    assert "0.502" in result.summary  # the reference mean at t = 10
+    from prefopt.experiments.results import cospar_2d_reference_table
+
+    result = run_study("cospar-2d", variant="n2_b0", runs=2, trials=12, out=tmp_path)
+    # the reference over the same two functions, at t = 10 and at the last trial
+    ref = cospar_2d_reference_table([10, 12], runs=2).loc["n2_b0"]
+    assert f"{ref[10]:.3f}" in result.summary and f"{ref[12]:.3f}" in result.summary
+    assert "on functions 0-1" in result.summary
+    assert abs(cospar_2d_reference_table([10]).loc["n2_b0", 10] - 0.502) < 5e-4  # all 100
 
 
 @pytest.mark.parametrize(
@@ -86,3 +92,8 @@ def test_a_run_does_not_depend_on_the_number_of_runs(name, options):
     three = run_study(name, runs=3, **options).frame
     first = three[three["run"] == 0].reset_index(drop=True)
     pd.testing.assert_frame_equal(one.reset_index(drop=True), first)
+
+
+def test_summaries_end_at_the_last_trial():
+    result = run_study("exo-polynomials", runs=2, trials=8)
+    assert "      8  " in result.summary  # fewer trials than the first mark (10)

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import math
 
+import pandas as pd
 import pytest
 import torch
 
@@ -173,6 +174,14 @@ def test_run_bandit_study_writes_outputs(tmp_path):
         assert study.paths[key].exists()
     assert set(study.results["method"]) == set(BANDIT_METHODS)
     assert "cumulative regret" in study.paths["summary"].read_text().lower()
+
+
+def test_a_bandit_run_does_not_depend_on_the_number_of_runs(tmp_path):
+    kw = dict(credit="blr", noise="gaussian:0.5", iterations=5, num_actions=10, info_every=0)
+    one = run_bandit_study(runs=1, out_dir=tmp_path / "one", **kw).results
+    three = run_bandit_study(runs=3, out_dir=tmp_path / "three", **kw).results
+    first = three[three["run"] == 0].reset_index(drop=True)
+    pd.testing.assert_frame_equal(one.reset_index(drop=True), first)
 
 
 @pytest.mark.parametrize(

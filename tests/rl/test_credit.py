@@ -79,7 +79,7 @@ def test_cov_scale_shrinks_the_sampling_covariance():
 
 
 def test_curvature_scale_four_is_the_reference_hessian():
-    """The reference's Hessian (algorithms.md §5.3) with its labels y = 0.5.
+    """The reference's Hessian (docs/algorithms.md §5.3) with its labels y = 0.5.
 
     H = Σ0^-1 + Σ_i x_i x_i^T e^{y x_i^T r} / (1 + e^{y x_i^T r})^2.
     """

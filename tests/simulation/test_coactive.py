@@ -246,7 +246,7 @@ def test_bad_inputs(handmade):
     [("n2_b0_coactive", 70.8), ("n3_b0_coactive", 55.6), ("n1_b1_coactive", 54.5)],
 )
 def test_cospar_rule_reproduces_reference_suggestion_counts(variant, per_run):
-    # algorithms.md §2.2: suggestions per run measured from the shipped result
+    # docs/algorithms.md §2.2: suggestions per run measured from the shipped result
     # files. The executed grid points are recovered from their (unique) values.
     from prefopt.simulation import load_cospar_2d_reference_results
 
