@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from prefopt.exceptions import InputDataError
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
 from prefopt.robots.gait_parameters import GaitParameters
 from prefopt.robots.model import ExoskeletonModel
@@ -79,6 +80,16 @@ def cost_of_transport(
     Returns:
         The dimensionless COT.
     """
+    tau, v, t = np.asarray(tau, dtype=float), np.asarray(v, dtype=float), np.asarray(t, dtype=float)
+    if tau.ndim != 2 or tau.shape != v.shape or t.shape != tau.shape[:1]:
+        raise InputDataError(
+            f"Expected tau and v of shape K x n and t of shape K, got {tau.shape}, "
+            f"{v.shape} and {t.shape}."
+        )
+    if not (np.isfinite(mass) and mass > 0 and np.isfinite(distance) and distance > 0):
+        raise InputDataError(
+            f"Expected a positive mass and distance, got mass {mass} and distance {distance}."
+        )
     power = np.abs(tau * v).sum(axis=-1)
     energy = float(np.sum(0.5 * (power[1:] + power[:-1]) * np.diff(t)))
     return energy / (mass * GRAVITY * distance)
@@ -198,6 +209,11 @@ class GaitEvaluator:
 
     def evaluate(self, params: GaitParameters) -> GaitEvaluation:
         """Generate the gait of ``params`` and evaluate it."""
+        if not isinstance(params, GaitParameters):
+            raise InputDataError(
+                f"Expected GaitParameters (e.g. GaitParameters.from_tensor(x)), got "
+                f"{type(params).__name__}."
+            )
         return self.evaluate_gait(self.generator.generate(params))
 
     def evaluate_gait(self, gait: Gait) -> GaitEvaluation:
@@ -244,8 +260,9 @@ class GaitEvaluator:
         cot = cost_of_transport(
             tau_j, gait.v[:, 6:], gait.t, mass, gait.params.step_length
         )
-        if not np.isfinite(cot):
-            margins["ik"] = min(margins["ik"], -1.0)
+        if not np.isfinite(cot):  # (min() would keep a NaN margin)
+            ik = margins["ik"]
+            margins["ik"] = -1.0 if not np.isfinite(ik) else min(ik, -1.0)
         return GaitEvaluation(
             gait=gait,
             joint_names=exo.joint_names,

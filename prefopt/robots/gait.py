@@ -210,6 +210,8 @@ class GaitGenerator:
         Returns:
             The :class:`Gait` (IK errors are reported, never raised).
         """
+        if not isinstance(params, GaitParameters):
+            raise InputDataError(f"Expected GaitParameters, got {type(params).__name__}.")
         n = self.num_knots
         dt = params.step_duration / n
         t = dt * np.arange(-2, n + 3, dtype=np.float64)  # two ghost knots per side

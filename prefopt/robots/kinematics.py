@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from prefopt.exceptions import InputDataError
 from prefopt.robots.model import ExoskeletonModel
 
 __all__ = [
@@ -78,6 +79,8 @@ def leg_ik(
     spec = exo.spec
     A, B = spec.thigh_length, spec.shank_length
     if isinstance(side, str):
+        if side not in ("left", "right"):
+            raise InputDataError(f"Expected side 'left' or 'right', got {side!r}.")
         sign = np.array(1.0 if side == "left" else -1.0)
     else:
         sign = np.asarray(side, dtype=np.float64)

@@ -145,3 +145,26 @@ def test_corners_evaluate_without_errors(
     assert math.isfinite(result.cot)
     assert np.isfinite(result.margin_vector()).all()
     assert result.tau.shape == (31, 12)
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        ((np.ones((5, 2)), np.ones((5, 2)), np.linspace(0, 1, 5), 10.0, 0.0), "positive"),
+        ((np.ones((5, 2)), np.ones((5, 2)), np.linspace(0, 1, 5), 0.0, 1.0), "positive"),
+        ((np.ones((5, 2)), np.ones((5, 2)), np.linspace(0, 1, 5), 10.0, -1.0), "positive"),
+        ((np.ones((5, 2)), np.ones((4, 2)), np.linspace(0, 1, 5), 10.0, 1.0), "shape"),
+    ],
+)
+def test_cost_of_transport_refuses_bad_input(args, match) -> None:
+    from prefopt.exceptions import InputDataError
+
+    with pytest.raises(InputDataError, match=match):
+        cost_of_transport(*args)
+
+
+def test_evaluate_refuses_what_is_not_gait_parameters(evaluator: GaitEvaluator) -> None:
+    from prefopt.exceptions import InputDataError
+
+    with pytest.raises(InputDataError, match="GaitParameters"):
+        evaluator.evaluate((0.1, 1.0, 0.28, 0.07, 7.0, 12.0))  # type: ignore[arg-type]

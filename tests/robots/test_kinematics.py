@@ -96,3 +96,10 @@ def test_whole_body_ik_converges_to_closed_form(exo: ExoskeletonModel) -> None:
     assert residual < 1e-9
     assert iterations < 20
     np.testing.assert_allclose(pin.difference(exo.model, q, q_ref), 0, atol=1e-7)
+
+
+def test_leg_ik_refuses_an_unknown_side(exo) -> None:
+    from prefopt.exceptions import InputDataError
+
+    with pytest.raises(InputDataError, match="'left' or 'right'"):
+        leg_ik(exo, "Left", np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)))
