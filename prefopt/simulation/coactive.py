@@ -206,12 +206,22 @@ class CoSparGradientFeedback:
 
 
 def _finite_gradient(
-    utility: Callable[[Tensor], Tensor], X: Tensor, f0: Tensor, eps: float
+    utility: Callable[[Tensor], Tensor],
+    X: Tensor,
+    f0: Tensor,
+    eps: float,
+    upper: Tensor | None = None,
 ) -> Tensor:
-    """Forward differences (as ``scipy.optimize.approx_fprime``), `... x d`."""
-    d = X.shape[-1]
-    Xp = X.unsqueeze(-2) + eps * torch.eye(d, dtype=X.dtype)  # ... x d x d
-    return (utility(Xp) - f0.unsqueeze(-1)) / eps  # ... x d
+    """Forward differences (as ``scipy.optimize.approx_fprime``), `... x d`.
+
+    Where ``x_j + eps`` would leave the box (``upper``), the difference is taken
+    backwards, so that points on the box's edge need no utility outside it.
+    """
+    h = torch.full_like(X, eps)
+    if upper is not None:
+        h = torch.where(X + eps > upper, -h, h)
+    Xp = X.unsqueeze(-2) + torch.diag_embed(h)  # ... x d x d
+    return (utility(Xp) - f0.unsqueeze(-1)) / h  # ... x d
 
 
 class GradientFeedback:
@@ -266,7 +276,7 @@ class GradientFeedback:
         """`batch_shape x d` gradient of the utility at `batch_shape x d` points."""
         if self.method == "finite-difference":
             with torch.no_grad():
-                return _finite_gradient(self.utility, X, self.utility(X), self.eps)
+                return _finite_gradient(self.utility, X, self.utility(X), self.eps, self.bounds[1])
         with torch.enable_grad():
             Xr = X.detach().clone().requires_grad_(True)
             (grad,) = torch.autograd.grad(self.utility(Xr).sum(), Xr)
@@ -381,7 +391,10 @@ class BoxFeedback:
                 batch = X.shape[:-2]
                 Cb = C.expand(*batch, *C.shape[-2:])  # batch x N x d
                 cv = self.utility(Cb)  # batch x N
-                inside = ((Cb.unsqueeze(-3) - X.unsqueeze(-2)).abs() <= hw.unsqueeze(-2)).all(-1)
+                # (a relative tolerance: a grid point on the box's edge, e.g. 0.35 - 0.25
+                # = 0.10000000000000003 for half-width 0.1, belongs to the box)
+                tol = hw.unsqueeze(-2) * (1.0 + 1e-9)
+                inside = ((Cb.unsqueeze(-3) - X.unsqueeze(-2)).abs() <= tol).all(-1)
                 masked = torch.where(inside, cv.unsqueeze(-2), -math.inf)  # batch x k x N
                 best_v, best_i = masked.max(-1)  # batch x k
                 best = Cb.gather(-2, best_i.unsqueeze(-1).expand(*best_i.shape, X.shape[-1]))
@@ -417,13 +430,26 @@ class RandomStepFeedback:
             num_tries: Random proposals per executed action.
         """
         self.utility, self.bounds = utility, torch.as_tensor(bounds, dtype=_DTYPE)
-        self.step = torch.as_tensor(step, dtype=_DTYPE).expand(self.bounds.shape[-1])
+        if self.bounds.dim() != 2 or self.bounds.shape[0] != 2:
+            raise InputDataError(f"bounds must be `2 x d`, got {tuple(self.bounds.shape)}")
+        d = self.bounds.shape[-1]
+        step_t = torch.as_tensor(step, dtype=_DTYPE)
+        if step_t.dim() > 1 or (step_t.dim() == 1 and step_t.shape[0] not in (1, d)):
+            raise InputDataError(
+                f"step must be a scalar or `{d}` values, got {tuple(step_t.shape)}"
+            )
+        self.step = step_t.expand(d)
+        if not (torch.isfinite(self.step).all() and (self.step > 0).all()):
+            raise InputDataError(f"step must be positive and finite, got {step}")
+        if isinstance(num_tries, bool) or not isinstance(num_tries, int) or num_tries < 1:
+            raise InputDataError(f"num_tries must be an int >= 1, got {num_tries!r}")
         self.threshold, self.num_tries = threshold, num_tries
 
     def __call__(self, X: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         """Suggest for `batch x k x d` executed actions."""
-        if not isinstance(X, Tensor) or X.dim() < 2 or not torch.isfinite(X).all():
+        if not isinstance(X, Tensor) or X.dim() < 2:
             raise InputDataError("X must be a finite `batch x k x d` tensor")
+        X = check_points(X, self.bounds.shape[-1])
         *batch, k, d = X.shape
         T = self.num_tries
         dims = prandint(0, d, (*batch, k, T), generator)
@@ -433,8 +459,11 @@ class RandomStepFeedback:
         ).unsqueeze(-1)
         prop = X.unsqueeze(-2) + move  # batch x k x T x d
         inside = ((prop >= self.bounds[0]) & (prop <= self.bounds[1])).all(-1)
+        # out-of-box tries are no candidates: evaluated at a clamped copy (a utility
+        # need not be defined outside its box) and masked out
+        safe = torch.minimum(torch.maximum(prop, self.bounds[0]), self.bounds[1])
         u_x = self.utility(X)  # batch x k
-        u_p = self.utility(prop.reshape(*batch, k * T, d)).reshape(*batch, k, T)
+        u_p = self.utility(safe.reshape(*batch, k * T, d)).reshape(*batch, k, T)
         good = inside & (u_p - u_x.unsqueeze(-1) > self.threshold)  # batch x k x T
         first = good.to(torch.int8).argmax(-1)  # batch x k
         mask = good.any(-1)

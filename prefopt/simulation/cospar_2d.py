@@ -21,6 +21,7 @@ arXiv 1909.12316).
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from importlib import resources
 
@@ -160,13 +161,19 @@ def sample_cospar_2d_functions(
         A batched :class:`GridObjective` (``batch_shape = (num_functions,)``).
 
     Raises:
-        InputDataError: On ``num_functions < 1`` or ``grid_size < 2``.
+        InputDataError: On ``num_functions < 1``, ``grid_size < 2``, or a
+            non-positive outputscale, lengthscale or jitter.
     """
     if num_functions < 1 or grid_size < 2:
         raise InputDataError(
             f"need num_functions >= 1 and grid_size >= 2, got {num_functions}, "
             f"{grid_size}"
         )
+    for name, value in (("outputscale", outputscale), ("lengthscale", lengthscale)):
+        if not (math.isfinite(value) and value > 0):
+            raise InputDataError(f"{name} must be positive and finite, got {value!r}")
+    if not (math.isfinite(jitter) and jitter >= 0):
+        raise InputDataError(f"jitter must be finite and >= 0, got {jitter!r}")
     points = cospar_2d_grid(grid_size)  # N x 2
     sq = torch.cdist(points, points).square() / lengthscale**2  # N x N
     K = outputscale * torch.exp(-0.5 * sq)

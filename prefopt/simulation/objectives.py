@@ -27,6 +27,7 @@ import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from botorch.test_functions.synthetic import Hartmann, SyntheticTestFunction
 from torch import Tensor
@@ -334,11 +335,14 @@ class GridObjective(Objective):
 
 
 class BoTorchObjective(Objective):
-    r"""A BoTorch synthetic test function as a utility: :math:`u(x) = -f(x)`.
+    r"""A BoTorch synthetic test function as a utility to maximize.
 
-    BoTorch's functions are minimization problems in their standard form
-    (``evaluate_true``); the utility is its negation whatever the function's
-    ``negate`` flag, and ``optimal_value`` is :math:`-\min f`.
+    Most of BoTorch's functions are minimization problems in their standard form
+    (``evaluate_true``): the utility is then :math:`u = -f` and ``optimal_value``
+    is :math:`-\min f`. Functions that are maximization problems by default
+    (``_is_minimization_by_default = False``, e.g. ``Cosine8``) are used as they
+    are. The function's ``negate`` flag plays no part. Points outside the
+    function's bounds raise :class:`~prefopt.exceptions.InputDataError`.
 
     Args:
         function: The test function (noise is never added).
@@ -359,6 +363,7 @@ class BoTorchObjective(Objective):
                 f"function must be a botorch SyntheticTestFunction, got "
                 f"{type(function).__name__}"
             )
+        sign = -1.0 if getattr(function, "_is_minimization_by_default", True) else 1.0
         opt = getattr(function, "_optimal_value", None)
         try:
             optimizer = torch.as_tensor(function.optimizers)[0].to(_DTYPE).clone()
@@ -367,14 +372,22 @@ class BoTorchObjective(Objective):
         super().__init__(
             name=name or type(function).__name__.lower(),
             bounds=torch.as_tensor(function.bounds).to(_DTYPE),
-            optimal_value=None if opt is None else -float(opt),
+            optimal_value=None if opt is None else sign * float(opt),
             minimal_value=minimal_value,
             optimizer=optimizer,
         )
         self.function = function.to(_DTYPE)
+        self.sign = sign
 
     def evaluate(self, X: Tensor) -> Tensor:
-        return -self.function.evaluate_true(X)
+        lb, ub = self.bounds
+        tol = 1e-12 * (ub - lb)
+        outside = (X < lb - tol) | (X > ub + tol)  # noqa: SIM300
+        if bool(outside.any()):
+            raise InputDataError(
+                f"{self.name} is defined on its bounds {self.bounds.tolist()}; got points outside"
+            )
+        return self.sign * self.function.evaluate_true(X)
 
 
 def hartmann(dim: int = 6) -> BoTorchObjective:
@@ -389,7 +402,14 @@ def hartmann(dim: int = 6) -> BoTorchObjective:
     """
     if dim not in (3, 6):
         raise InputDataError(f"hartmann is defined here for dim 3 or 6, got {dim}")
-    return BoTorchObjective(Hartmann(dim=dim), name=f"hartmann{dim}", minimal_value=0.0)
+    obj = BoTorchObjective(Hartmann(dim=dim), name=f"hartmann{dim}", minimal_value=0.0)
+    # BoTorch keeps the tables in float32 (1.2 is 1.2000000477): back to the decimal
+    # literals, each the shortest decimal that rounds to its float32 value
+    for name in ("ALPHA", "A", "P"):
+        table = getattr(obj.function, name)
+        exact = [float(str(np.float32(v))) for v in table.reshape(-1).tolist()]
+        setattr(obj.function, name, torch.tensor(exact, dtype=_DTYPE).reshape(table.shape))
+    return obj
 
 
 COMPASS_GAIT_COT_COEFFICIENTS = (

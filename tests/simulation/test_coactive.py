@@ -13,6 +13,7 @@ from prefopt.simulation import (
     CoSparGradientFeedback,
     GradientFeedback,
     GridObjective,
+    RandomStepFeedback,
     cospar_2d_grid,
     gradient_thresholds,
     hartmann,
@@ -257,3 +258,44 @@ def test_cospar_rule_reproduces_reference_suggestion_counts(variant, per_run):
     executed = match.double().argmax(-1)  # 100 x 150
     fb = CoSparGradientFeedback(obj)(executed, generator=_gen(0))
     assert abs(fb.num_suggestions.double().mean().item() - per_run) < 0.05
+
+
+def test_gradient_rule_by_finite_differences_on_the_box_edge():
+    h = hartmann(3)
+    X = torch.tensor([[[1.0, 0.5, 0.5], [0.0, 1.0, 0.2]]], dtype=DT)
+    fd = GradientFeedback(h, h.bounds, method="finite-difference").gradient(X)
+    ad = GradientFeedback(h, h.bounds).gradient(X)
+    assert torch.allclose(fd, ad, atol=1e-5)
+
+
+def test_random_step_rule_near_the_edge_and_bad_input():
+    h = hartmann(3)
+    rule = RandomStepFeedback(h, h.bounds, torch.full((3,), 0.1, dtype=DT))
+    X = torch.tensor([[[0.95, 0.5, 0.5], [0.0, 0.02, 1.0]]], dtype=DT)
+    fb = rule(X, generator=torch.Generator().manual_seed(0))  # tries leave the box: no error
+    inside = (fb.suggested >= 0) & (fb.suggested <= 1)
+    assert inside.all()
+    with pytest.raises(InputDataError, match="num_tries"):
+        RandomStepFeedback(h, h.bounds, 0.1, num_tries=0)
+    with pytest.raises(InputDataError, match="step"):
+        RandomStepFeedback(h, h.bounds, torch.ones(2, dtype=DT))
+    with pytest.raises(InputDataError, match="x 3"):
+        rule(torch.rand(1, 2, 2, dtype=DT))
+
+
+def test_box_rule_keeps_grid_points_on_the_box_edge():
+    grid = torch.linspace(0, 1, 21, dtype=DT).unsqueeze(-1)  # step 0.05
+
+    class Identity:
+        def __call__(self, X):
+            return X[..., 0]
+
+        def normalize(self, v):
+            return v
+
+    rule = BoxFeedback(Identity(), torch.tensor([[0.0], [1.0]], dtype=DT), candidates=grid)
+    fb = rule(torch.tensor([[[0.25]]], dtype=DT))  # normalized 0.25 < 0.3: half-width 0.2
+    assert fb.mask.all() and fb.suggested.item() == pytest.approx(0.45)
+    fb = rule(torch.tensor([[[0.35]]], dtype=DT))  # < 0.6: half-width 0.1, edge point 0.45
+    assert fb.suggested.item() == pytest.approx(0.45)
+

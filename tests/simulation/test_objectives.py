@@ -156,7 +156,10 @@ def test_hartmann_maxima_and_formula(dim, best):
     X = torch.rand(
         64, dim, dtype=torch.float64, generator=torch.Generator().manual_seed(0)
     )
-    assert torch.allclose(h(X), _hartmann_by_hand(X, dim), atol=1e-12)
+    # the float64 tables (BoTorch's are float32: 1.2 is 1.2000000477 there)
+    assert torch.allclose(h(X), _hartmann_by_hand(X, dim), rtol=0.0, atol=1e-13)
+    with pytest.raises(InputDataError, match="outside"):
+        h(torch.full((1, dim), 1.1, dtype=torch.float64))
     assert (h(X) < best).all()
     assert abs(h.normalize(h(h.optimizer)).item() - 1) < 1e-4
     assert torch.equal(
@@ -179,6 +182,17 @@ def test_botorch_wrapper_negates():
         obj.normalize(obj(X))
     with pytest.raises(InputDataError):
         BoTorchObjective(lambda x: x)  # type: ignore[arg-type]
+
+
+def test_botorch_wrapper_keeps_maximization_problems():
+    from botorch.test_functions.synthetic import Cosine8
+
+    obj = BoTorchObjective(Cosine8())  # a maximization problem by default: max 0.8 at 0
+    assert obj.optimal_value == pytest.approx(0.8)
+    zero = torch.zeros(1, 8, dtype=torch.float64)
+    assert obj(zero).item() == pytest.approx(0.8)
+    X = torch.rand(16, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) - 0.5
+    assert (obj(X) <= 0.8).all()
 
 
 def test_compass_gait_grid_optimum():
