@@ -15,6 +15,7 @@ import math
 import warnings
 from dataclasses import astuple, dataclass, fields
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -105,7 +106,10 @@ class GaitParameters:
     def __post_init__(self) -> None:
         for i, f in enumerate(fields(self)):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            # numpy scalars count (e.g. GaitParameters(*float32_array)); bools do not
+            if isinstance(value, bool | np.bool_) or not isinstance(
+                value, int | float | np.integer | np.floating
+            ):
                 raise InputDataError(
                     f"Expected a real number for {f.name}, got {type(value).__name__}."
                 )
@@ -227,7 +231,19 @@ def normalized_to_indices(X: Tensor) -> Tensor:
 
 
 def indices_to_normalized(k: Tensor) -> Tensor:
-    """Normalized parameters of grid indices, ``batch_shape x 6``."""
+    """Normalized parameters of grid indices, ``batch_shape x 6``.
+
+    Raises:
+        InputDataError: On a last dimension other than 6 or indices off the grid.
+    """
+    if not isinstance(k, Tensor) or k.dim() < 1 or k.shape[-1] != 6:
+        shape = tuple(k.shape) if isinstance(k, Tensor) else type(k).__name__
+        raise InputDataError(f"Expected grid indices `batch_shape x 6`, got {shape}.")
+    sizes = torch.tensor(GAIT_GRID_SIZES)
+    if k.is_floating_point() or bool(((k < 0) | (k >= sizes)).any()):
+        raise InputDataError(
+            f"Expected integer grid indices in [0, {list(GAIT_GRID_SIZES)}) per parameter."
+        )
     lo, hi = GAIT_BOUNDS
     return (grid_values(k.reshape(-1, 6)).reshape(k.shape) - lo) / (hi - lo)
 

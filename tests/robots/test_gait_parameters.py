@@ -116,3 +116,23 @@ def test_float32_warns_and_is_converted() -> None:
         params = GaitParameters.from_normalized(x)
     assert any(issubclass(w.category, InputDataWarning) for w in caught)
     assert params == GaitParameters.nominal()
+
+
+def test_numpy_scalars_are_real_numbers_and_grid_indices_are_checked():
+    import numpy as np
+
+    from prefopt.exceptions import InputDataError
+    from prefopt.robots.gait_parameters import indices_to_normalized
+
+    values = np.array([0.1297, 1.0165, 0.28, 0.07, 7, 12], dtype=np.float32)
+    p = GaitParameters(*values)
+    assert abs(p.step_length - 0.1297) < 1e-7 and p.pelvis_roll == 7.0
+    GaitParameters(*values.astype(np.float64)[:4], np.int64(7), np.int64(12))
+    with pytest.raises(InputDataError, match="real number"):
+        GaitParameters(np.bool_(True))
+    with pytest.raises(InputDataError, match="grid indices"):
+        indices_to_normalized(torch.tensor([[20, 0, 0, 0, 0, 0]]))
+    with pytest.raises(InputDataError, match="grid indices"):
+        indices_to_normalized(torch.tensor([[-1, 0, 0, 0, 0, 0]]))
+    with pytest.raises(InputDataError, match="x 6"):
+        indices_to_normalized(torch.tensor([[0, 0]]))
