@@ -102,8 +102,12 @@ class GaitGenerator:
         knee_ratio: float = 0.95,
         tol: float = 1e-6,
     ) -> None:
-        if num_knots < 4:
-            raise InputDataError(f"Expected num_knots >= 4, got {num_knots}.")
+        if isinstance(num_knots, bool) or not isinstance(num_knots, int) or num_knots < 4:
+            raise InputDataError(f"Expected an int num_knots >= 4, got {num_knots!r}.")
+        if not (math.isfinite(knee_ratio) and 0 < knee_ratio <= 1):
+            raise InputDataError(f"Expected knee_ratio in (0, 1], got {knee_ratio}.")
+        if not (math.isfinite(tol) and tol > 0):
+            raise InputDataError(f"Expected a positive tol, got {tol}.")
         self.exo = exo
         self.data = exo.model.createData()
         self.num_knots = int(num_knots)
@@ -117,8 +121,10 @@ class GaitGenerator:
         if com_height is None:
             offset, _ = self._chord_for(0.0)
             com_height = self._hip_z - float(offset[2])
-        if not (math.isfinite(com_height) and com_height > 0):
-            raise InputDataError(f"Expected a positive com_height, got {com_height}.")
+        # the LIPM reference needs sinh(omega T / 2) finite for the slowest steps:
+        # omega = sqrt(g / h), so h well below a millimetre overflows it
+        if not (math.isfinite(com_height) and com_height >= 1e-3):
+            raise InputDataError(f"Expected a com_height of at least 1 mm, got {com_height}.")
         self.com_height = float(com_height)
 
     def _com(

@@ -110,3 +110,21 @@ def test_bad_generator_arguments(exo: ExoskeletonModel) -> None:
         GaitGenerator(exo, num_knots=2)
     with pytest.raises(InputDataError):
         GaitGenerator(exo, com_height=-1.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num_knots": 4.5}, "num_knots"),
+        ({"num_knots": 2}, "num_knots"),
+        ({"com_height": 1e-6}, "com_height"),
+        ({"knee_ratio": 1.5}, "knee_ratio"),
+        ({"tol": 0.0}, "tol"),
+    ],
+)
+def test_generator_refuses_bad_settings(exo, kwargs, match) -> None:
+    from prefopt.exceptions import InputDataError
+    from prefopt.robots.gait import GaitGenerator
+
+    with pytest.raises(InputDataError, match=match):
+        GaitGenerator(exo, **kwargs)
