@@ -364,9 +364,9 @@ def test_preset_values_are_exact_and_lengthscale_zero_is_a_delta_kernel():
     from prefopt.models.presets import DPS_GP_PREFERENCE
 
     k = COSPAR_2D.covar_module(2)
-    assert float(k.base_kernel.lengthscale) == 0.15
-    assert abs(float(k.outputscale) - 1e-4) < 1e-19
-    assert float(default_covar_module(2).outputscale) == 4.0
+    assert float(k.base_kernel.lengthscale.detach()) == 0.15
+    assert abs(float(k.outputscale.detach()) - 1e-4) < 1e-19
+    assert float(default_covar_module(2).outputscale.detach()) == 4.0
     X = torch.rand(6, 3, dtype=DT)
     model = DPS_GP_PREFERENCE.make_model(X, torch.tensor([[0, 1], [2, 3]]))
     assert isinstance(model.covar_module.base_kernel, KroneckerDeltaKernel)
