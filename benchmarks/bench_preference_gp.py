@@ -354,23 +354,33 @@ class Paired:
 
 
 def paired(
-    d: int, n: int, what: str, ours: Callable[[], Any], theirs: Callable[[], Any], budget: float
+    d: int,
+    n: int,
+    what: str,
+    ours: Callable[[Any], Any],
+    theirs: Callable[[Any], Any],
+    budget: float,
+    setup: tuple[Callable[[], Any], Callable[[], Any]] | None = None,
 ) -> Paired:
     """Time ``ours`` and ``theirs`` alternately (after one warm-up call each).
 
     Both calls then see the same machine: on a shared machine the speed of a
     call drifts by 30-50% over minutes, so timings of the two models taken minutes
     apart (the main table) can move their ratio by as much. Rounds go on until
-    ``budget`` seconds are spent (at least 3, at most ``TIMING.repeats``).
+    ``budget`` seconds are spent (at least 3, at most ``TIMING.repeats``). Each
+    call gets the result of its (untimed) ``setup`` function, e.g. a fresh model.
     """
-    ours(), theirs()
+    make_a, make_b = setup if setup is not None else (lambda: None, lambda: None)
+    ours(make_a()), theirs(make_b())
     a: list[float] = []
     b: list[float] = []
     spent = 0.0
     while len(a) < max(3, TIMING.repeats) and (len(a) < 3 or spent < budget):
-        for fn, out in ((ours, a), (theirs, b)) if len(a) % 2 == 0 else ((theirs, b), (ours, a)):
+        calls = ((ours, make_a, a), (theirs, make_b, b))
+        for fn, make, out in calls if len(a) % 2 == 0 else calls[::-1]:
+            arg = make()
             t0 = time.perf_counter()
-            fn()
+            fn(arg)
             dt = time.perf_counter() - t0
             out.append(dt)
             spent += dt
@@ -395,16 +405,20 @@ def paired_targets(
     if b.fitted and b.fit < fit_budget / 3:
         with contextlib.redirect_stdout(io.StringIO()):  # fit warnings: reported above
 
-            def fit_ours() -> None:
-                fit(mll_of(build_prefopt(X, comps, kernel)))
+            def fit_fresh(model: Any) -> None:  # the model is built untimed, as in the main table
+                fit(mll_of(model))
 
-            def fit_theirs() -> None:
-                fit(mll_of(build_botorch(X, comps, kernel)))
+            def builders() -> tuple[Callable[[], Any], Callable[[], Any]]:
+                return (lambda: build_prefopt(X, comps, kernel)), (
+                    lambda: build_botorch(X, comps, kernel)
+                )
 
-            out.append(paired(d, n, "fit_gpytorch_mll", fit_ours, fit_theirs, fit_budget))
+            out.append(
+                paired(d, n, "fit_gpytorch_mll", fit_fresh, fit_fresh, fit_budget, builders())
+            )
 
-    def post(model: Any) -> Callable[[], Any]:
-        def call() -> Any:
+    def post(model: Any) -> Callable[[Any], Any]:
+        def call(_: Any) -> Any:
             post = model.posterior(Xtest)
             return post.mean, post.variance
 

@@ -144,7 +144,7 @@ def study(
     ),
     reference_numerics: bool = typer.Option(
         None,
-        "--reference-numerics",
+        "--reference-numerics/--no-reference-numerics",
         help="cospar-2d: reproduce the reference code's silent MAP failure (not a fix).",
     ),
 ) -> None:

@@ -170,14 +170,14 @@ class PreferenceData:
             raise InputDataError(
                 f"PreferenceData holds one run: datapoints must be `n x d`, got {tuple(X.shape)}"
             )
-        m = self.comparisons.shape[0] if self.comparisons.dim() >= 1 else 0
+        if not isinstance(self.comparisons, Tensor) or self.comparisons.dim() != 2:
+            got = getattr(self.comparisons, "shape", type(self.comparisons).__name__)
+            raise InputDataError(f"comparisons must be an `m x 2` tensor, got {got}")
+        m = self.comparisons.shape[0]
         if self.weights is None:
             self.weights = torch.ones(m, dtype=X.dtype, device=X.device)
         if self.kinds is None:
             self.kinds = torch.zeros(m, dtype=torch.long, device=X.device)
-        if not isinstance(self.comparisons, Tensor) or self.comparisons.dim() != 2:
-            got = getattr(self.comparisons, "shape", type(self.comparisons).__name__)
-            raise InputDataError(f"comparisons must be `m x 2`, got {tuple(got)}")
         self.weights = per_comparison(self.weights, (m,), "weights").to(X).contiguous()
         self.kinds = per_comparison(self.kinds, (m,), "kinds").long().contiguous()
         self.comparisons = validate_comparisons(self.comparisons, X.shape[0], self.weights)

@@ -74,6 +74,15 @@ def test_study_options_that_apply_are_used(tmp_path):
     assert "h3_n3_b0_redraws2" in text and "suggestions per run: 0.0" in text
 
 
+def test_flag_pairs_accept_their_negative_form(tmp_path):
+    result = runner.invoke(
+        app,
+        ["study", "cospar-2d", "--variant", "n2_b0", "--no-reference-numerics", "--runs", "1"]
+        + ["--trials", "4", "--out", str(tmp_path)],
+    )
+    assert result.exit_code == 0, result.output
+
+
 def test_demo_gp(tmp_path):
     result = runner.invoke(app, ["demo-gp", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output

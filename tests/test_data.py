@@ -49,3 +49,10 @@ def test_preference_data_refuses_bad_weights_kinds_and_appended_comparisons():
         data.append(torch.rand(1, 2, dtype=torch.float64), torch.tensor([[4, 0]])).num_comparisons
         == 2
     )
+
+
+def test_preference_data_refuses_comparisons_that_are_not_a_tensor():
+    from prefopt.data import PreferenceData
+
+    with pytest.raises(InputDataError, match="m x 2"):
+        PreferenceData(torch.rand(3, 2, dtype=torch.float64), [[0, 1]])  # type: ignore[arg-type]

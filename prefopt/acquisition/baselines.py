@@ -196,7 +196,8 @@ class ContinuousQEUBO(QueryStrategy):
         # parts of optimize_acqf draw from torch's global RNG: run it on a forked,
         # seeded copy, so the caller's global state is untouched and the result
         # depends on ``generator`` only
-        with torch.random.fork_rng(devices=[]):
+        cuda = [self.bounds.device] if self.bounds.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):
             torch.manual_seed(seed + 2)
             points, _ = optimize_acqf(
                 acqf,

@@ -236,7 +236,7 @@ class LineCoSpar(QueryStrategy):
             valid = (
                 visited
                 if visited_mask is None
-                else visited[visited_mask.expand(*visited.shape[:-1])]
+                else visited.expand(*visited_mask.shape, d)[visited_mask]
             )
             check_in_box(valid, self.bounds, "visited actions")
         if buffer is not None:

@@ -596,6 +596,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
         Raises:
             UnsupportedError: If ``Y`` is not an integer comparison tensor.
+            InputDataError: If ``Y`` indexes outside ``X``, ``X`` has another
+                dimension, or ``weights``/``kinds`` (keyword arguments) do not
+                give one value per new comparison.
         """
         if Y.is_floating_point() or Y.dtype == torch.bool or Y.shape[-1] != 2:
             raise UnsupportedError(
@@ -623,7 +626,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         w = torch.cat(
             [
                 self._weights.expand(*batch, -1),
-                ones if weights is None else weights.expand_as(ones),
+                ones
+                if weights is None
+                else per_comparison(weights, ones.shape, "weights").to(ones),
             ],
             dim=-1,
         )
@@ -632,7 +637,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 self._kinds.expand(*batch, -1),
                 torch.zeros_like(ones, dtype=torch.long)
                 if kinds is None
-                else kinds.expand(*batch, m_new),
+                else per_comparison(kinds, ones.shape, "kinds").long(),
             ],
             dim=-1,
         )

@@ -262,7 +262,7 @@ class GaitEvaluator:
         )
         if not np.isfinite(cot):  # (min() would keep a NaN margin)
             ik = margins["ik"]
-            margins["ik"] = -1.0 if not np.isfinite(ik) else min(ik, -1.0)
+            margins["ik"] = -1.0 if np.isnan(ik) else min(ik, -1.0)
         return GaitEvaluation(
             gait=gait,
             joint_names=exo.joint_names,

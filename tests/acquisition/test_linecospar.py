@@ -157,3 +157,12 @@ def test_redraws_avoid_repeating_the_buffered_incumbent():
     assert torch.equal(q2.points, q0.points)
     with pytest.raises(InputDataError, match="max_redraws"):
         LineCoSpar(model, BOX, 0.1, max_redraws=-1)
+
+
+def test_shared_visited_actions_with_a_batched_mask():
+    X = torch.rand(5, 4, dtype=DT, generator=torch.Generator().manual_seed(3))
+    comps = torch.tensor([[0, 1], [2, 3]]).expand(2, 2, 2)
+    model = LINECOSPAR.make_model(X.expand(2, 5, 4), comps)
+    mask = torch.tensor([[True, True, True, True, False], [True, True, True, True, True]])
+    q = LineCoSpar(model, BOX, 0.1)(X, visited_mask=mask, buffer=X[:1].expand(2, 1, 4))
+    assert q.points.shape == (2, 1, 4)

@@ -300,6 +300,14 @@ def test_condition_on_observations_refuses_bad_input():
         model.condition_on_observations(torch.rand(2, 3, dtype=DT), torch.tensor([[1, 0]]))
     with pytest.raises(UnsupportedError, match="long"):
         model.condition_on_observations(torch.rand(2, 2, dtype=DT), torch.tensor([[True, False]]))
+    with pytest.raises(InputDataError, match="weights must have shape"):
+        model.condition_on_observations(
+            torch.rand(2, 2, dtype=DT), torch.tensor([[0, 1]]), weights=torch.ones(3, dtype=DT)
+        )
+    with pytest.raises(InputDataError, match="kinds must be integer"):
+        model.condition_on_observations(
+            torch.rand(2, 2, dtype=DT), torch.tensor([[0, 1]]), kinds=torch.tensor([0.5])
+        )
 
 
 def test_fit_without_comparisons_gives_the_prior_mode():

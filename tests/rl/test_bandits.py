@@ -223,3 +223,9 @@ def test_sparring_ucb1_tries_every_arm_first_then_exploits():
     best = problem.values.argmax(-1)  # near-deterministic feedback: the best arm dominates
     late = (res.chosen[:, 40:] == best[:, None, None]).double().mean()
     assert late > 0.4  # uniform play would give 1/6
+
+
+@pytest.mark.parametrize("runs", [0, -1])
+def test_run_bandit_study_refuses_no_runs(tmp_path, runs):
+    with pytest.raises(InputDataError, match="runs"):
+        run_bandit_study(runs=runs, out_dir=tmp_path)
