@@ -108,11 +108,17 @@ class CompassGait:
             raise InputDataError(
                 f"Expected alpha in (0.02, 0.8) rad, got {self.alpha}."
             )
-        for name in ("m_leg", "m_hip", "leg_length", "b", "gravity"):
-            if not getattr(self, name) > 0:
-                raise InputDataError(
-                    f"Expected positive {name}, got {getattr(self, name)}."
-                )
+        for name in ("m_leg", "m_hip", "leg_length", "b", "gravity", "kp", "kd"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputDataError(f"Expected a positive finite {name}, got {value}.")
+        if not self.b < self.leg_length:
+            raise InputDataError(
+                f"Expected the leg's centre of mass on the leg, b < leg_length, got "
+                f"b = {self.b} and leg_length = {self.leg_length}."
+            )
+        if not (math.isfinite(self.slope) and abs(self.slope) < math.pi / 4):
+            raise InputDataError(f"Expected a finite slope below 45 degrees, got {self.slope}.")
 
     @property
     def a(self) -> float:

@@ -44,10 +44,9 @@ class DifferentiableKinematics:
         self._frames = self.chain.get_frame_indices("left_sole", "right_sole")
 
     def _check(self, joints: Tensor) -> Tensor:
-        if joints.shape[-1] != 12:
-            raise InputDataError(
-                f"Expected joint angles of shape batch x 12, got {tuple(joints.shape)}."
-            )
+        if not isinstance(joints, Tensor) or joints.dim() < 1 or joints.shape[-1] != 12:
+            shape = tuple(joints.shape) if hasattr(joints, "shape") else type(joints).__name__
+            raise InputDataError(f"Expected joint angles of shape batch x 12, got {shape}.")
         if not torch.isfinite(joints).all():
             raise InputDataError("Expected finite joint angles, got NaN or inf.")
         return joints.to(torch.float64)

@@ -120,6 +120,21 @@ class ExoskeletonSpec:
         missing = set(JOINT_SUFFIXES) - set(self.joint_limits)
         if missing:
             raise InputDataError(f"joint_limits lacks entries for {sorted(missing)}.")
+        extra = set(self.joint_limits) - set(JOINT_SUFFIXES)
+        if extra:
+            raise InputDataError(
+                f"joint_limits has unknown joint kinds {sorted(extra)}; "
+                f"expected {list(JOINT_SUFFIXES)}."
+            )
+        for kind, limits in self.joint_limits.items():
+            lo, hi, velocity, effort = (float(v) for v in limits)
+            if not all(math.isfinite(v) for v in (lo, hi, velocity, effort)):
+                raise InputDataError(f"joint_limits[{kind!r}] must be finite, got {limits}.")
+            if not (lo < hi and velocity > 0 and effort > 0):
+                raise InputDataError(
+                    f"joint_limits[{kind!r}] must be (lower < upper, velocity > 0, "
+                    f"effort > 0), got {limits}."
+                )
 
     @property
     def total_mass(self) -> float:

@@ -91,3 +91,7 @@ def test_bad_parameters() -> None:
         CompassGait(alpha=float("nan"))
     with pytest.raises(InputDataError):
         CompassGait(m_leg=-1.0)
+    with pytest.raises(InputDataError, match="slope"):
+        CompassGait(slope=float("nan"))
+    with pytest.raises(InputDataError, match="b < leg_length"):
+        CompassGait(b=1.5)

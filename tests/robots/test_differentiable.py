@@ -102,3 +102,7 @@ def test_bad_joint_input(kin: DifferentiableKinematics) -> None:
         kin.sole_poses(torch.zeros(2, 11, dtype=torch.float64))
     with pytest.raises(InputDataError, match="finite"):
         kin.sole_poses(torch.full((2, 12), float("nan"), dtype=torch.float64))
+    with pytest.raises(InputDataError, match="batch x 12"):
+        kin.sole_poses(torch.tensor(0.0))
+    with pytest.raises(InputDataError, match="batch x 12"):
+        kin.sole_poses(np.zeros(12))  # type: ignore[arg-type]

@@ -115,3 +115,17 @@ def test_bad_spec_raises(kwargs: dict[str, float]) -> None:
         ExoskeletonSpec(**kwargs)
     with pytest.raises(ValueError):
         ExoskeletonSpec(**kwargs)
+
+
+def test_bad_joint_limits_raise() -> None:
+    from prefopt.robots.model import JOINT_SUFFIXES
+
+    good = dict(ExoskeletonSpec().joint_limits)
+    bad = {k: (1.0, -1.0, 4.0, 100.0) for k in JOINT_SUFFIXES}  # lower > upper
+    with pytest.raises(InputDataError, match="lower < upper"):
+        ExoskeletonSpec(joint_limits=bad)
+    with pytest.raises(InputDataError, match="finite"):
+        ExoskeletonSpec(joint_limits={**good, JOINT_SUFFIXES[0]: (0.0, float("nan"), 1.0, 1.0)})
+    with pytest.raises(InputDataError, match="unknown joint kinds"):
+        ExoskeletonSpec(joint_limits={**good, "tail": (0.0, 1.0, 1.0, 1.0)})
+
