@@ -181,10 +181,6 @@ class PreferenceData:
         self.weights = per_comparison(self.weights, (m,), "weights").to(X).contiguous()
         self.kinds = per_comparison(self.kinds, (m,), "kinds").long().contiguous()
         self.comparisons = validate_comparisons(self.comparisons, X.shape[0], self.weights)
-        if self.comparisons.dim() != 2:
-            raise InputDataError(
-                f"comparisons must be `m x 2`, got {tuple(self.comparisons.shape)}"
-            )
         check_weights_and_kinds(self.weights, self.kinds, self.comparisons.shape[:-1])
 
     @property
@@ -249,6 +245,17 @@ class PreferenceData:
         """Index of the first datapoint equal to ``x`` (within ``atol``), or None."""
         hit = ((self.datapoints - x).abs() <= atol).all(dim=-1).nonzero()
         return int(hit[0]) if hit.numel() else None
+
+
+def check_step(step: float | Tensor, dim: int) -> Tensor:
+    """Validate a per-dimension step: a scalar or `d` values, finite and positive (`d`)."""
+    t = torch.as_tensor(step, dtype=torch.float64)
+    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, dim)):
+        raise InputDataError(f"step must be a scalar or `{dim}` values, got shape {tuple(t.shape)}")
+    t = t.expand(dim).clone()
+    if not (torch.isfinite(t).all() and (t > 0).all()):
+        raise InputDataError(f"step must be positive and finite in every dimension, got {step}")
+    return t
 
 
 def check_new_observations(X: Tensor, Y: Tensor, dim: int) -> None:

@@ -18,6 +18,7 @@ import torch
 from torch import Tensor
 
 from prefopt import random as prandom
+from prefopt.data import check_step
 from prefopt.exceptions import InputDataError
 
 __all__ = ["check_bounds", "grid_candidates", "random_line_candidates", "snap_to_grid"]
@@ -33,17 +34,6 @@ def check_bounds(bounds: Tensor, dim: int | None = None) -> Tensor:
     if not torch.isfinite(bounds).all() or not (bounds[0] < bounds[1]).all():
         raise InputDataError("bounds must be finite with lower < upper in every dimension")
     return bounds.to(torch.float64)
-
-
-def check_step(step: float | Tensor, dim: int) -> Tensor:
-    """Validate a per-dimension line step: a scalar or `d` values, finite and positive."""
-    t = torch.as_tensor(step, dtype=torch.float64)
-    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, dim)):
-        raise InputDataError(f"step must be a scalar or `{dim}` values, got shape {tuple(t.shape)}")
-    t = t.expand(dim).clone()
-    if not (torch.isfinite(t).all() and (t > 0).all()):
-        raise InputDataError(f"step must be positive and finite in every dimension, got {step}")
-    return t
 
 
 def check_in_box(X: Tensor, bounds: Tensor, name: str) -> None:

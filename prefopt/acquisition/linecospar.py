@@ -38,12 +38,11 @@ from prefopt.acquisition.base import Query, QueryStrategy
 from prefopt.acquisition.candidates import (
     check_bounds,
     check_in_box,
-    check_step,
     random_line_candidates,
     snap_to_grid,
 )
 from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
-from prefopt.data import validate_points
+from prefopt.data import check_step, validate_points
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import joint_samples
 

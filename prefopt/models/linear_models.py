@@ -124,10 +124,9 @@ class BayesianLinearUtility(Model, FantasizeMixin):
             kinds = torch.zeros(shape, dtype=torch.long, device=X.device)
         if not isinstance(weights, Tensor) or not weights.is_floating_point():
             raise InputDataError("weights must be a floating tensor, one per comparison")
-        if isinstance(kinds, Tensor) and kinds.is_floating_point():
-            raise InputDataError(f"kinds must be integer ComparisonKind values, got {kinds.dtype}")
         if comparisons.dim() < 2 or comparisons.shape[-1] != 2:
             validate_comparisons(comparisons, X.shape[-2])  # raises the shape error
+        kinds = per_comparison(kinds, comparisons.shape[:-1], "kinds")
         check_weights_and_kinds(weights, kinds, comparisons.shape[:-1])
         comparisons = validate_comparisons(comparisons, X.shape[-2], weights)
         batch = torch.broadcast_shapes(X.shape[:-2], comparisons.shape[:-2])

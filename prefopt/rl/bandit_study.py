@@ -52,6 +52,7 @@ from torch import Tensor
 
 from prefopt.exceptions import InputDataError
 from prefopt.models.linear import LinearPosterior
+from prefopt.random import RunGenerators
 from prefopt.rl.bandits import (
     BANDIT_METHODS,
     DuelingBandit,
@@ -266,22 +267,14 @@ def run_bandit_study(
         torch.randint(0, 2**62, (runs,), generator=torch.Generator().manual_seed(s)).tolist()
         for s in streams
     )
-    instances = [
-        DuelingBandit.random(
-            1,
-            utility_var=v,
-            num_actions=num_actions,
-            dim=dim,
-            action_set=action_set,
-            feedback=noise,
-            generator=torch.Generator().manual_seed(int(s)),
-        )
-        for s in instance_seeds
-    ]
-    problem = DuelingBandit(
-        torch.cat([p.actions for p in instances]),
-        torch.cat([p.utility for p in instances]),
-        instances[0].feedback,
+    problem = DuelingBandit.random(
+        runs,
+        utility_var=v,
+        num_actions=num_actions,
+        dim=dim,
+        action_set=action_set,
+        feedback=noise,
+        generator=RunGenerators.from_seeds(instance_seeds),
     )
     frames, info_rows = [], []
     for m in methods:

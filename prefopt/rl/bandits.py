@@ -80,6 +80,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from prefopt import random as prandom
 from prefopt.exceptions import InputDataError
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
@@ -200,7 +201,7 @@ def sphere_actions(
     *,
     min_distance: float | None = None,
     batch_shape: Sequence[int] = (),
-    generator: torch.Generator | None = None,
+    generator: prandom.GeneratorLike = None,
     max_proposals: int | None = None,
 ) -> Tensor:
     r"""Poisson-disk sample of actions on the unit sphere (dart throwing).
@@ -215,7 +216,8 @@ def sphere_actions(
         min_distance: Minimum distance (default ``0.6 (|S^{d-1}| / K)^{1/(d-1)}``,
             about 0.21 for ``K = 100`` in 3-D).
         batch_shape: Number of independent action sets.
-        generator: Random number generator.
+        generator: Random number generator, or one per action set (``RunGenerators``;
+            each set then depends on its own stream only).
         max_proposals: Give up after this many proposals (default ``1000 K``).
 
     Returns:
@@ -239,7 +241,15 @@ def sphere_actions(
     count = torch.zeros(B, dtype=torch.long)
     rows = torch.arange(B)
     for _ in range(limit):
-        x = torch.randn(B, d, generator=generator, dtype=D)
+        if isinstance(generator, prandom.RunGenerators):
+            # only the runs still placing points draw: each run's points, and what
+            # its stream draws next, do not depend on the other runs
+            x = torch.zeros(B, d, dtype=D)
+            x[:, 0] = 1.0
+            for i in (count < K).nonzero().flatten().tolist():
+                x[i] = torch.randn(d, generator=generator[i], dtype=D)
+        else:
+            x = torch.randn(B, d, generator=generator, dtype=D)
         x = x / x.norm(dim=-1, keepdim=True)  # B x d
         dist = (points - x.unsqueeze(-2)).norm(dim=-1)  # B x K
         filled = torch.arange(K) < count.unsqueeze(-1)
@@ -260,7 +270,7 @@ def box_actions(
     bounds: Tensor,
     *,
     batch_shape: Sequence[int] = (),
-    generator: torch.Generator | None = None,
+    generator: prandom.GeneratorLike = None,
 ) -> Tensor:
     """Uniform random actions in a box.
 
@@ -268,7 +278,7 @@ def box_actions(
         num_actions: ``K``.
         bounds: `2 x d` lower and upper bounds.
         batch_shape: Number of independent action sets.
-        generator: Random number generator.
+        generator: Random number generator, or one per action set (``RunGenerators``).
 
     Returns:
         `batch_shape x K x d` float64 actions.
@@ -279,7 +289,7 @@ def box_actions(
     bounds = bounds.to(D)
     if not torch.isfinite(bounds).all() or (bounds[1] <= bounds[0]).any():
         raise InputDataError("bounds must be finite with upper > lower")
-    u = torch.rand(*batch_shape, K, bounds.shape[1], generator=generator, dtype=D)
+    u = prandom.rand((*batch_shape, K, bounds.shape[1]), generator)
     return bounds[0] + u * (bounds[1] - bounds[0])
 
 
@@ -325,7 +335,7 @@ class DuelingBandit:
         bounds: Tensor | None = None,
         utility_var: float = 1.0,
         feedback: str | DuelingFeedback = "logistic:1",
-        generator: torch.Generator | None = None,
+        generator: prandom.GeneratorLike = None,
     ) -> DuelingBandit:
         r"""Random instances: action sets on the sphere or in a box, :math:`r \sim
         N(0, v I)`.
@@ -338,7 +348,8 @@ class DuelingBandit:
             bounds: `2 x d` box bounds (default ``[-1, 1]^d``).
             utility_var: Prior variance :math:`v` of the true weights.
             feedback: Feedback spec.
-            generator: Random number generator.
+            generator: Random number generator, or one per run (``RunGenerators``:
+                run ``r``'s instance then depends on its own stream only).
         """
         runs = _check_count(runs, "runs")
         if action_set == "sphere":
@@ -351,7 +362,7 @@ class DuelingBandit:
             raise InputDataError(f"action_set must be 'sphere' or 'box', got {action_set!r}")
         if not (math.isfinite(utility_var) and utility_var > 0):
             raise InputDataError(f"utility_var must be positive, got {utility_var!r}")
-        r = math.sqrt(utility_var) * torch.randn(runs, A.shape[-1], generator=generator, dtype=D)
+        r = math.sqrt(utility_var) * prandom.randn((runs, A.shape[-1]), generator)
         return cls(A, r, DuelingFeedback.parse(feedback))
 
     @property

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from prefopt.data import ComparisonKind
+from prefopt.data import ComparisonKind, check_step
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
 from prefopt.random import rand as prand
@@ -432,15 +432,7 @@ class RandomStepFeedback:
         self.utility, self.bounds = utility, torch.as_tensor(bounds, dtype=_DTYPE)
         if self.bounds.dim() != 2 or self.bounds.shape[0] != 2:
             raise InputDataError(f"bounds must be `2 x d`, got {tuple(self.bounds.shape)}")
-        d = self.bounds.shape[-1]
-        step_t = torch.as_tensor(step, dtype=_DTYPE)
-        if step_t.dim() > 1 or (step_t.dim() == 1 and step_t.shape[0] not in (1, d)):
-            raise InputDataError(
-                f"step must be a scalar or `{d}` values, got {tuple(step_t.shape)}"
-            )
-        self.step = step_t.expand(d)
-        if not (torch.isfinite(self.step).all() and (self.step > 0).all()):
-            raise InputDataError(f"step must be positive and finite, got {step}")
+        self.step = check_step(step, self.bounds.shape[-1])
         if isinstance(num_tries, bool) or not isinstance(num_tries, int) or num_tries < 1:
             raise InputDataError(f"num_tries must be an int >= 1, got {num_tries!r}")
         self.threshold, self.num_tries = threshold, num_tries

@@ -229,3 +229,15 @@ def test_sparring_ucb1_tries_every_arm_first_then_exploits():
 def test_run_bandit_study_refuses_no_runs(tmp_path, runs):
     with pytest.raises(InputDataError, match="runs"):
         run_bandit_study(runs=runs, out_dir=tmp_path)
+
+
+@pytest.mark.parametrize("action_set", ["sphere", "box"])
+def test_random_instances_with_run_generators_do_not_depend_on_the_other_runs(action_set):
+    from prefopt.random import RunGenerators
+
+    def draw(runs: int) -> DuelingBandit:
+        gens = RunGenerators.from_seeds(list(range(runs)))
+        return DuelingBandit.random(runs, action_set=action_set, generator=gens)
+
+    five, two = draw(5), draw(2)
+    assert torch.equal(five.actions[:2], two.actions) and torch.equal(five.utility[:2], two.utility)
