@@ -816,8 +816,9 @@ def whiten(
             :func:`curved_rows`). Leading t-batches share the factor and are
             folded into the columns of one triangular solve.
         overwrite_rhs: ``rhs`` is a temporary of the caller's: solve in its memory
-            where no gradient is needed (no `m' x q` output buffer to allocate
-            and fill; for a 1000 x 1000 solve 1-4 ms of page faults and copying).
+            (no `m' x q` output buffer to allocate and fill; for a 1000 x 1000
+            solve 1-4 ms of page faults and copying), under autograd through
+            :class:`_WhitenInPlace` (not for a leaf tensor that needs a gradient).
 
     Returns:
         `... x batch x m' x q` (``rhs`` itself when solved in place).
@@ -836,15 +837,38 @@ def whiten(
         V = V.reshape(*upper.shape[:-1], *t_shape, q)  # batch x m' x t x q
         return V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x b x m' x q
     # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
-    if (
-        overwrite_rhs
-        and not (torch.is_grad_enabled() and (rhs.requires_grad or upper.requires_grad))
-        and rhs.is_contiguous()
-        and rhs.shape[:-2] == upper.shape[:-2]
-    ):
-        torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
-        return rhs
+    if overwrite_rhs and rhs.is_contiguous() and rhs.shape[:-2] == upper.shape[:-2]:
+        grad = torch.is_grad_enabled() and (rhs.requires_grad or upper.requires_grad)
+        if not grad:
+            torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
+            return rhs
+        if not rhs.is_leaf:  # (a leaf that needs a gradient cannot be overwritten)
+            return _WhitenInPlace.apply(upper, rhs)
     return torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
+
+
+class _WhitenInPlace(torch.autograd.Function):
+    r""":math:`V = U^{-\top} R` solved in the memory of ``R`` (a temporary), differentiably.
+
+    With :math:`H = U^{-1} \bar V`: :math:`\bar R = H` and
+    :math:`\bar U = -\mathrm{triu}(V H^\top)`. Autograd's own solve would copy
+    ``R`` into a new `m x q` output (at m = q = 1000 about 1-3 ms of copying and
+    page faults, a tenth of the posterior).
+    """
+
+    @staticmethod
+    def forward(ctx, upper, rhs):  # type: ignore[override]
+        torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
+        ctx.mark_dirty(rhs)
+        ctx.save_for_backward(upper, rhs if ctx.needs_input_grad[0] else None)
+        return rhs
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        upper, V = ctx.saved_tensors
+        H = torch.linalg.solve_triangular(upper, grad, upper=True)  # U H = grad
+        grad_upper = None if V is None else -(V @ H.mT).triu()
+        return grad_upper, H
 
 
 # a comparison whose curvature share s_k^2 M_kk of B is at most this is left out

@@ -368,10 +368,34 @@ def test_whitening_in_the_right_hand_sides_memory_equals_the_plain_solve(batch):
     work = rhs.clone()
     inplace = laplace.whiten(state, work, overwrite_rhs=True)
     assert inplace is work and torch.allclose(inplace, plain, rtol=1e-12, atol=1e-14)
-    # a right-hand side in the autograd graph is never overwritten
+    # in the autograd graph: an intermediate is overwritten, with the plain solve's
+    # gradient; a leaf that needs a gradient never is
     leaf = rhs.clone().requires_grad_(True)
     graph = leaf * 1.0
     out = laplace.whiten(state, graph, overwrite_rhs=True)
-    assert out is not graph and torch.allclose(out, plain, rtol=1e-12, atol=1e-14)
-    out.sum().backward()
-    assert leaf.grad is not None and torch.isfinite(leaf.grad).all()
+    assert out is graph and torch.allclose(out, plain, rtol=1e-12, atol=1e-14)
+    weights = torch.randn(rhs.shape, dtype=torch.float64, generator=gen)
+    (grad,) = torch.autograd.grad((out * weights).sum(), leaf)
+    other = rhs.clone().requires_grad_(True)
+    ref = torch.linalg.solve_triangular(state.chol, other, upper=False)
+    (expected_grad,) = torch.autograd.grad((ref * weights).sum(), other)
+    assert torch.allclose(grad, expected_grad, rtol=1e-12, atol=1e-13)
+    kept = laplace.whiten(state, leaf, overwrite_rhs=True)
+    assert kept is not leaf and torch.equal(leaf.detach(), rhs)
+    assert torch.allclose(kept, plain, rtol=1e-12, atol=1e-14)
+
+
+def test_in_place_whitening_differentiates_in_the_factor_too():
+    gen = torch.Generator().manual_seed(4)
+    A = torch.randn(6, 6, dtype=torch.float64, generator=gen)
+    U0 = torch.linalg.cholesky(A @ A.T + 6 * torch.eye(6, dtype=torch.float64), upper=True)
+    R0 = torch.randn(6, 4, dtype=torch.float64, generator=gen)
+
+    def in_place(U: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        return laplace._WhitenInPlace.apply(U.triu(), R * 1.0)
+
+    args = (U0.clone().requires_grad_(True), R0.clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(in_place, args)
+    assert torch.autograd.gradgradcheck(in_place, args)
+    plain = torch.linalg.solve_triangular(U0.mT, R0, upper=False)
+    assert torch.allclose(in_place(*args), plain, rtol=1e-13, atol=1e-14)

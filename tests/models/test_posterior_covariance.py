@@ -5,7 +5,7 @@ import torch
 from gpytorch.kernels import MaternKernel, ScaleKernel
 
 from prefopt.models import PreferenceGP, default_covar_module, laplace
-from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
+from prefopt.models.posterior_covariance import LaplacePosteriorCovariance, column_squares
 from prefopt.models.rbf_gram import fused_pair_cross, fused_posterior_root
 
 
@@ -174,3 +174,41 @@ def test_flat_comparisons_left_out_of_the_solve_change_nothing(batch):
         again = model.posterior(Xt)
     assert state.restricted[1] is kept
     assert torch.equal(again.variance, post.variance) and torch.equal(again.mean, post.mean)
+
+
+@pytest.mark.parametrize("shape", [(0, 5), (1, 3), (130, 7), (2, 3, 70, 4)])
+def test_column_squares_equals_the_squared_sum_and_differentiates(shape):
+    gen = torch.Generator().manual_seed(5)
+    V = torch.randn(*shape, dtype=torch.float64, generator=gen)
+    out = column_squares(V)
+    assert out.shape == (*shape[:-2], shape[-1])
+    assert torch.allclose(out, (V * V).sum(-2), rtol=1e-13, atol=1e-15)
+    if shape[-2] > 0:
+        small = V[..., :9, :].clone().requires_grad_(True)
+        assert torch.autograd.gradcheck(column_squares, (small,))
+        assert torch.autograd.gradgradcheck(column_squares, (small,))
+
+
+@pytest.mark.parametrize("differentiable", [False, True])
+def test_in_place_whitening_keeps_the_posterior_gradients(differentiable):
+    """The posterior's solve overwrites its right-hand side under autograd (fixed or
+    differentiable mode); gradients equal those of an out-of-place solve."""
+    model, X, g = _model(nugget=0.0)
+    Xt = torch.rand(30, 2, dtype=torch.float64, generator=g).requires_grad_(True)
+    ls = model.covar_module.base_kernel.raw_lengthscale
+    state = model.laplace_state(differentiable=differentiable)
+    assert state.chol.requires_grad == differentiable
+    obs = model._observations()
+    mean, V = fused_posterior_root(model.covar_module, X, Xt, obs, 0.0, state)
+    cross = fused_pair_cross(model.covar_module, X, Xt, obs, 0.0)
+    rhs = state.sqrt_lam.unsqueeze(-1) * cross
+    V_ref = torch.linalg.solve_triangular(state.chol, rhs, upper=False)
+    assert torch.allclose(V, V_ref, rtol=1e-12, atol=1e-13)
+    w1 = torch.randn(mean.shape, dtype=torch.float64, generator=g)
+    w2 = torch.randn(V.shape[-1], V.shape[-1], dtype=torch.float64, generator=g)
+    grads = [
+        torch.autograd.grad((mean * w1).sum() + (W.mT @ W * w2).sum(), (Xt, ls), retain_graph=True)
+        for W in (V, V_ref)
+    ]
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
