@@ -842,7 +842,8 @@ def whiten(
         if not grad:
             torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
             return rhs
-        if not rhs.is_leaf:  # (a leaf that needs a gradient cannot be overwritten)
+        # autograd forbids overwriting a leaf that needs a gradient, or a view
+        if not rhs._is_view() and (rhs.grad_fn is not None or not rhs.requires_grad):
             return _WhitenInPlace.apply(upper, rhs)
     return torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
 

@@ -38,10 +38,13 @@ _SQUARE_ROWS = 64
 def column_squares(V: Tensor) -> Tensor:
     r""":math:`\sum_k V_{kj}^2`: `... x m x q` to `... x q`, differentiable (gradient :math:`2V`).
 
-    Squared slab by slab of rows: ``vecdot`` (and autograd's ``V * V``) squares
-    all of ``V`` into a new `m x q` tensor first, whose page faults cost up to
-    4 ms at 1000 x 1000 against 0.6-0.7 ms here.
+    On the CPU squared slab by slab of rows: ``vecdot`` (and autograd's ``V * V``)
+    squares all of ``V`` into a new `m x q` tensor first, whose page faults cost
+    up to 4 ms at 1000 x 1000 against 0.6-0.7 ms here. Elsewhere (CUDA), one
+    ``vecdot``.
     """
+    if V.device.type != "cpu":
+        return torch.linalg.vecdot(V, V, dim=-2)
     return _ColumnSquares.apply(V)
 
 

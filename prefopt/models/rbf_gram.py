@@ -12,7 +12,8 @@ computes the same :math:`M` from the three distinct winner/loser blocks
     M = s\,(E_{ww} - E_{wl} - E_{wl}^\top + E_{ll}) \oslash (s_k s_l), \qquad
     (E_{ab})_{kl} = \exp(-\tfrac12 \|z_{a_k} - z_{b_l}\|^2), \quad z = x / \ell,
 
-each one matrix product of augmented inputs and one ``exp``, and returns the
+each one matrix product of augmented inputs and one ``exp2`` (the exponent is
+formed in base 2: see ``_LOG2E``), and returns the
 gradients analytically: with :math:`B = (G \oslash (s_k s_l)) \odot E_{ab}` for
 each block,
 :math:`\partial L / \partial s = \pm\sum_{kl} B_{kl}` and
@@ -56,9 +57,9 @@ __all__ = [
 # log2(e): the kernel's exponents are formed in base 2 and raised with ``exp2``,
 # which torch vectorizes (SLEEF) about twice as fast as ``exp`` for float64 on
 # x86 CPUs with AVX2 or AVX-512 (0.22 ms against 0.43 ms per 2^18 values, one
-# thread). Folding the factor into one operand of the exponent's matrix product
-# rounds each product term once, as before: the blocks keep their O(|E| eps)
-# relative accuracy.
+# thread). The factor is folded into one operand of the exponent's matrix
+# product (one more rounding per operand entry): the blocks keep relative
+# errors of the same order, O(|E| eps), as with ``exp``.
 _LOG2E = 1.4426950408889634
 
 
@@ -84,8 +85,9 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
 
     ``Za``: `batch x m x d`, ``Zb``: `batch x q x d`.
 
-    One matrix product of the augmented inputs :math:`[z_a, \log c - \tfrac12|z_a|^2, 1]`
-    and :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent, with a row factor
+    One matrix product of the augmented inputs
+    :math:`\log_2 e\,[z_a, \log c - \tfrac12|z_a|^2, 1]` and
+    :math:`[z_b, 1, -\tfrac12|z_b|^2]` gives the exponent in base 2, with a row factor
     :math:`c_k` (``log_row``: `batch x m` logs; default 1) folded in. The exponent
     is not clamped at 0: where :math:`z_a = z_b` its rounding error is
     :math:`O(|z|^2 \epsilon)` either way.
@@ -142,11 +144,12 @@ def _rbf_block_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -
     r"""``_rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)`` (`m x q`, or batched).
 
     Unbatched, it is computed in slabs of rows, each slab's two blocks in a reused
-    buffer: the product, ``exp`` and difference of a slab run in cache, and no
+    buffer: the product, ``exp2`` and difference of a slab run in cache, and no
     `m x q` temporaries are allocated (at m = q = 1000, d = 6, the products, exps
-    and difference of the posterior's right-hand side in about 5.8 ms instead of
-    8.4 ms). Where gradients are needed (by default for a model's
-    hyperparameters) the backward pass recomputes the blocks.
+    and difference of the posterior's right-hand side took about 5.8 ms instead of
+    8.4 ms with ``exp``, and take 3.0-3.2 ms with ``exp2``). Where gradients are
+    needed (by default for a model's hyperparameters) the backward pass
+    recomputes the blocks.
     """
     if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1:
         return _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)
@@ -184,6 +187,7 @@ def _scaled_blocks(
     batch, m = Zw.shape[:-2], Zw.shape[-2]
     # log of each row's factor sqrt(s) c_k: the exponent of block (a, b) at (k, l)
     # is z_a,k . z_b,l + a_k + b_l with a_k = log(sqrt(s) c_k) - |z_a,k|^2 / 2
+    # (E holds it times log2(e), for exp2)
     log_c = obs.inv_scale.log() + 0.5 * outputscale.log().unsqueeze(-1)  # batch x m
     log_c = log_c.expand(*batch, m).unsqueeze(-1)  # batch x m x 1
     ones = torch.ones_like(log_c)
@@ -213,8 +217,8 @@ class _RBFPairGram(torch.autograd.Function):
 
     The three distinct blocks :math:`E_{ww}, E_{wl}, E_{ll}` of the kernel between
     winners and losers (:math:`E_{lw} = E_{wl}^\top`) come from one batched
-    product of augmented inputs and one ``exp``, with the outputscale and the
-    comparison scales folded into the exponent
+    product of augmented inputs and one ``exp2`` (base-2 exponents), with the
+    outputscale and the comparison scales folded into the exponent
     (:math:`s\,c_k c_l\,e^{x} = e^{x + \log s + \log c_k + \log c_l}`), so
     that each block is already scaled; no `n x n` kernel matrix or gathers from it.
     """
@@ -478,8 +482,9 @@ def fused_posterior_root(
     :math:`K(X_*, X) \tilde A^\top \beta` is then that right-hand side times
     :math:`\beta_k / s_k`, plus the plain blocks of the comparisons the mode has
     saturated (:func:`~prefopt.models.laplace.curved_rows`), which the whitening
-    leaves out. Where some :math:`s_k = 0` and no rows are left out, the plain
-    path is taken.
+    leaves out. Where some :math:`s_k = 0` remains on the rows solved (padding,
+    or a row flat in one batch member that another one needs), the plain path is
+    taken.
 
     Args:
         covar_module, X, Xt, obs, nugget: As :func:`fused_pair_cross`.
@@ -494,10 +499,10 @@ def fused_posterior_root(
     s, beta = state.sqrt_lam, state.beta
     lead = torch.broadcast_shapes(Xt.shape[:-2], inputs[0].shape[:-2], s.shape[:-1])
     rows = curved_rows(state, Xt.shape[-2] * lead.numel())
-    if rows is None and not bool((s > 0).all()):
-        return posterior_root(state, _pair_cross_blocks(inputs, Xt, nugget))
     if rows is not None:
         s, beta = s.index_select(-1, rows), beta.index_select(-1, rows)
+    if not bool((s > 0).all()):  # (a kept row can be padding in one batch member)
+        return posterior_root(state, _pair_cross_blocks(inputs, Xt, nugget))
     rhs = _pair_cross_blocks(inputs, Xt, nugget, rows, row_factor=s)
     mean = (rhs.mT @ (beta / s).unsqueeze(-1)).squeeze(-1)
     if rows is not None:  # the flat rows' share of the mean, from their plain blocks

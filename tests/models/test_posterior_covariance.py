@@ -191,8 +191,9 @@ def test_column_squares_equals_the_squared_sum_and_differentiates(shape):
 
 @pytest.mark.parametrize("differentiable", [False, True])
 def test_in_place_whitening_keeps_the_posterior_gradients(differentiable):
-    """The posterior's solve overwrites its right-hand side under autograd (fixed or
-    differentiable mode); gradients equal those of an out-of-place solve."""
+    """With the model's fixed mode the fused posterior solves in its right-hand side's
+    memory under autograd; with a differentiable mode (whose mean product saved the
+    right-hand side) it solves out of place. Gradients equal an out-of-place solve's."""
     model, X, g = _model(nugget=0.0)
     Xt = torch.rand(30, 2, dtype=torch.float64, generator=g).requires_grad_(True)
     ls = model.covar_module.base_kernel.raw_lengthscale
@@ -204,6 +205,8 @@ def test_in_place_whitening_keeps_the_posterior_gradients(differentiable):
     rhs = state.sqrt_lam.unsqueeze(-1) * cross
     V_ref = torch.linalg.solve_triangular(state.chol, rhs, upper=False)
     assert torch.allclose(V, V_ref, rtol=1e-12, atol=1e-13)
+    in_place = "WhitenInPlace" in type(V.grad_fn).__name__
+    assert in_place == (not differentiable)
     w1 = torch.randn(mean.shape, dtype=torch.float64, generator=g)
     w2 = torch.randn(V.shape[-1], V.shape[-1], dtype=torch.float64, generator=g)
     grads = [
@@ -212,3 +215,67 @@ def test_in_place_whitening_keeps_the_posterior_gradients(differentiable):
     ]
     for a, b in zip(*grads):
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_generic_posterior_in_train_mode_differentiates_through_the_factor():
+    """A Matern kernel (the generic root) with a differentiable mode: the in-place
+    solve's gradient flows into the factor too, as an out-of-place solve's."""
+    kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=2)).double()
+    model, X, g = _model(covar_module=kernel)
+    Xt = torch.rand(20, 2, dtype=torch.float64, generator=g)
+    state = model.laplace_state(differentiable=True)
+    assert state.chol.requires_grad
+    cross = model._observations().cross(model.prior_covariance(X, Xt))
+    _, V = laplace.posterior_root(state, cross)
+    assert "WhitenInPlace" in type(V.grad_fn).__name__
+    V_ref = torch.linalg.solve_triangular(
+        state.chol, state.sqrt_lam.unsqueeze(-1) * cross, upper=False
+    )
+    assert torch.allclose(V, V_ref, rtol=1e-12, atol=1e-13)
+    w = torch.randn(20, 20, dtype=torch.float64, generator=g)
+    params = [p for p in model.covar_module.parameters() if p.requires_grad]
+    grads = [
+        torch.autograd.grad((W.mT @ W * w).sum(), params, retain_graph=True) for W in (V, V_ref)
+    ]
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_whitening_never_overwrites_a_view_of_a_leaf_that_needs_a_gradient():
+    model, _, g = _model()
+    state = model.laplace_state()
+    leaf = torch.randn(2, 60, 5, dtype=torch.float64, generator=g).requires_grad_(True)
+    before = leaf.detach().clone()
+    V = laplace.whiten(state, leaf[0], overwrite_rhs=True)
+    assert torch.equal(leaf.detach(), before)
+    expected = torch.linalg.solve_triangular(state.chol, before[0], upper=False)
+    assert torch.allclose(V, expected, rtol=1e-12, atol=1e-13)
+    V.sum().backward()
+    assert leaf.grad is not None and torch.isfinite(leaf.grad).all()
+
+
+def test_batched_padding_row_kept_for_another_member_gives_a_finite_exact_mean():
+    """A row flat in one batch member (weight 0) but curved in the other is kept in the
+    solve; the member where it is padding must not divide 0 by 0 in the fused mean."""
+    model, g = _saturated_model(batch=(2,))
+    share = model.laplace_state().sqrt_lam.square() * model.laplace_state().gram.diagonal(
+        dim1=-2, dim2=-1
+    )
+    curved = (share[1, :-10] > laplace._FLAT_SHARE).nonzero().squeeze(-1)
+    assert curved.numel() > 0
+    weights = torch.ones(2, 80, dtype=torch.float64)
+    weights[:, -10:] = 0.0
+    weights[0, curved[0]] = 0.0  # padding in member 0 only
+    padded = PreferenceGP(
+        model.datapoints, model.comparisons, covar_module=model.covar_module, weights=weights
+    ).eval()
+    state = padded.laplace_state()
+    assert laplace.curved_rows(state, 400) is not None  # rows are left out
+    Xt = torch.rand(2, 200, 1, dtype=torch.float64, generator=g)
+    with torch.no_grad():
+        post = padded.posterior(Xt)
+        mean, var = post.mean.squeeze(-1), post.variance.squeeze(-1)
+        ref_mean, ref_cov = _dense_reference(padded, Xt)
+    assert torch.isfinite(mean).all() and torch.isfinite(var).all()
+    assert torch.allclose(mean, ref_mean, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(var, ref_cov.diagonal(dim1=-2, dim2=-1), rtol=1e-9, atol=1e-9)

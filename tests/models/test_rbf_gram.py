@@ -201,3 +201,30 @@ def test_block_difference_in_slabs_equals_the_two_blocks(slab, monkeypatch):
     (h,) = torch.autograd.grad(g1.square().sum(), Zb_only)
     (e,) = torch.autograd.grad(e1.square().sum(), Zb_ref)
     assert torch.allclose(h, e, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "lengthscale, outputscale", [(1e-3, 1.0), (0.05, 1e8), (0.3, 1e-8), (30.0, 1e4)]
+)
+def test_base_2_exponents_match_gpytorch_at_extreme_hyperparameters(lengthscale, outputscale):
+    """The blocks are exp2 of base-2 exponents: GPyTorch's (natural exp) kernel to the
+    accuracy of the augmented product, O(|z|^2 eps) relative (about 1e-10 at
+    lengthscale 1e-3 on the unit cube, as with exp), for tiny and huge scales."""
+    from prefopt.models.rbf_gram import fused_pair_cross
+
+    X, comps, scale, g = _data(n=30, m=45, d=3)
+    k = ScaleKernel(RBFKernel(ard_num_dims=3)).double()
+    k.base_kernel.lengthscale = lengthscale
+    k.outputscale = outputscale
+    obs = laplace.PairObservations(comps, scale)
+    M = fused_pair_gram(k, X, obs, 0.0)
+    M_ref = obs.gram(k(X, X).to_dense())
+    tol = 1e-12 * outputscale
+    rtol = 1e-11 + 1e-15 * float(((X - X.mean(-2)) / lengthscale).square().sum(-1).max())
+    assert torch.isfinite(M).all()
+    assert torch.allclose(M, M_ref, rtol=rtol, atol=tol)
+    Xt = torch.rand(25, 3, dtype=torch.float64, generator=g)
+    C = fused_pair_cross(k, X, Xt, obs, 0.0)
+    C_ref = obs.cross(k(X, Xt).to_dense())
+    assert torch.isfinite(C).all()
+    assert torch.allclose(C, C_ref, rtol=rtol, atol=tol)
