@@ -75,6 +75,8 @@ class LaplacePosteriorCovariance(LinearOperator):
             comparisons that carry curvature, see :func:`~prefopt.models.laplace.posterior_root`).
         X: `batch x q x d` the test points, for the nugget term.
         nugget: :math:`\sigma_n^2` added where two test points are equal.
+        prior_diag: `batch x q` the diagonal of ``prior`` where the caller knows it
+            (a stationary kernel's outputscale), instead of evaluating it.
     """
 
     def __init__(
@@ -83,16 +85,18 @@ class LaplacePosteriorCovariance(LinearOperator):
         V: Tensor,
         X: Tensor | None = None,
         nugget: float = 0.0,
+        prior_diag: Tensor | None = None,
     ) -> None:
         prior = to_linear_operator(prior)
         if nugget > 0 and X is None:
             raise ValueError("the nugget term needs the test points X")
         args = (prior, V) if X is None else (prior, V, X)
-        super().__init__(*args, nugget=nugget)
+        super().__init__(*args, nugget=nugget, prior_diag=prior_diag)
         self.prior = prior
         self.V = V
         self.X = X
         self.nugget = float(nugget)
+        self.prior_diag = prior_diag
         self._nugget_cache: Tensor | None = None
 
     def _nugget_dense(self) -> Tensor | None:
@@ -120,7 +124,8 @@ class LaplacePosteriorCovariance(LinearOperator):
 
     # -------------------------------------------------------------- fast paths
     def _diagonal(self) -> Tensor:
-        diag = self.prior._diagonal() - column_squares(self.V)
+        prior = self.prior._diagonal() if self.prior_diag is None else self.prior_diag
+        diag = prior - column_squares(self.V)
         return diag + self.nugget if self.nugget > 0 else diag
 
     def to_dense(self) -> Tensor:

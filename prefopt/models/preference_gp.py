@@ -541,12 +541,17 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         state = self.laplace_state(differentiable=self.training)
         obs = self._observations()
         root = fused_posterior_root(self.covar_module, Xtrain, Xt, obs, self.nugget, state)
+        prior_diag = None
         if root is None:  # any kernel: GPyTorch
             cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
             root = laplace.posterior_root(state, cross)
+        else:  # ScaleKernel(RBFKernel): k(x, x) is the outputscale
+            prior_diag = self.covar_module.outputscale.unsqueeze(-1).expand(root[0].shape)
         mean, V = root
         # lazy K** - V^T V: the variance costs O(mq); samples use its exact Cholesky
-        cov = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
+        cov = LaplacePosteriorCovariance(
+            self.covar_module(Xt, Xt), V, Xt, self.nugget, prior_diag=prior_diag
+        )
         return MultivariateNormal(mean, cov)
 
     def posterior(  # type: ignore[override]

@@ -279,3 +279,21 @@ def test_batched_padding_row_kept_for_another_member_gives_a_finite_exact_mean()
     assert torch.isfinite(mean).all() and torch.isfinite(var).all()
     assert torch.allclose(mean, ref_mean, rtol=1e-9, atol=1e-9)
     assert torch.allclose(var, ref_cov.diagonal(dim1=-2, dim2=-1), rtol=1e-9, atol=1e-9)
+
+
+def test_known_prior_diagonal_gives_the_dense_variance_over_batches():
+    """The fused RBF path passes the outputscale as the prior's diagonal: the variance
+    is the dense covariance's diagonal for batched kernels and t-batched points."""
+    kernel = default_covar_module(2, torch.Size([3]))
+    kernel.outputscale = torch.tensor([0.5, 2.0, 7.0], dtype=torch.float64)
+    model, _, g = _model(batch=(3,), covar_module=kernel, nugget=1e-3)
+    Xt = torch.rand(4, 3, 7, 2, dtype=torch.float64, generator=g)
+    with torch.no_grad():
+        post = model.posterior(Xt)
+        cov = post.distribution.lazy_covariance_matrix
+        assert cov.prior_diag is not None
+        dense = cov.to_dense().diagonal(dim1=-2, dim2=-1)
+        assert post.variance.shape == (4, 3, 7, 1)
+        assert torch.allclose(post.variance.squeeze(-1), dense, rtol=1e-12, atol=1e-13)
+        _, ref_cov = _dense_reference(model, Xt)
+        assert torch.allclose(dense, ref_cov.diagonal(dim1=-2, dim2=-1), rtol=1e-9, atol=1e-10)
