@@ -222,7 +222,7 @@ class PreferenceData:
             )
         if not isinstance(new_comparisons, Tensor) or new_comparisons.dim() != 2:
             got = getattr(new_comparisons, "shape", type(new_comparisons).__name__)
-            raise InputDataError(f"new_comparisons must be `p x 2`, got {tuple(got)}")
+            raise InputDataError(f"new_comparisons must be a `p x 2` tensor, got {got}")
         p = new_comparisons.shape[0]
         if isinstance(kinds, ComparisonKind | int):
             kinds = torch.full((p,), int(kinds), dtype=torch.long)
@@ -245,6 +245,13 @@ class PreferenceData:
         """Index of the first datapoint equal to ``x`` (within ``atol``), or None."""
         hit = ((self.datapoints - x).abs() <= atol).all(dim=-1).nonzero()
         return int(hit[0]) if hit.numel() else None
+
+
+def check_count(value: object, name: str, low: int = 1) -> int:
+    """Validate an integer count ``>= low`` (not a bool, not a float); returns it."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise InputDataError(f"{name} must be an int >= {low}, got {value!r}")
+    return value
 
 
 def check_step(step: float | Tensor, dim: int) -> Tensor:

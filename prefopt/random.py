@@ -180,8 +180,7 @@ def randn_where(
     gens = generator.generators if isinstance(generator, RunGenerators) else None
     if gens is not None and len(gens) not in (1, rows.shape[0]):
         raise InputDataError(f"{len(gens)} generators for {rows.shape[0]} runs")
-    for r in range(rows.shape[0]):
-        k = int(rows[r].sum())
+    for r, k in enumerate(rows.sum(-1).tolist()):  # (the counts in one sync)
         if k == 0:
             continue
         g = gens[r if len(gens) > 1 else 0] if gens is not None else generator

@@ -36,6 +36,7 @@ from torch import Tensor
 from prefopt import random as prandom
 from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.acquisition.candidates import check_bounds
+from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
 
@@ -113,9 +114,7 @@ class DiscreteEUBO(QueryStrategy):
             chunk_size: Pairs evaluated per EUBO call (an int >= 1).
         """
         super().__init__(model)
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-            raise InputDataError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
-        self.chunk_size = chunk_size
+        self.chunk_size = check_count(chunk_size, "chunk_size")
 
     def __call__(
         self,

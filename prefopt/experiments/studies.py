@@ -27,6 +27,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.experiments.results import (
@@ -192,9 +193,7 @@ def cospar_2d(
             share = hist.extra["collapsed"][:, -1].double().mean().item()
             title += f"; reference numerics: {share:.2f} of runs collapsed at the last trial"
         frames.append(frame)
-        ref_map = {
-            t: float(reference.loc[v, t]) if t in ref_marks else float("nan") for t in marks
-        }
+        ref_map = {t: float(reference.loc[v, t]) if t in ref_marks else float("nan") for t in marks}
         cmp = compare_to_reference(frame, ref_map, tolerance=0.04)
         parts.append(_table(cmp, title))
     summary = "\n\n".join(parts)
@@ -410,9 +409,6 @@ def run_study(name: str, **options: object) -> StudyResult:
     if name not in STUDIES:
         raise InputDataError(f"unknown study {name!r}; expected one of {sorted(STUDIES)}")
     for key in ("runs", "trials"):
-        value = options.get(key)
-        if value is not None and (
-            isinstance(value, bool) or not isinstance(value, int) or value < 1
-        ):
-            raise InputDataError(f"{key} must be an int >= 1, got {value!r}")
+        if options.get(key) is not None:
+            check_count(options[key], key)
     return STUDIES[name](**options)

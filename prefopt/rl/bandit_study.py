@@ -50,6 +50,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from torch import Tensor
 
+from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.models.linear import LinearPosterior
 from prefopt.random import RunGenerators
@@ -57,7 +58,6 @@ from prefopt.rl.bandits import (
     BANDIT_METHODS,
     DuelingBandit,
     DuelingFeedback,
-    _check_count,
     run_dueling_bandit,
 )
 
@@ -256,7 +256,7 @@ def run_bandit_study(
             raise InputDataError(f"unknown method {m!r}; expected one of {BANDIT_METHODS}")
     if not isinstance(info_every, int) or info_every < 0:
         raise InputDataError(f"info_every must be an int >= 0, got {info_every!r}")
-    runs = _check_count(runs, "runs")
+    runs = check_count(runs, "runs")
     g = torch.Generator().manual_seed(seed) if generator is None else generator
     v = 1.0 / dim if utility_var is None else utility_var
     # run r's instance and answers come from seeds r of two streams, so that run r

@@ -81,6 +81,7 @@ import torch
 from torch import Tensor
 
 from prefopt import random as prandom
+from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
@@ -189,12 +190,6 @@ class DuelingFeedback:
         return first, torch.where(first, 1.0, -1.0).to(diff)
 
 
-def _check_count(value: int, name: str, low: int = 1) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise InputDataError(f"{name} must be an int >= {low}, got {value!r}")
-    return value
-
-
 def sphere_actions(
     num_actions: int,
     dim: int = 3,
@@ -227,8 +222,8 @@ def sphere_actions(
         InputDataError: On bad arguments or when ``min_distance`` is too large
             for ``K`` points.
     """
-    K = _check_count(num_actions, "num_actions")
-    d = _check_count(dim, "dim", 2)
+    K = check_count(num_actions, "num_actions")
+    d = check_count(dim, "dim", 2)
     if min_distance is None:
         area = 2 * math.pi ** (d / 2) / math.gamma(d / 2)
         min_distance = 0.6 * (area / K) ** (1 / (d - 1))
@@ -244,10 +239,9 @@ def sphere_actions(
         if isinstance(generator, prandom.RunGenerators):
             # only the runs still placing points draw: each run's points, and what
             # its stream draws next, do not depend on the other runs
-            x = torch.zeros(B, d, dtype=D)
-            x[:, 0] = 1.0
-            for i in (count < K).nonzero().flatten().tolist():
-                x[i] = torch.randn(d, generator=generator[i], dtype=D)
+            active = count < K
+            x = prandom.randn_where(active.unsqueeze(-1).expand(B, d), 1, generator, dtype=D)[0]
+            x[~active, 0] = 1.0  # (finished runs: any unit vector, never placed)
         else:
             x = torch.randn(B, d, generator=generator, dtype=D)
         x = x / x.norm(dim=-1, keepdim=True)  # B x d
@@ -283,7 +277,7 @@ def box_actions(
     Returns:
         `batch_shape x K x d` float64 actions.
     """
-    K = _check_count(num_actions, "num_actions")
+    K = check_count(num_actions, "num_actions")
     if not isinstance(bounds, Tensor) or bounds.dim() != 2 or bounds.shape[0] != 2:
         raise InputDataError(f"bounds must be a `2 x d` tensor, got {bounds!r}")
     bounds = bounds.to(D)
@@ -351,7 +345,7 @@ class DuelingBandit:
             generator: Random number generator, or one per run (``RunGenerators``:
                 run ``r``'s instance then depends on its own stream only).
         """
-        runs = _check_count(runs, "runs")
+        runs = check_count(runs, "runs")
         if action_set == "sphere":
             A = sphere_actions(num_actions, dim, batch_shape=(runs,), generator=generator)
         elif action_set == "box":
@@ -537,7 +531,7 @@ def run_dueling_bandit(
         raise InputDataError(f"unknown method {method!r}; expected one of {BANDIT_METHODS}")
     if method == "dps" and credit not in BANDIT_CREDITS:
         raise InputDataError(f"unknown credit model {credit!r}; expected one of {BANDIT_CREDITS}")
-    T = _check_count(iterations, "iterations")
+    T = check_count(iterations, "iterations")
     if not (math.isfinite(prior_var) and prior_var > 0):
         raise InputDataError(f"prior_var must be positive, got {prior_var!r}")
     A, fb = problem.actions, problem.feedback

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from prefopt.data import ComparisonKind, check_step
+from prefopt.data import ComparisonKind, check_count, check_step
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
 from prefopt.random import rand as prand
@@ -433,9 +433,7 @@ class RandomStepFeedback:
         if self.bounds.dim() != 2 or self.bounds.shape[0] != 2:
             raise InputDataError(f"bounds must be `2 x d`, got {tuple(self.bounds.shape)}")
         self.step = check_step(step, self.bounds.shape[-1])
-        if isinstance(num_tries, bool) or not isinstance(num_tries, int) or num_tries < 1:
-            raise InputDataError(f"num_tries must be an int >= 1, got {num_tries!r}")
-        self.threshold, self.num_tries = threshold, num_tries
+        self.threshold, self.num_tries = threshold, check_count(num_tries, "num_tries")
 
     def __call__(self, X: Tensor, *, generator: GeneratorLike = None) -> CoactiveFeedback:
         """Suggest for `batch x k x d` executed actions."""
