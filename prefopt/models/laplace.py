@@ -19,7 +19,7 @@ Newton step from :math:`\beta` is
 which is exactly Newton on :math:`f` (GPML Algorithm 3.1 in the pairwise
 form). The objective :math:`\Psi(\beta) = -\tfrac12 \beta^\top M \beta +
 \sum_k w_k \log g(z_k)` is concave; a step-halving line search keeps it
-increasing. Nothing is ever inverted and :math:`K` need not be invertible.
+increasing. Newton inverts nothing, and :math:`K` need not be invertible.
 
 Predictions at test points with :math:`C = \tilde A K(X, X_*)`:
 mean :math:`C^\top \beta`, covariance :math:`K_{**} - (\Lambda^{1/2} C)^\top B^{-1}
@@ -41,6 +41,7 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import ConvergenceWarning, ModelFittingError
+from prefopt.models import triangular
 from prefopt.models.likelihoods import ComparisonLikelihood
 
 __all__ = [
@@ -209,6 +210,11 @@ class LaplaceState:
         restricted: ``(rows, U)``: the upper factor restricted to the comparisons
             ``rows`` (:func:`curved_rows`), filled in by the first posterior that
             leaves rows out (:func:`whiten`) and reused by the next ones.
+        inverse: ``(rows, U^{-1})``: the inverse of that factor (``rows`` ``None``
+            for the whole one), formed by :func:`whiten` once the posteriors of a
+            detached mode have whitened :data:`INVERSE_AFTER` times `m` columns.
+        whitened_columns: The columns whitened with this state so far (counted
+            only while ``inverse`` may still be formed).
     """
 
     beta: Tensor
@@ -220,6 +226,8 @@ class LaplaceState:
     gram: Tensor | None = None
     dual_cov: Tensor | None = None
     restricted: tuple[Tensor, Tensor] | None = None
+    inverse: tuple[Tensor | None, Tensor] | None = None
+    whitened_columns: int = 0
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -804,10 +812,49 @@ def _restricted_upper(state: LaplaceState, rows: Tensor) -> Tensor:
     return upper
 
 
+# a detached mode whose posteriors have whitened this many times m columns gets
+# its factor's inverse (triangular): a trtri costs as many flops as a solve of m / 3
+# columns and saves about a fifth of each later solve, so it pays for itself after
+# about two solves of m columns, and costs at most about that much more where no
+# more follow (the rent-or-buy rule)
+INVERSE_AFTER = 2
+
+
+def _same_rows(a: Tensor | None, b: Tensor | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.shape == b.shape and torch.equal(a, b)
+
+
+def _cached_inverse(
+    state: LaplaceState, upper: Tensor, rows: Tensor | None, columns: int
+) -> Tensor | None:
+    """``upper``'s inverse where :mod:`~prefopt.models.triangular` serves it, or ``None``.
+
+    Formed once the state has whitened :data:`INVERSE_AFTER` times `m'` columns
+    (counting this call's ``columns``), then kept on ``state``.
+    """
+    if not triangular.inverse_applicable(upper):
+        return None
+    cached = state.inverse
+    if cached is not None and _same_rows(cached[0], rows):
+        return cached[1]
+    state.whitened_columns += columns
+    if state.whitened_columns < INVERSE_AFTER * upper.shape[-1]:
+        return None
+    inverse = triangular.upper_inverse(upper)
+    state.inverse = (rows, inverse)
+    return inverse
+
+
 def whiten(
     state: LaplaceState, rhs: Tensor, rows: Tensor | None = None, *, overwrite_rhs: bool = False
 ) -> Tensor:
     r""":math:`V = L^{-1} \cdot` ``rhs``, with the factor restricted to ``rows``.
+
+    A triangular solve; for a model asked for many posteriors, on one CPU thread,
+    a product with the factor's inverse once that has paid for itself
+    (:func:`_cached_inverse`, :mod:`~prefopt.models.triangular`).
 
     Args:
         state: The mode.
@@ -833,19 +880,44 @@ def whiten(
         t_shape, q = rhs.shape[:extra], rhs.shape[-1]
         folded = rhs.movedim(tuple(range(extra)), tuple(range(-extra - 1, -1)))
         folded = folded.reshape(*upper.shape[:-1], -1)  # batch x m' x (t q)
-        V = torch.linalg.solve_triangular(upper.mT, folded, upper=False)
+        inverse = _cached_inverse(state, upper, rows, folded.shape[-1])
+        if inverse is None:
+            V = torch.linalg.solve_triangular(upper.mT, folded, upper=False)
+        else:  # in folded's memory: a copy of rhs's, unless rhs was laid out so already
+            if not folded.is_contiguous() or (
+                folded.data_ptr() == rhs.data_ptr() and not overwrite_rhs
+            ):
+                folded = folded.clone(memory_format=torch.contiguous_format)
+            V = _in_place(upper, folded, inverse)
+            assert V is not None  # (with an inverse at hand, always in place)
         V = V.reshape(*upper.shape[:-1], *t_shape, q)  # batch x m' x t x q
         return V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x b x m' x q
     # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
     if overwrite_rhs and rhs.is_contiguous() and rhs.shape[:-2] == upper.shape[:-2]:
-        grad = torch.is_grad_enabled() and (rhs.requires_grad or upper.requires_grad)
-        if not grad:
-            torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
-            return rhs
-        # autograd forbids overwriting a leaf that needs a gradient, or a view
-        if not rhs._is_view() and (rhs.grad_fn is not None or not rhs.requires_grad):
-            return _WhitenInPlace.apply(upper, rhs)
+        inverse = _cached_inverse(state, upper, rows, rhs.shape[-1])
+        V = _in_place(upper, rhs, inverse)
+        if V is not None:
+            return V
     return torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False).mT
+
+
+def _in_place(upper: Tensor, rhs: Tensor, inverse: Tensor | None) -> Tensor | None:
+    r""":math:`U^{-\top}` ``rhs`` in ``rhs``'s memory (contiguous), or ``None`` where autograd
+    forbids overwriting it (a leaf that needs a gradient, or a view) and no inverse
+    is at hand."""
+    grad = torch.is_grad_enabled() and (rhs.requires_grad or upper.requires_grad)
+    if not grad:
+        if inverse is not None:
+            return triangular.whiten_by_inverse_(rhs, inverse)
+        torch.linalg.solve_triangular(upper, rhs.mT, upper=True, left=False, out=rhs.mT)
+        return rhs
+    if rhs._is_view() or (rhs.grad_fn is None and rhs.requires_grad):
+        if inverse is None:
+            return None
+        rhs = rhs.clone()
+    if inverse is not None:  # (upper needs no gradient here: inverse_applicable)
+        return triangular.WhitenProduct.apply(rhs, inverse)
+    return _WhitenInPlace.apply(upper, rhs)
 
 
 class _WhitenInPlace(torch.autograd.Function):
