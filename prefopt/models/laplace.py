@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -210,11 +210,10 @@ class LaplaceState:
         restricted: ``(rows, U)``: the upper factor restricted to the comparisons
             ``rows`` (:func:`curved_rows`), filled in by the first posterior that
             leaves rows out (:func:`whiten`) and reused by the next ones.
-        inverse: ``(rows, U^{-1})``: the inverse of that factor (``rows`` ``None``
-            for the whole one), formed by :func:`whiten` once the posteriors of a
-            detached mode have whitened :data:`INVERSE_AFTER` times `m` columns.
-        whitened_columns: The columns whitened with this state so far (counted
-            only while ``inverse`` may still be formed).
+        inverses: One :class:`WhiteningCount` per factor whitened with (the whole
+            one, rows ``None``, and the restricted one): the columns whitened so
+            far, and the factor's inverse once :func:`whiten` has formed it (after
+            :data:`INVERSE_AFTER` times `m'` columns, for a detached mode).
     """
 
     beta: Tensor
@@ -226,8 +225,22 @@ class LaplaceState:
     gram: Tensor | None = None
     dual_cov: Tensor | None = None
     restricted: tuple[Tensor, Tensor] | None = None
-    inverse: tuple[Tensor | None, Tensor] | None = None
-    whitened_columns: int = 0
+    inverses: list[WhiteningCount] = field(default_factory=list)
+
+
+@dataclass
+class WhiteningCount:
+    """The columns whitened with one factor of a state, and that factor's inverse.
+
+    Attributes:
+        rows: The comparisons the factor is restricted to (``None``: all).
+        columns: The right-hand-side columns whitened with it so far.
+        inverse: `m' x m'` its inverse (upper triangle; :func:`whiten`), or ``None``.
+    """
+
+    rows: Tensor | None
+    columns: int = 0
+    inverse: Tensor | None = None
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -813,10 +826,10 @@ def _restricted_upper(state: LaplaceState, rows: Tensor) -> Tensor:
 
 
 # a detached mode whose posteriors have whitened this many times m columns gets
-# its factor's inverse (triangular): a trtri costs as many flops as a solve of m / 3
-# columns and saves about a fifth of each later solve, so it pays for itself after
-# about two solves of m columns, and costs at most about that much more where no
-# more follow (the rent-or-buy rule)
+# its factor's inverse (triangular). At m = 1000 on one thread the trtri takes
+# 12.7 ms and each later 1000 columns 5.5 ms less (19.9 against 25.4 ms), so the
+# inverse pays for itself after about 2.3 m columns; formed after 2 m, it costs at
+# most about as much as the solves before it where no more follow (rent or buy)
 INVERSE_AFTER = 2
 
 
@@ -827,24 +840,30 @@ def _same_rows(a: Tensor | None, b: Tensor | None) -> bool:
 
 
 def _cached_inverse(
-    state: LaplaceState, upper: Tensor, rows: Tensor | None, columns: int
+    state: LaplaceState, upper: Tensor, rows: Tensor | None, rhs: Tensor
 ) -> Tensor | None:
     """``upper``'s inverse where :mod:`~prefopt.models.triangular` serves it, or ``None``.
 
-    Formed once the state has whitened :data:`INVERSE_AFTER` times `m'` columns
-    (counting this call's ``columns``), then kept on ``state``.
+    Formed once ``upper`` has whitened :data:`INVERSE_AFTER` times `m'` columns
+    (counting this call's, ``rhs``'s), then kept on ``state``: one count per
+    factor (all rows, the curved rows), so that calls alternating between them
+    form each inverse once.
     """
-    if not triangular.inverse_applicable(upper):
+    if not (
+        triangular.inverse_applicable(upper)
+        and rhs.dtype == upper.dtype
+        and rhs.device == upper.device
+    ):
         return None
-    cached = state.inverse
-    if cached is not None and _same_rows(cached[0], rows):
-        return cached[1]
-    state.whitened_columns += columns
-    if state.whitened_columns < INVERSE_AFTER * upper.shape[-1]:
-        return None
-    inverse = triangular.upper_inverse(upper)
-    state.inverse = (rows, inverse)
-    return inverse
+    count = next((c for c in state.inverses if _same_rows(c.rows, rows)), None)
+    if count is None:
+        count = WhiteningCount(rows)
+        state.inverses = [*state.inverses[-1:], count]  # (at most two factors per state)
+    if count.inverse is None:
+        count.columns += rhs.shape[-1]
+        if count.columns >= INVERSE_AFTER * upper.shape[-1]:
+            count.inverse = triangular.upper_inverse(upper)
+    return count.inverse
 
 
 def whiten(
@@ -865,10 +884,13 @@ def whiten(
         overwrite_rhs: ``rhs`` is a temporary of the caller's: solve in its memory
             (no `m' x q` output buffer to allocate and fill; for a 1000 x 1000
             solve 1-4 ms of page faults and copying), under autograd through
-            :class:`_WhitenInPlace` (not for a leaf tensor that needs a gradient).
+            :class:`_WhitenInPlace` or
+            :class:`~prefopt.models.triangular.WhitenProduct` (a leaf tensor that
+            needs a gradient, or a view, is solved out of place, or copied first).
 
     Returns:
-        `... x batch x m' x q` (``rhs`` itself when solved in place).
+        `... x batch x m' x q` (``rhs`` itself, or a view of its memory, where
+        solved in place).
     """
     upper = state.chol.mT  # B = U^T U in LAPACK's layout
     if rows is not None:
@@ -880,7 +902,7 @@ def whiten(
         t_shape, q = rhs.shape[:extra], rhs.shape[-1]
         folded = rhs.movedim(tuple(range(extra)), tuple(range(-extra - 1, -1)))
         folded = folded.reshape(*upper.shape[:-1], -1)  # batch x m' x (t q)
-        inverse = _cached_inverse(state, upper, rows, folded.shape[-1])
+        inverse = _cached_inverse(state, upper, rows, folded)
         if inverse is None:
             V = torch.linalg.solve_triangular(upper.mT, folded, upper=False)
         else:  # in folded's memory: a copy of rhs's, unless rhs was laid out so already
@@ -894,7 +916,7 @@ def whiten(
         return V.movedim(tuple(range(-extra - 1, -1)), tuple(range(extra)))  # t x b x m' x q
     # solved as V^T U = rhs^T: LAPACK's layout, no transposed copies of U or rhs
     if overwrite_rhs and rhs.is_contiguous() and rhs.shape[:-2] == upper.shape[:-2]:
-        inverse = _cached_inverse(state, upper, rows, rhs.shape[-1])
+        inverse = _cached_inverse(state, upper, rows, rhs)
         V = _in_place(upper, rhs, inverse)
         if V is not None:
             return V

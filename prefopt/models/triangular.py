@@ -15,10 +15,15 @@ for the same cores, so the path is taken only where torch runs on one thread
 (``OMP_NUM_THREADS=1`` or ``torch.set_num_threads(1)``, the setting for parallel
 studies and for timings), and OpenBLAS is then held to one thread as well.
 
-Accuracy: :math:`B` has eigenvalues :math:`\ge 1`, so :math:`\|W\|_2 \le 1`, and
-the computed inverse's error is :math:`O(m \epsilon\, \kappa(U))` relative with
-:math:`\kappa(U) = \kappa(B)^{1/2}`: the same order as the solve's forward error.
-The tests compare both paths on ill-conditioned factors.
+Accuracy: :math:`B` has eigenvalues :math:`\ge 1`, so :math:`\|W\|_2 \le 1`. A
+product with a computed inverse is not backward stable as the solve is: its error
+is :math:`O(m \epsilon\, \kappa(U) \|W\| \|R\|)` with
+:math:`\kappa(U) = \kappa(B)^{1/2}`, up to :math:`\kappa(U)` times the solve's
+relative to :math:`\|V\|`. In practice the two agree to rounding: on the tests'
+factors (m = 300) at :math:`\kappa(B) = 7.8 \cdot 10^5` the product's largest error
+is :math:`5 \cdot 10^{-15}` of :math:`\max |V|` (the solve's :math:`4 \cdot
+10^{-15}`, against a refined solution), at :math:`7 \cdot 10^7` it is
+:math:`2 \cdot 10^{-14}` (the solve's :math:`7 \cdot 10^{-15}`).
 
 The factor never needs a gradient on this path (it is the model's cached,
 detached mode); gradients flow to the right-hand side (:class:`WhitenProduct`).
@@ -111,13 +116,16 @@ def whiten_by_inverse_(rhs: Tensor, W: Tensor) -> Tensor:
     """
     with torch.no_grad():
         _trmm_rows_(rhs, W, transpose=True)
+    # (written through numpy: tell autograd, so that a use of the old values fails)
+    torch.autograd.graph.increment_version(rhs)
     return rhs
 
 
 class WhitenProduct(torch.autograd.Function):
     r""":math:`V = W^\top R` in the memory of ``R`` (a temporary), differentiable in ``R``.
 
-    The factor is constant on this path, so the backward pass is :math:`\bar R = W \bar V`.
+    The factor is constant on this path, so the backward pass is :math:`\bar R = W \bar V`
+    (a torch product, itself differentiable, where the backward pass builds a graph).
     """
 
     @staticmethod
@@ -130,7 +138,8 @@ class WhitenProduct(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):  # type: ignore[override]
         (W,) = ctx.saved_tensors
+        if torch.is_grad_enabled():  # (create_graph: a differentiable product)
+            return W.triu() @ grad, None
         H = grad.clone(memory_format=torch.contiguous_format)
-        with torch.no_grad():
-            _trmm_rows_(H, W, transpose=False)
+        _trmm_rows_(H, W, transpose=False)
         return H, None

@@ -28,29 +28,27 @@ def _factor(m, spread, dtype=torch.float64, seed=0):
     return upper, torch.randn(m, 300, dtype=dtype, generator=g)
 
 
-@pytest.mark.parametrize("spread", [0.0, 3.0])
+@pytest.mark.parametrize("spread", [0.0, 3.0, 4.0])  # kappa(B) about 4, 8e5, 7e7
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_product_with_the_inverse_equals_the_solve_in_place(spread, dtype):
     upper, R = _factor(300, spread, dtype)
     solved = torch.linalg.solve_triangular(upper, R.mT, upper=True, left=False).mT
     W = triangular.upper_inverse(upper)
-    assert torch.allclose(
-        W.triu() @ upper,
-        torch.eye(300, dtype=dtype),
-        atol=1e-10 * 10**spread if dtype == torch.float64 else 1e-3 * 10**spread,
-    )
+    eps = torch.finfo(dtype).eps
+    eye = torch.eye(300, dtype=dtype)
+    assert (W.triu() @ upper - eye).abs().max() < 1e3 * eps * 10 ** (spread / 2)
     out = R.clone()
-    ptr = out.data_ptr()
+    ptr, version = out.data_ptr(), out._version
     V = triangular.whiten_by_inverse_(out, W)
     assert V is out and V.data_ptr() == ptr
-    tol = 1e-12 if dtype == torch.float64 else 1e-4
-    scale = solved.abs().max()
-    assert (V - solved).abs().max() < tol * 10**spread * scale
-    # the column squares the variance takes agree to the same relative order
-    assert torch.allclose(V.square().sum(-2), solved.square().sum(-2), rtol=tol * 10**spread)
+    assert out._version > version  # (autograd sees the write)
+    # measured: 2e-15 .. 2e-14 (float64) of max |V|; the solve's own error is 2e-15 .. 7e-15
+    assert (V - solved).abs().max() < 500 * eps * solved.abs().max()
+    squares, ref = V.square().sum(-2), solved.square().sum(-2)
+    assert ((squares - ref).abs() / ref).max() < 200 * eps
 
 
-def test_the_product_differentiates_in_the_right_hand_side():
+def test_the_product_differentiates_twice_in_the_right_hand_side():
     upper, R = _factor(260, 1.0)
     W = triangular.upper_inverse(upper)
     small = R[:, :3].clone().requires_grad_(True)
@@ -59,6 +57,7 @@ def test_the_product_differentiates_in_the_right_hand_side():
         return triangular.WhitenProduct.apply(r.clone(), W)
 
     assert torch.autograd.gradcheck(f, (small,))
+    assert torch.autograd.gradgradcheck(f, (small,))
     solved = torch.linalg.solve_triangular(upper, small.mT, upper=True, left=False).mT
     g1 = torch.autograd.grad(solved.square().sum(), small)[0]
     g2 = torch.autograd.grad(f(small).square().sum(), small)[0]
@@ -89,6 +88,16 @@ def _model(n=640, d=3, seed=0, nugget=0.0):
     return model, g
 
 
+def _inverse(state, rows=None):
+    """The state's inverse of its factor on ``rows``, or ``None``."""
+    for count in state.inverses:
+        if (count.rows is None) == (rows is None) and (
+            rows is None or torch.equal(count.rows, rows)
+        ):
+            return count.inverse
+    return None
+
+
 @pytest.mark.parametrize("nugget", [0.0, 1e-3])
 def test_repeated_posteriors_switch_to_the_inverse_with_the_same_answer(nugget):
     model, g = _model(nugget=nugget)
@@ -97,30 +106,37 @@ def test_repeated_posteriors_switch_to_the_inverse_with_the_same_answer(nugget):
     with _threads(1):
         state = model.laplace_state()
         m = state.chol.shape[-1]
-        assert m >= triangular.MIN_ROWS
+        assert m >= triangular.MIN_ROWS and state.restricted is None
         first = model.posterior(Xt)
         mean0, var0 = first.mean.detach(), first.variance.detach()
         cov0 = model.posterior(pairs).distribution.covariance_matrix.detach()
-        assert state.inverse is None  # 400 + 100 columns: not yet worth an inverse
+        pg = pairs.clone().requires_grad_(True)
+        cov_g0 = model.posterior(pg).distribution.covariance_matrix
+        grad_pairs0 = torch.autograd.grad(cov_g0.sum(), pg)[0]
+        assert _inverse(state) is None  # 400 + 2 x 100 columns: not yet worth an inverse
         for _ in range(laplace.INVERSE_AFTER * m // 400 + 1):
             post = model.posterior(Xt)
-        assert state.inverse is not None
-        kept = state.inverse[1]
+        kept = _inverse(state)
+        assert kept is not None
         Xg = Xt.clone().requires_grad_(True)
         post = model.posterior(Xg)
-        assert state.inverse[1] is kept  # (reused, not formed again)
+        assert _inverse(state) is kept and len(state.inverses) == 1  # (reused)
         (post.mean.sum() + post.variance.sum()).backward()
+        # t-batched points (EUBO's pairs) are folded into the product's columns
         cov1 = model.posterior(pairs).distribution.covariance_matrix.detach()
+        cov_g1 = model.posterior(pg).distribution.covariance_matrix
+        grad_pairs1 = torch.autograd.grad(cov_g1.sum(), pg)[0]
     scale = var0.abs().max()
     assert (post.mean.detach() - mean0).abs().max() < 1e-12 * mean0.abs().max()
-    assert (post.variance.detach() - var0).abs().max() < 1e-11 * scale
-    assert (cov1 - cov0).abs().max() < 1e-11 * scale
+    assert (post.variance.detach() - var0).abs().max() < 1e-12 * scale
+    assert (cov1 - cov0).abs().max() < 1e-12 * scale
+    assert torch.allclose(grad_pairs1, grad_pairs0, rtol=1e-10, atol=1e-12)
     # the gradient in the test points equals the solve's (two threads: no inverse)
     with _threads(2):
         Xs = Xt.clone().requires_grad_(True)
         ref = model.posterior(Xs)
         (ref.mean.sum() + ref.variance.sum()).backward()
-    assert torch.allclose(Xg.grad, Xs.grad, rtol=1e-9, atol=1e-12 * Xs.grad.abs().max())
+    assert torch.allclose(Xg.grad, Xs.grad, rtol=1e-10, atol=1e-12 * Xs.grad.abs().max())
 
 
 def test_a_new_mode_starts_without_the_inverse():
@@ -129,17 +145,14 @@ def test_a_new_mode_starts_without_the_inverse():
     with _threads(1), torch.no_grad():
         for _ in range(3):
             model.posterior(Xt)
-        assert model.laplace_state().inverse is not None
+        assert _inverse(model.laplace_state()) is not None
         model.covar_module.outputscale = 2.0  # new hyperparameters: a new mode
-        state = model.laplace_state()
-        assert state.inverse is None and state.whitened_columns == 0
+        assert model.laplace_state().inverses == []
 
 
-def test_the_inverse_of_the_factor_restricted_to_the_curved_rows():
-    """Clear winners under a large outputscale: the solve leaves the flat rows out,
-    and the inverse is formed for the restricted factor."""
+def _saturated_model(n=1400, m=700):
+    """Clear winners under a large outputscale, and padding: flat rows at the mode."""
     g = torch.Generator().manual_seed(3)
-    n, m = 1400, 700
     X = torch.rand(n, 1, dtype=torch.float64, generator=g)
     first = torch.arange(0, n, 2)
     u = torch.sin(6 * X[..., 0])
@@ -151,17 +164,43 @@ def test_the_inverse_of_the_factor_restricted_to_the_curved_rows():
     kernel.outputscale = 30.0
     kernel.base_kernel.lengthscale = 0.3
     weights = torch.ones(m, dtype=torch.float64)
-    weights[-100:] = 0.0  # padding rows are flat too
-    model = PreferenceGP(X, comps, covar_module=kernel, weights=weights).eval()
+    weights[-100:] = 0.0
+    return PreferenceGP(X, comps, covar_module=kernel, weights=weights).eval(), g
+
+
+def test_the_inverse_of_the_factor_restricted_to_the_curved_rows():
+    """The solve leaves the flat rows out, and the inverse is formed for the
+    restricted factor."""
+    model, g = _saturated_model()
     Xt = torch.rand(900, 1, dtype=torch.float64, generator=g)
     with _threads(1), torch.no_grad():
         first_post = model.posterior(Xt)
         mean0, var0 = first_post.mean, first_post.variance
         state = model.laplace_state()
         rows = state.restricted[0]
-        assert triangular.MIN_ROWS <= rows.numel() < m
+        assert triangular.MIN_ROWS <= rows.numel() < 700
         model.posterior(Xt)
-        assert state.inverse is not None and torch.equal(state.inverse[0], rows)
+        assert _inverse(state, rows) is not None and _inverse(state) is None
         post = model.posterior(Xt)
     assert (post.mean - mean0).abs().max() < 1e-12 * mean0.abs().max()
-    assert (post.variance - var0).abs().max() < 1e-11 * var0.abs().max()
+    assert (post.variance - var0).abs().max() < 1e-12 * var0.abs().max()
+
+
+def test_calls_alternating_between_factors_form_each_inverse_once(monkeypatch):
+    """Fewer than 32 columns whiten with the whole factor, more with the curved rows'
+    (curved_rows): each keeps its own count and inverse."""
+    model, g = _saturated_model()
+    big = torch.rand(700, 1, dtype=torch.float64, generator=g)
+    small = torch.rand(20, 1, dtype=torch.float64, generator=g)
+    formed = []
+    real = triangular.upper_inverse
+    monkeypatch.setattr(triangular, "upper_inverse", lambda u: formed.append(u.shape) or real(u))
+    with _threads(1), torch.no_grad():
+        ref_small = model.posterior(small).variance
+        for _ in range(80):
+            model.posterior(big)
+            post = model.posterior(small)
+    state = model.laplace_state()
+    assert len(formed) == 2 and len(state.inverses) == 2
+    assert all(c.inverse is not None for c in state.inverses)
+    assert (post.variance - ref_small).abs().max() < 1e-12 * ref_small.abs().max()
