@@ -36,6 +36,14 @@ where PairwiseGP's takes under a third of ``--paired-fit-budget`` (the 100- and
 400-point sizes) and the posterior at the test points, with both models fitted.
 Its ratio of minima compares the two under the same machine state.
 
+Repeated posteriors of one fitted model are what acquisition optimization
+makes, and both models cache for them: PairwiseGP its covariance terms, prefopt
+(on one thread, from 256 comparisons on) its factor's triangular inverse, formed
+at the call that brings the columns whitened to twice the comparisons
+(``prefopt.models.laplace.INVERSE_AFTER``). The posterior's time, the fastest
+repeat, is that of the later calls; at 2000 points (d = 6) the first call took
+about 30 ms and the one forming the inverse 42-53 ms, against about 25 ms.
+
 Usage (a few minutes without the large PairwiseGP fits)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_preference_gp.py \
