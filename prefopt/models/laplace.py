@@ -845,12 +845,13 @@ def _cached_inverse(
     """``upper``'s inverse where :mod:`~prefopt.models.triangular` serves it, or ``None``.
 
     Formed once ``upper`` has whitened :data:`INVERSE_AFTER` times `m'` columns
-    (counting this call's, ``rhs``'s), then kept on ``state``: one count per
-    factor (all rows, the curved rows), so that calls alternating between them
-    form each inverse once.
+    in calls the product serves (counting this call's, ``rhs``'s; see
+    :func:`~prefopt.models.triangular.inverse_applicable`), then kept on
+    ``state``: one count per factor (all rows, the curved rows), so that calls
+    alternating between them form each inverse once.
     """
     if not (
-        triangular.inverse_applicable(upper)
+        triangular.inverse_applicable(upper, rhs.shape[-1])
         and rhs.dtype == upper.dtype
         and rhs.device == upper.device
     ):

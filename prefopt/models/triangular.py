@@ -42,9 +42,14 @@ from torch import Tensor
 
 __all__ = ["WhitenProduct", "inverse_applicable", "upper_inverse", "whiten_by_inverse_"]
 
-# below this many rows the solve and the product take about as long, and the
-# inverse is not worth its memory
-MIN_ROWS = 256
+# the product is taken for factors of at least MIN_ROWS rows and calls of at least
+# MIN_COLUMNS columns: below either, OpenBLAS's call overhead (numpy views and the
+# thread limit, about 25 us) is not repaid. Measured (one thread, min of 40):
+# m = 128, q = 64: solve in place 0.076 ms, product 0.066 ms; m = 184, q = 900:
+# 1.21 ms against 0.66 ms; m = 256, q = 16: 0.116 ms against 0.098 ms, but m = 128,
+# q = 16: 0.034 ms against 0.045 ms
+MIN_ROWS = 128
+MIN_COLUMNS = 64
 
 _BLAS: Any = None  # threadpoolctl's controller of the loaded BLAS libraries, made once
 
@@ -61,12 +66,14 @@ def _one_blas_thread() -> Iterator[None]:
         yield
 
 
-def inverse_applicable(upper: Tensor) -> bool:
-    """Whether :func:`whiten_by_inverse_` serves ``upper``: `m x m` (no batch), ``m >=``
-    :data:`MIN_ROWS`, float32/float64 on the CPU, no gradient, torch on one thread."""
+def inverse_applicable(upper: Tensor, columns: int) -> bool:
+    """Whether :func:`whiten_by_inverse_` serves ``upper`` for ``columns`` right-hand
+    sides: `m x m` (no batch), ``m >=`` :data:`MIN_ROWS`, ``columns >=``
+    :data:`MIN_COLUMNS`, float32/float64 on the CPU, no gradient, torch on one thread."""
     return (
         upper.dim() == 2
         and upper.shape[-1] >= MIN_ROWS
+        and columns >= MIN_COLUMNS
         and upper.device.type == "cpu"
         and upper.dtype in (torch.float32, torch.float64)
         and not upper.requires_grad

@@ -66,13 +66,15 @@ def test_the_product_differentiates_twice_in_the_right_hand_side():
 
 def test_applicable_only_on_one_cpu_thread_without_gradient():
     upper, _ = _factor(260, 0.0)
+    wide = triangular.MIN_COLUMNS
     with _threads(1):
-        assert triangular.inverse_applicable(upper)
-        assert not triangular.inverse_applicable(upper[:200, :200])  # too small to pay
-        assert not triangular.inverse_applicable(upper.unsqueeze(0))  # batched
-        assert not triangular.inverse_applicable(upper.clone().requires_grad_(True))
+        assert triangular.inverse_applicable(upper, wide)
+        assert not triangular.inverse_applicable(upper, wide - 1)  # too few columns to pay
+        assert not triangular.inverse_applicable(upper[:100, :100], wide)  # too small
+        assert not triangular.inverse_applicable(upper.unsqueeze(0), wide)  # batched
+        assert not triangular.inverse_applicable(upper.clone().requires_grad_(True), wide)
     with _threads(2):
-        assert not triangular.inverse_applicable(upper)
+        assert not triangular.inverse_applicable(upper, wide)
 
 
 def _model(n=640, d=3, seed=0, nugget=0.0):
@@ -186,9 +188,9 @@ def test_the_inverse_of_the_factor_restricted_to_the_curved_rows():
     assert (post.variance - var0).abs().max() < 1e-12 * var0.abs().max()
 
 
-def test_calls_alternating_between_factors_form_each_inverse_once(monkeypatch):
-    """Fewer than 32 columns whiten with the whole factor, more with the curved rows'
-    (curved_rows): each keeps its own count and inverse."""
+def test_calls_alternating_between_factors_keep_one_count_each(monkeypatch):
+    """Fewer than 32 columns whiten with the whole factor, by the solve (too few for
+    the product); more with the curved rows' factor, whose inverse is formed once."""
     model, g = _saturated_model()
     big = torch.rand(700, 1, dtype=torch.float64, generator=g)
     small = torch.rand(20, 1, dtype=torch.float64, generator=g)
@@ -196,11 +198,22 @@ def test_calls_alternating_between_factors_form_each_inverse_once(monkeypatch):
     real = triangular.upper_inverse
     monkeypatch.setattr(triangular, "upper_inverse", lambda u: formed.append(u.shape) or real(u))
     with _threads(1), torch.no_grad():
-        ref_small = model.posterior(small).variance
-        for _ in range(80):
-            model.posterior(big)
+        ref_small, ref_big = model.posterior(small).variance, model.posterior(big).variance
+        for _ in range(5):
+            post_big = model.posterior(big)
             post = model.posterior(small)
     state = model.laplace_state()
-    assert len(formed) == 2 and len(state.inverses) == 2
-    assert all(c.inverse is not None for c in state.inverses)
+    assert len(formed) == 1 and len(state.inverses) == 1
+    assert _inverse(state, state.restricted[0]) is not None
     assert (post.variance - ref_small).abs().max() < 1e-12 * ref_small.abs().max()
+    assert (post_big.variance - ref_big).abs().max() < 1e-12 * ref_big.abs().max()
+    # two factors of one state (as a direct caller of whiten can make): one count each
+    upper = state.chol.mT
+    rows = state.restricted[0]
+    for _ in range(3):
+        for r in (None, rows):
+            rhs = torch.rand(rows.numel() if r is not None else 700, 600, dtype=torch.float64)
+            with _threads(1):
+                laplace.whiten(state, rhs.clone(), r, overwrite_rhs=True)
+    assert len(formed) == 2 and len(state.inverses) == 2
+    assert _inverse(state) is not None and upper.shape[-1] == 700
