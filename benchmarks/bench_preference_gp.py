@@ -38,9 +38,9 @@ Its ratio of minima compares the two under the same machine state.
 
 Repeated posteriors of one fitted model are what acquisition optimization
 makes, and both models cache for them: PairwiseGP its covariance terms, prefopt
-(on one thread, from 256 comparisons on) its factor's triangular inverse, formed
-at the call that brings the columns whitened to twice the comparisons
-(``prefopt.models.laplace.INVERSE_AFTER``). The posterior's time, the fastest
+(on one thread, from 128 comparisons and 64 points a call on) its factor's
+triangular inverse, formed at the call that brings the columns whitened to
+twice the comparisons (``prefopt.models.laplace.INVERSE_AFTER``). The posterior's time, the fastest
 repeat, is that of the later calls; at 2000 points (d = 6) the first call took
 about 30 ms and the one forming the inverse 42-53 ms, against about 25 ms.
 
