@@ -817,7 +817,7 @@ def posterior_root(state: LaplaceState, cross: Tensor) -> tuple[Tensor, Tensor]:
 def _restricted_upper(state: LaplaceState, rows: Tensor) -> Tensor:
     """The upper factor on ``rows``, cached on ``state`` where no gradient flows."""
     cached = state.restricted
-    if cached is not None and cached[0].shape == rows.shape and torch.equal(cached[0], rows):
+    if cached is not None and _same_rows(cached[0], rows):
         return cached[1]
     upper = state.chol.mT.index_select(-2, rows).index_select(-1, rows)
     if not upper.requires_grad:  # (a detached mode: the model's cached state)

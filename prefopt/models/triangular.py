@@ -40,6 +40,8 @@ import torch
 from scipy.linalg import blas, lapack
 from torch import Tensor
 
+from prefopt.exceptions import ModelFittingError
+
 __all__ = ["WhitenProduct", "inverse_applicable", "upper_inverse", "whiten_by_inverse_"]
 
 # the product is taken for factors of at least MIN_ROWS rows and calls of at least
@@ -56,7 +58,7 @@ _BLAS: Any = None  # threadpoolctl's controller of the loaded BLAS libraries, ma
 
 @contextlib.contextmanager
 def _one_blas_thread() -> Iterator[None]:
-    """Holds scipy's BLAS (OpenBLAS) to one thread (about 15 us)."""
+    """Holds scipy's BLAS (OpenBLAS) to one thread (about 13 us)."""
     global _BLAS
     if _BLAS is None:
         from threadpoolctl import ThreadpoolController
@@ -85,21 +87,26 @@ def upper_inverse(upper: Tensor) -> Tensor:
     r""":math:`W = U^{-1}` of an `m x m` upper triangular ``upper`` (LAPACK ``trtri``).
 
     Only the upper triangle of the result is meaningful (the products below read
-    no other entry). Raises ``RuntimeError`` for a singular factor (a Cholesky
-    factor of :math:`B` never is).
+    no other entry).
+
+    Raises:
+        ModelFittingError: For a singular factor (a Cholesky factor of :math:`B`,
+            whose eigenvalues are at least 1, never is).
     """
     u = upper.detach().numpy()
     trtri = lapack.get_lapack_funcs("trtri", (u,))
     with _one_blas_thread():
         W, info = trtri(u, lower=0)
     if info != 0:
-        raise RuntimeError(f"trtri failed on the posterior's factor (info = {info})")
+        raise ModelFittingError(
+            f"the posterior's triangular factor is singular (LAPACK trtri info = {info})"
+        )
     return torch.from_numpy(W)
 
 
 def _trmm_rows_(out: Tensor, W: Tensor, *, transpose: bool) -> None:
     """``out := op(W) out`` in place, ``op`` = transpose or identity; ``out`` contiguous."""
-    o = out.numpy()
+    o = out.detach().numpy()  # (the caller handles autograd)
     trmm = blas.get_blas_funcs("trmm", (o,))
     # out (C order) is out^T in Fortran order: out^T op(W)^T = (op(W) out)^T in place
     with _one_blas_thread():
@@ -121,8 +128,7 @@ def whiten_by_inverse_(rhs: Tensor, W: Tensor) -> Tensor:
     Returns:
         ``rhs``, now holding :math:`V`.
     """
-    with torch.no_grad():
-        _trmm_rows_(rhs, W, transpose=True)
+    _trmm_rows_(rhs, W, transpose=True)
     # (written through numpy: tell autograd, so that a use of the old values fails)
     torch.autograd.graph.increment_version(rhs)
     return rhs

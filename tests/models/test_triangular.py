@@ -5,6 +5,7 @@ import contextlib
 import pytest
 import torch
 
+from prefopt.exceptions import ModelFittingError
 from prefopt.models import PreferenceGP, default_covar_module, laplace, triangular
 
 
@@ -46,6 +47,14 @@ def test_product_with_the_inverse_equals_the_solve_in_place(spread, dtype):
     assert (V - solved).abs().max() < 500 * eps * solved.abs().max()
     squares, ref = V.square().sum(-2), solved.square().sum(-2)
     assert ((squares - ref).abs() / ref).max() < 200 * eps
+
+
+def test_a_singular_factor_raises_a_typed_error():
+    upper, _ = _factor(260, 0.0)
+    singular = upper.clone()
+    singular[7, 7] = 0.0
+    with pytest.raises(ModelFittingError, match="singular"):
+        triangular.upper_inverse(singular)
 
 
 def test_the_product_differentiates_twice_in_the_right_hand_side():
