@@ -9,7 +9,7 @@ OUT    ?= prefopt-out
 
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup demo test lint typecheck pytest clean
+.PHONY: setup browser demo test lint typecheck pytest clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,7 +29,15 @@ lint: setup
 typecheck: setup
 	$(BIN)/mypy
 
-pytest: setup
+# The browser tests drive Debian's Chromium through Playwright (which cannot
+# download its own browsers here); install it when it is missing and apt is there.
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	  { command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ] && \
+	    { apt-get update -qq && apt-get install -y -qq chromium; } ; } || \
+	  echo "chromium not found: the browser tests will skip (install: apt-get install -y chromium)"
+
+pytest: setup browser
 	PREFOPT_SMOKE_TEST=1 $(BIN)/python -m pytest
 
 test: lint typecheck pytest
