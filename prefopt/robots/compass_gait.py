@@ -157,21 +157,90 @@ class CompassGait:
         )
         return sum(mass * J.T @ J for mass, J in bodies)  # type: ignore[return-value]
 
-    def impact(self, x_minus: np.ndarray) -> np.ndarray:
-        """Heel-strike map with leg swap: pre-impact ``4`` -> post-impact ``4``."""
+    def swing_foot_jacobian(self, theta: np.ndarray) -> np.ndarray:
+        """``2 x 4`` Jacobian of the swing foot's ``(x, y)`` in floating coordinates."""
         l = self.leg_length
-        th = x_minus[:2]
-        Mf = self.floating_mass_matrix(th)
-        J = np.array(
+        return np.array(
             [
-                [1, 0, l * math.cos(th[0]), -l * math.cos(th[1])],
-                [0, 1, -l * math.sin(th[0]), l * math.sin(th[1])],
+                [1, 0, l * math.cos(theta[0]), -l * math.cos(theta[1])],
+                [0, 1, -l * math.sin(theta[0]), l * math.sin(theta[1])],
             ]
         )
+
+    def impact_velocity(self, x_minus: np.ndarray) -> np.ndarray:
+        r"""Closed-form plastic heel strike on the floating model, before the swap.
+
+        Args:
+            x_minus: ``4`` pre-impact state ``(theta_st, theta_sw, dtheta_st,
+                dtheta_sw)`` (stance foot at rest).
+
+        Returns:
+            ``4`` post-impact floating velocity ``(dx_foot, dy_foot, dtheta_st,
+            dtheta_sw)``: :math:`v^+ = v^- - M_f^{-1}J^\top(JM_f^{-1}J^\top)^{-1}Jv^-`.
+        """
+        th = x_minus[:2]
+        Mf = self.floating_mass_matrix(th)
+        J = self.swing_foot_jacobian(th)
         v = np.array([0.0, 0.0, x_minus[2], x_minus[3]])
         MiJt = np.linalg.solve(Mf, J.T)  # 4 x 2
-        v_plus = v - MiJt @ np.linalg.solve(J @ MiJt, J @ v)
-        return np.array([th[1], th[0], v_plus[3], v_plus[2]])
+        return v - MiJt @ np.linalg.solve(J @ MiJt, J @ v)
+
+    def impact(self, x_minus: np.ndarray) -> np.ndarray:
+        """Heel-strike map with leg swap: pre-impact ``4`` -> post-impact ``4``."""
+        v_plus = self.impact_velocity(x_minus)
+        return np.array([x_minus[1], x_minus[0], v_plus[3], v_plus[2]])
+
+    def urdf(self) -> str:
+        """The same biped as a planar URDF for Pinocchio (a second path).
+
+        Two prismatic joints (``x``, ``z``) carry the stance foot, a revolute
+        joint about ``y`` at the foot turns the stance leg (``theta_st``) and a
+        revolute joint at the hip turns the swing leg relative to it
+        (``theta_sw - theta_st``); ``swing_foot`` is the swing leg's tip. The
+        compass gait's vertical axis is the URDF's ``z``; the links carry the
+        three point masses (zero rotational inertia).
+        """
+        from prefopt.robots.model import _inertia_xml  # the shared URDF writer
+
+        import pinocchio as pin
+
+        m, mh, l, a, b = self.m_leg, self.m_hip, self.leg_length, self.a, self.b
+        tiny = np.zeros((3, 3))  # point masses
+        stance = pin.Inertia(m, np.array([0.0, 0.0, a]), tiny) + pin.Inertia(
+            mh, np.array([0.0, 0.0, l]), tiny
+        )
+        swing = pin.Inertia(m, np.array([0.0, 0.0, -b]), tiny)
+
+        def link(name: str, inertia: pin.Inertia | None) -> str:
+            body = "" if inertia is None else _inertia_xml(inertia)
+            return f'<link name="{name}">{body}</link>'
+
+        def joint(name: str, kind: str, parent: str, child: str, xyz: str, axis: str) -> str:
+            limit = '<limit lower="-10" upper="10" velocity="100" effort="1000"/>'
+            return (
+                f'<joint name="{name}" type="{kind}"><parent link="{parent}"/>'
+                f'<child link="{child}"/><origin xyz="{xyz}" rpy="0 0 0"/>'
+                f'<axis xyz="{axis}"/>{limit}</joint>'
+            )
+
+        parts = [
+            '<?xml version="1.0"?>',
+            '<robot name="compass_gait">',
+            link("world", None),
+            link("slider", None),
+            link("stance_foot", None),
+            link("stance_leg", stance),
+            link("swing_leg", swing),
+            link("swing_foot", None),
+            joint("foot_x", "prismatic", "world", "slider", "0 0 0", "1 0 0"),
+            joint("foot_z", "prismatic", "slider", "stance_foot", "0 0 0", "0 0 1"),
+            joint("stance", "revolute", "stance_foot", "stance_leg", "0 0 0", "0 1 0"),
+            joint("hip", "revolute", "stance_leg", "swing_leg", f"0 0 {l!r}", "0 1 0"),
+            '<joint name="swing_tip" type="fixed"><parent link="swing_leg"/>'
+            f'<child link="swing_foot"/><origin xyz="0 0 {-l!r}" rpy="0 0 0"/></joint>',
+            "</robot>",
+        ]
+        return "\n".join(parts)
 
     def _accelerations(self, x: np.ndarray) -> tuple[float, float, float]:
         """Hip torque and the two angular accelerations at state ``x``."""

@@ -1,30 +1,53 @@
-r"""Inverse dynamics of a generated gait: torques, contact wrench, COT, margins.
+r"""Inverse dynamics of a generated gait: torques, contact wrenches, impact, COT.
 
 Per knot, floating-base RNEA gives :math:`\tau = M(q) a + h(q, v)` (18). In
 single support the stance-sole wrench :math:`\lambda` (6, in the sole frame,
 ``LOCAL``) is unique: the base rows give :math:`J_{c,b}^\top \lambda =
-\tau_b`, and the joint torques are :math:`\tau_j = \tau_{6:} - J_{c,j}^\top
-\lambda`. :func:`contact_wrenches` also splits a double-support load by the
-least-norm solution.
+\tau_b`. In double support the two sole wrenches are split by the
+non-negative least squares of :mod:`prefopt.robots.contact` (unilateral corner
+forces inside friction pyramids), with the load share moving linearly from the
+trailing to the leading foot (weight transfer). The joint torques are
+:math:`\tau_j = \tau_{6:} - \sum_i J_{i,j}^\top \lambda_i`. The heel strike at
+the end of the step is the plastic impulse of :mod:`prefopt.robots.impact` on
+both soles.
 
-**Cost of transport** (the convention used throughout prefopt): the absolute
-mechanical COT over one step,
+**Energy of a step** (trapezoidal rule over the knots; joint power
+:math:`P_j = \tau_j \dot q_j`):
 
-.. math:: \mathrm{COT} = \frac{\sum_j \int_0^T |\tau_j \dot q_j|\,dt}{m g L},
+* ``positive_work`` :math:`W^+ = \sum_j\int \max(P_j, 0)\,dt`,
+* ``negative_work`` :math:`W^- = \sum_j\int \max(-P_j, 0)\,dt` (a magnitude),
+* ``push_off_work``: the trailing leg's positive work in double support (part
+  of :math:`W^+`),
+* ``collision_energy`` :math:`E_c`: kinetic energy lost at heel strike,
+  resupplied by positive actuator work in every step.
 
-with ``m`` the total mass (wearer + device), ``g = 9.81`` and ``L`` the step
-length (the distance the CoM travels in one step); no credit for regenerated
-negative work; trapezoidal rule over the knots.
+**Cost of transport** (the convention used throughout prefopt): over a full
+stride (two mirrored steps, distance ``2 L``),
+
+.. math::
+
+    \mathrm{COT} = \frac{W^+/\eta^+ + (1/\eta^- - r)\,W^- + E_c/\eta^+}{m g L},
+
+with positive and negative work efficiencies :math:`\eta^\pm` (default 1: the
+absolute mechanical COT, comparable with published mechanical COTs) and the
+regeneration factor ``r`` (default 0: negative work is dissipated, none is
+recovered; ``eta- = r = 1`` counts positive work only). ``m`` is the total mass
+(wearer + device) and ``g = 9.81``. :func:`cost_of_transport` is the joint part
+with the defaults, :math:`\sum_j\int|\tau_j\dot q_j|dt / (m g d)`.
 
 **Margins** (positive means satisfied; ``feasible`` iff all are >= 0):
 
 ==================  ==========================================================
-``zmp``             min distance of the ZMP (CoP) inside the foot rectangle (m)
-``normal_force``    min vertical contact force over ``m g``
-``friction``        ``1 - max |f_t| / (mu f_z)``
+``zmp``             min distance of the CoP inside its foot rectangle (m); in
+                    double support of each loaded foot, and minus
+                    ``(foot_length / 2) * residual / (m g)`` where the feet
+                    cannot supply the wrench
+``normal_force``    min total vertical contact force over ``m g``
+``friction``        ``1 - max |f_t| / (mu f_z)`` over the loaded feet
 ``joint_position``  min distance to a joint position limit (rad)
 ``joint_velocity``  ``1 - max |v_j| / v_max_j``
-``torque``          ``1 - max |tau_j| / tau_max_j``
+``torque``          ``1 - max |tau_j| / tau_avail_j(v_j)``: the actuator's
+                    torque-speed envelope (:mod:`prefopt.robots.device`)
 ``clearance``       min swing-sole height over mid-swing minus ``min_clearance`` (m)
 ``foot_gap``        lateral gap between the foot plates minus ``min_foot_gap`` (m)
 ``ik``              ``ik_tol`` minus the max IK residual (m)
@@ -33,13 +56,18 @@ negative work; trapezoidal rule over the knots.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.spatial import ConvexHull
 
 from prefopt.exceptions import InputDataError
+from prefopt.robots.contact import friction_pyramid, split_contact_wrench
+from prefopt.robots.device import available_torque
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
+from prefopt.robots.impact import HeelStrike, heel_strike
 from prefopt.robots.gait_parameters import GaitParameters
 from prefopt.robots.model import ExoskeletonModel
 
@@ -95,25 +123,36 @@ def cost_of_transport(
     return energy / (mass * GRAVITY * distance)
 
 
-def contact_wrenches(tau_base: np.ndarray, jacobians: list[np.ndarray]) -> np.ndarray:
+def contact_wrenches(
+    tau_base: np.ndarray,
+    jacobians: list[np.ndarray],
+    *,
+    foot_size: tuple[float, float] = (0.26, 0.14),
+    friction: float = 0.7,
+    shares: np.ndarray | None = None,
+) -> np.ndarray:
     r"""Contact wrenches that balance the base rows of the inverse dynamics.
 
-    Solves :math:`\sum_i J_{i,b}^\top \lambda_i = \tau_b` (unique for one
-    contact, least-norm for two).
+    Solves :math:`\sum_i J_{i,b}^\top \lambda_i = \tau_b`: uniquely for one
+    contact; for two or more by the friction-pyramid NNLS of
+    :func:`~prefopt.robots.contact.split_contact_wrench`.
 
     Args:
         tau_base: ``6`` base rows of RNEA.
         jacobians: One ``6 x nv`` contact Jacobian (``LOCAL``) per contact.
+        foot_size: Foot-plate ``(length, width)`` (m) of every contact.
+        friction: Coulomb coefficient of the feet.
+        shares: ``c`` load shares (equal if omitted).
 
     Returns:
         ``c x 6`` wrenches (force, then moment) in each contact frame.
     """
-    A = np.hstack([J[:, :6].T for J in jacobians])  # 6 x 6c
     if len(jacobians) == 1:
-        lam = np.linalg.solve(A, tau_base)
-    else:
-        lam = np.linalg.lstsq(A, tau_base, rcond=None)[0]
-    return lam.reshape(len(jacobians), 6)
+        return np.linalg.solve(jacobians[0][:, :6].T, tau_base).reshape(1, 6)
+    pyramid = friction_pyramid(foot_size[0], foot_size[1], friction)
+    J = np.stack(jacobians)[None]
+    sh = None if shares is None else np.asarray(shares, dtype=np.float64)[None]
+    return split_contact_wrench(np.asarray(tau_base)[None], J, pyramid, sh)[0][0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,6 +172,9 @@ class GaitEvaluation:
         zmp: ``K x 2`` ZMP path (world ``x, y``).
         swing_sole: ``K x 3`` achieved swing-sole positions.
         ik_residual: ``K`` IK residuals (m).
+        trailing_wrench: ``K x 6`` trailing-sole wrench (zero in single support).
+        impact: The heel strike at the end of the step.
+        energy: The energy terms of the step and the COT (module docstring).
     """
 
     gait: Gait
@@ -145,6 +187,9 @@ class GaitEvaluation:
     zmp: np.ndarray
     swing_sole: np.ndarray
     ik_residual: np.ndarray
+    trailing_wrench: np.ndarray | None = None
+    impact: HeelStrike | None = None
+    energy: dict[str, float] | None = None
 
     @property
     def params(self) -> GaitParameters:
@@ -166,10 +211,11 @@ class GaitEvaluation:
         return np.array([self.margins[k] for k in MARGIN_NAMES])
 
     def metrics(self) -> dict[str, float]:
-        """Scalar summaries: COT, speed, peak torque, peak power, CoM height."""
+        """Scalar summaries: COT and its terms, speed, peak torque and power."""
         power = np.abs(self.tau * self.gait.v[:, 6:]).sum(axis=-1)
         return {
             "cost_of_transport": self.cot,
+            **{k: v for k, v in (self.energy or {}).items() if k != "cost_of_transport"},
             "speed": self.params.step_length / self.params.step_duration,
             "peak_torque": float(np.abs(self.tau).max()),
             "peak_power": float(power.max()),
@@ -188,6 +234,13 @@ class GaitEvaluator:
         min_foot_gap: Required lateral gap between the foot plates (m).
         ik_tol: Largest acceptable IK residual (m).
         com_height: LIPM height; see :class:`~prefopt.robots.gait.GaitGenerator`.
+        double_support: Double-support share of a step (generator).
+        touchdown_velocity: Swing-sole speed at heel strike (m/s; by default
+            the body's descent along the leading leg, see the generator).
+        positive_efficiency: Efficiency ``eta+`` of positive work, in ``(0, 1]``.
+        negative_efficiency: Efficiency ``eta-`` of negative work, positive.
+        regeneration: Fraction ``r`` of negative work recovered, in
+            ``[0, 1 / eta-]``.
     """
 
     def __init__(
@@ -199,9 +252,38 @@ class GaitEvaluator:
         min_foot_gap: float = 0.05,
         ik_tol: float = 1e-4,
         com_height: float | None = None,
+        double_support: float = 0.2,
+        touchdown_velocity: float | None = None,
+        positive_efficiency: float = 1.0,
+        negative_efficiency: float = 1.0,
+        regeneration: float = 0.0,
     ) -> None:
+        if not (math.isfinite(positive_efficiency) and 0 < positive_efficiency <= 1):
+            raise InputDataError(
+                f"Expected positive_efficiency in (0, 1], got {positive_efficiency}."
+            )
+        if not (math.isfinite(negative_efficiency) and negative_efficiency > 0):
+            raise InputDataError(
+                f"Expected a positive negative_efficiency, got {negative_efficiency}."
+            )
+        if not (math.isfinite(regeneration) and 0 <= regeneration <= 1 / negative_efficiency):
+            raise InputDataError(
+                f"Expected regeneration in [0, 1 / negative_efficiency] = "
+                f"[0, {1 / negative_efficiency:.4g}], got {regeneration}."
+            )
         self.exo = exo
-        self.generator = GaitGenerator(exo, num_knots=num_knots, com_height=com_height)
+        self.generator = GaitGenerator(
+            exo,
+            num_knots=num_knots,
+            com_height=com_height,
+            double_support=double_support,
+            touchdown_velocity=touchdown_velocity,
+        )
+        self.positive_efficiency = float(positive_efficiency)
+        self.negative_efficiency = float(negative_efficiency)
+        self.regeneration = float(regeneration)
+        spec = exo.spec
+        self._pyramid = friction_pyramid(spec.foot_length, spec.foot_width, spec.friction)
         self.data = exo.model.createData()
         self.min_clearance = float(min_clearance)
         self.min_foot_gap = float(min_foot_gap)
@@ -217,7 +299,7 @@ class GaitEvaluator:
         return self.evaluate_gait(self.generator.generate(params))
 
     def evaluate_gait(self, gait: Gait) -> GaitEvaluation:
-        """Inverse dynamics, contact wrench, COT and margins of a generated gait.
+        """Inverse dynamics, contact wrenches, impact, COT and margins of a gait.
 
         Infeasible gaits are reported through their margins, never raised.
         """
@@ -225,8 +307,9 @@ class GaitEvaluator:
         stance_id, swing_id = exo.sole_frames
         local = pin.ReferenceFrame.LOCAL
         K = gait.t.size
+        ds = gait.in_double_support
         tau = np.empty((K, model.nv))
-        J = np.empty((K, 6, model.nv))
+        J = np.empty((K, 2, 6, model.nv))
         stance = np.empty((K, 3))
         swing = np.empty((K, 3))
         rnea = pin.rnea
@@ -237,29 +320,56 @@ class GaitEvaluator:
             jacobians(model, data, qk)  # forward kinematics + joint Jacobians
             stance[k] = place(model, data, stance_id).translation
             swing[k] = place(model, data, swing_id).translation
-            J[k] = frame_jac(model, data, stance_id, local)
+            J[k, 0] = frame_jac(model, data, stance_id, local)
+            if ds[k] or k == K - 1:
+                J[k, 1] = frame_jac(model, data, swing_id, local)
             tau[k] = rnea(model, data, qk, gait.v[k], gait.a[k])
+        Jt = np.swapaxes(J, -1, -2)  # K x 2 x nv x 6
         # single support: J_base^T lambda = tau_base, batched over the knots
-        Jt = np.swapaxes(J, -1, -2)  # K x nv x 6
-        wrench = np.linalg.solve(Jt[:, :6], tau[:, :6, None])[..., 0]  # K x 6
-        tau_j = tau[:, 6:] - (Jt[:, 6:] @ wrench[..., None])[..., 0]  # K x 12
+        wrench = np.linalg.solve(Jt[:, 0, :6], tau[:, :6, None])[..., 0]  # K x 6
+        trailing = np.zeros((K, 6))
+        residual = np.zeros(K)
+        if ds.any():
+            share = np.clip(gait.t[ds] / gait.double_support, 0.0, 1.0)
+            shares = np.stack([0.05 + share, 1.05 - share], -1)  # lead, trail
+            split, residual[ds] = split_contact_wrench(
+                tau[ds, :6], J[ds], self._pyramid, shares
+            )
+            wrench[ds], trailing[ds] = split[:, 0], split[:, 1]
+        tau_j = (
+            tau[:, 6:]
+            - (Jt[:, 0, 6:] @ wrench[..., None])[..., 0]
+            - (Jt[:, 1, 6:] @ trailing[..., None])[..., 0] * ds[:, None]
+        )  # K x 12
+        # heel strike at the end of the step: both soles held at once
+        impact = heel_strike(
+            model, data, gait.q[-1], gait.v[-1], J[-1].reshape(12, model.nv)
+        )
         mass = exo.spec.total_mass
-        f_z = wrench[:, 2]
+        f_z = wrench[:, 2] + trailing[:, 2]
         safe_fz = np.where(f_z > 1e-9, f_z, 1e-9)
-        zmp_local = np.stack([-wrench[:, 4] / safe_fz, wrench[:, 3] / safe_fz], -1)
-        zmp = stance[:, :2] + zmp_local  # the stance sole is level
+        # combined centre of pressure (level soles at z = 0)
+        cop_x = stance[:, 0] * wrench[:, 2] - wrench[:, 4] + (
+            gait.trailing_sole[0] * trailing[:, 2] - trailing[:, 4]
+        ) * ds
+        cop_y = stance[:, 1] * wrench[:, 2] + wrench[:, 3] + (
+            gait.trailing_sole[1] * trailing[:, 2] + trailing[:, 3]
+        ) * ds
+        zmp = np.stack([cop_x, cop_y], -1) / safe_fz[:, None]
         ik_residual = np.maximum.reduce(
             [
                 np.linalg.norm(stance - gait.stance_sole, axis=-1),
-                np.linalg.norm(swing - gait.swing_sole_ref, axis=-1),
+                np.linalg.norm(np.where(ds[:, None], 0.0, swing - gait.swing_sole_ref), axis=-1),
+                np.linalg.norm(np.where(ds[:, None], swing - gait.trailing_sole, 0.0), axis=-1),
                 gait.com_error,
                 gait.overreach,
             ]
         )
-        margins = self._margins(gait, tau_j, wrench, zmp_local, swing, ik_residual)
-        cot = cost_of_transport(
-            tau_j, gait.v[:, 6:], gait.t, mass, gait.params.step_length
+        margins = self._margins(
+            gait, tau_j, wrench, trailing, residual, zmp, swing, ik_residual
         )
+        energy = self._energy(gait, tau_j, impact)
+        cot = energy["cost_of_transport"]
         if not np.isfinite(cot):  # (min() would keep a NaN margin)
             ik = margins["ik"]
             margins["ik"] = -1.0 if np.isnan(ik) else min(ik, -1.0)
@@ -274,39 +384,96 @@ class GaitEvaluator:
             zmp=zmp,
             swing_sole=swing,
             ik_residual=ik_residual,
+            trailing_wrench=trailing,
+            impact=impact,
+            energy=energy,
         )
+
+    def _energy(
+        self, gait: Gait, tau: np.ndarray, impact: HeelStrike
+    ) -> dict[str, float]:
+        """Work terms of the step and the COT (see the module docstring)."""
+        power = tau * gait.v[:, 6:]  # K x 12
+        dt = np.diff(gait.t)
+        w = np.zeros(gait.t.size)  # trapezoidal weights
+        w[:-1] += dt / 2
+        w[1:] += dt / 2
+        positive = float(w @ np.maximum(power, 0.0).sum(-1))
+        negative = float(w @ np.maximum(-power, 0.0).sum(-1))
+        trail = self.exo.leg_slice("right")
+        ds = gait.in_double_support
+        push_off = float((w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1))
+        collision = max(impact.energy_loss, 0.0)
+        eta_p, eta_n, r = (
+            self.positive_efficiency, self.negative_efficiency, self.regeneration
+        )
+        energy = positive / eta_p + (1 / eta_n - r) * negative + collision / eta_p
+        weight_distance = self.exo.spec.total_mass * GRAVITY * gait.params.step_length
+        return {
+            "cost_of_transport": energy / weight_distance,
+            "collision_energy": collision,
+            "push_off_work": push_off,
+            "positive_work": positive,
+            "negative_work": negative,
+            "collision_cot": collision / eta_p / weight_distance,
+            "step_energy": energy,
+        }
 
     def _margins(
         self,
         gait: Gait,
         tau: np.ndarray,
         wrench: np.ndarray,
-        zmp_local: np.ndarray,
+        trailing: np.ndarray,
+        residual: np.ndarray,
+        zmp: np.ndarray,
         swing: np.ndarray,
         ik_residual: np.ndarray,
     ) -> dict[str, float]:
         exo, spec = self.exo, self.exo.spec
+        weight = spec.total_mass * GRAVITY
         half = np.array([spec.foot_length / 2, spec.foot_width / 2])
-        f_z = wrench[:, 2]
-        f_t = np.hypot(wrench[:, 0], wrench[:, 1])
+        ds = gait.in_double_support
         q_j, v_j = gait.q[:, 7:], gait.v[:, 6:]
-        tau_mid = gait.t / gait.params.step_duration
+        tau_mid = (gait.t - gait.double_support) / (
+            gait.params.step_duration - gait.double_support
+        )
         mid = (tau_mid >= 0.25) & (tau_mid <= 0.75)
         gap = np.abs(gait.stance_sole[1] - swing[:, 1]) - spec.foot_width
-        zmp_margin = (half - np.abs(zmp_local)).min(axis=-1)
-        zmp_margin = np.where(f_z > 0, zmp_margin, -np.inf)
+
+        # single support: the CoP in the stance foot; double support: the
+        # combined CoP in the convex hull of both feet, minus the unbalanced wrench
+        fz = np.maximum(wrench[:, 2], 1e-9)
+        cop = np.stack([-wrench[:, 4] / fz, wrench[:, 3] / fz], -1)
+        zmp_margin = (half - np.abs(cop)).min(-1)
+        zmp_margin = np.where(wrench[:, 2] > 0, zmp_margin, -np.inf)
+        f_z = wrench[:, 2] + trailing[:, 2] * ds
+        f_t = np.hypot(wrench[:, 0] + trailing[:, 0] * ds, wrench[:, 1] + trailing[:, 1] * ds)
+        if ds.any():
+            hull = _support_hull(gait.stance_sole[:2], gait.trailing_sole[:2], half)
+            inside = -(zmp[ds] @ hull[:, :2].T + hull[:, 2]).max(-1)
+            zmp_margin[ds] = inside - half[0] * residual[ds] / weight
+        peak, speed = exo.effort_limits, exo.velocity_limits
+        avail = np.maximum(available_torque(v_j, peak, speed), 1e-3 * peak)
         return {
             "zmp": float(zmp_margin.min()),
-            "normal_force": float(f_z.min() / (spec.total_mass * GRAVITY)),
-            "friction": float(
-                1 - (f_t / (spec.friction * np.maximum(f_z, 1e-9))).max()
-            ),
+            "normal_force": float(f_z.min() / weight),
+            "friction": float(1 - (f_t / (spec.friction * np.maximum(f_z, 1e-9))).max()),
             "joint_position": float(
                 np.minimum(q_j - exo.lower_limits, exo.upper_limits - q_j).min()
             ),
-            "joint_velocity": float(1 - (np.abs(v_j) / exo.velocity_limits).max()),
-            "torque": float(1 - (np.abs(tau) / exo.effort_limits).max()),
+            "joint_velocity": float(1 - (np.abs(v_j) / speed).max()),
+            "torque": float(1 - (np.abs(tau) / avail).max()),
             "clearance": float(swing[mid, 2].min() - self.min_clearance),
             "foot_gap": float(gap.min() - self.min_foot_gap),
             "ik": float(self.ik_tol - ik_residual.max()),
         }
+
+
+def _support_hull(a: np.ndarray, b: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Edges ``(n_x, n_y, c)`` (unit outward normals) of the hull of two level feet.
+
+    A point ``p`` is inside iff ``n . p + c <= 0`` for every edge.
+    """
+    corners = np.array([[sx * half[0], sy * half[1]] for sx in (1, -1) for sy in (1, -1)])
+    return ConvexHull(np.concatenate([a + corners, b + corners])).equations

@@ -1,19 +1,31 @@
 r"""A periodic walking-gait generator driven by the six gait parameters.
 
-One step of a periodic gait with the left foot in stance and the right foot
-swinging (the next step is its mirror image). With step length ``L``,
-duration ``T``, width ``W``, clearance ``h``, peak pelvis roll ``phi`` and pelvis
-pitch ``theta``:
+One step of a periodic gait, from one heel strike to the next, with the left
+foot leading and the right foot trailing (the next step is its mirror image).
+With step length ``L``, duration ``T``, width ``W``, clearance ``h``, peak
+pelvis roll ``phi`` and pelvis pitch ``theta`` the step has two phases:
 
-* **Centre of mass**: the periodic solution of the linear inverted pendulum
-  with its ZMP at the centre of the stance foot (height ``z_c``,
-  :math:`\omega = \sqrt{g / z_c}`, time ``t`` in ``[0, T]``),
+* **Double support** ``[0, T_ds]`` with ``T_ds = ds T``: the left foot has just
+  struck at ``(0, W/2, 0)``, the right (trailing) foot is still down at
+  ``(-L, -W/2, 0)``; the weight moves from the trailing to the leading foot and
+  the trailing leg pushes off (the step-to-step transition).
+* **Single support** ``[T_ds, T]``: the right foot swings from ``x = -L`` to
+  ``x = +L`` along a minimum-jerk profile and strikes at ``t = T`` while still
+  descending at the touchdown velocity ``v_td``:
+  :math:`z = A\,64\tau^3(1-\tau)^3 + v_{td} T_{ss}\,\tau^3(1 - \tau)`,
+  ``tau = (t - T_ds) / T_ss``, with ``A`` set so the peak height is ``h``.
+* **Centre of mass**: horizontally the periodic linear-inverted-pendulum
+  solution (:math:`\omega = \sqrt{g / z_c}`),
   :math:`x_G = \tfrac{L}{2}\sinh(\omega(t - T/2)) / \sinh(\omega T / 2)`,
   :math:`y_G = \tfrac{W}{2}(1 - \cosh(\omega(t - T/2)) / \cosh(\omega T / 2))`;
-  both are continuous in position and velocity across steps.
-* **Feet**: stance sole at ``(0, W/2, 0)``; swing sole at ``y = -W/2`` from
-  ``x = -L`` to ``x = +L`` along a minimum-jerk profile, with height
-  :math:`z = 64 h \tau^3 (1 - \tau)^3` (peak ``h`` at mid-swing); feet stay flat.
+  vertically it **vaults** over the stance leg, on the arc of a rigid leg of
+  length ``z_c`` pivoting about the stance foot,
+  :math:`z_G = z_c - (z_c - \sqrt{z_c^2 - (x_G - x_f)^2})`. In double support
+  the height blends (minimum-jerk weight ``s``) from the trailing foot's arc
+  (``x_f = -L``) to the leading foot's (``x_f = 0``), which redirects the
+  centre-of-mass velocity from downward to upward. The centre of mass thus
+  arrives at heel strike moving down and forward, as in the inverted-pendulum
+  models of walking (Kuo, Donelan & Ruina 2005, Exerc Sport Sci Rev 33:88).
 * **Pelvis**: constant pitch ``theta``; roll ``-phi * y_G / max(y_G)``, i.e.
   the swing-side hip is raised by up to ``phi`` at mid-stance.
 * **Whole-body IK** per knot (:mod:`prefopt.robots.kinematics`): closed-form
@@ -24,13 +36,21 @@ pitch ``theta``:
   :math:`d_j = q_{k+j} \ominus q_k` (``pin.difference``),
   :math:`v_k = (8(d_1 - d_{-1}) - (d_2 - d_{-2})) / 12\Delta t` and
   :math:`a_k = (16(d_1 + d_{-1}) - (d_2 + d_{-2})) / 12\Delta t^2`, using two
-  ghost knots before and after the step (the references extend smoothly).
+  ghost knots before and after the step on which each phase's references are
+  continued analytically, so the last knot carries the pre-impact velocity
+  (the heel strike itself is an impulse, :mod:`prefopt.robots.impact`).
 
-The double-support phase is instantaneous (the LIPM support exchange).
+Defaults: double support ``ds = 0.2`` of a step (each double-limb support
+lasts about 10 % of the gait cycle, i.e. 20 % of a step, in unimpaired walking:
+Perry & Burnfield, *Gait Analysis*, 2nd ed., 2010); the touchdown velocity is
+the body's descent along the extended leading leg
+(:meth:`GaitGenerator.landing_speed`), so no parameter is tuned to produce
+the collision.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -63,7 +83,10 @@ class Gait:
         swing_sole_ref: ``K x 3`` swing (right) sole references.
         com_error: ``K`` CoM error norms of the IK (m).
         overreach: ``K`` distance by which a sole target was out of reach (m).
-        com_height: LIPM height ``z_c`` (m).
+        com_height: LIPM height ``z_c`` (m), also the vaulting leg's length.
+        double_support: Duration ``T_ds`` of the double-support phase (s).
+        trailing_sole: ``3`` trailing (right) sole position in double support.
+        touchdown_velocity: Vertical swing-sole speed at heel strike (m/s).
     """
 
     params: GaitParameters
@@ -77,6 +100,14 @@ class Gait:
     com_error: np.ndarray
     overreach: np.ndarray
     com_height: float
+    double_support: float = 0.0
+    trailing_sole: np.ndarray | None = None
+    touchdown_velocity: float = 0.0
+
+    @property
+    def in_double_support(self) -> np.ndarray:
+        """``K`` booleans: knots of the double-support phase (both feet down)."""
+        return self.t < self.double_support - 1e-12
 
 
 class GaitGenerator:
@@ -91,6 +122,9 @@ class GaitGenerator:
         knee_ratio: Hip-ankle distance over thigh-plus-shank length for the
             default ``com_height``.
         tol: CoM tolerance of the IK (m).
+        double_support: Double-support share ``ds`` of a step, in ``[0, 0.5]``.
+        touchdown_velocity: Vertical swing-sole speed at heel strike ``v_td``
+            (m/s), non-negative.
     """
 
     def __init__(
@@ -101,6 +135,8 @@ class GaitGenerator:
         com_height: float | None = None,
         knee_ratio: float = 0.95,
         tol: float = 1e-6,
+        double_support: float = 0.2,
+        touchdown_velocity: float | None = None,
     ) -> None:
         if isinstance(num_knots, bool) or not isinstance(num_knots, int) or num_knots < 4:
             raise InputDataError(f"Expected an int num_knots >= 4, got {num_knots!r}.")
@@ -108,6 +144,21 @@ class GaitGenerator:
             raise InputDataError(f"Expected knee_ratio in (0, 1], got {knee_ratio}.")
         if not (math.isfinite(tol) and tol > 0):
             raise InputDataError(f"Expected a positive tol, got {tol}.")
+        if not (math.isfinite(double_support) and 0.0 <= double_support <= 0.5):
+            raise InputDataError(
+                f"Expected double_support in [0, 0.5] of a step, got {double_support}."
+            )
+        if touchdown_velocity is not None and not (
+            math.isfinite(touchdown_velocity) and 0.0 <= touchdown_velocity <= 2.0
+        ):
+            raise InputDataError(
+                f"Expected touchdown_velocity in [0, 2] m/s or None, got "
+                f"{touchdown_velocity}."
+            )
+        self.double_support = float(double_support)
+        self.touchdown_velocity = (
+            None if touchdown_velocity is None else float(touchdown_velocity)
+        )
         self.exo = exo
         self.data = exo.model.createData()
         self.num_knots = int(num_knots)
@@ -182,6 +233,10 @@ class GaitGenerator:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """CoM, swing-sole, pelvis roll and pitch references at times ``t``.
 
+        Times before ``T_ds`` follow the double-support formulas and later ones
+        the single-support formulas, each continued analytically beyond the
+        step (ghost knots).
+
         Args:
             params: The gait parameters.
             t: ``N`` times (s); the step is ``[0, T]``.
@@ -191,21 +246,54 @@ class GaitGenerator:
         """
         T, L, W = params.step_duration, params.step_length, params.step_width
         h = params.max_foot_clearance
-        omega = math.sqrt(GRAVITY / self.com_height)
+        zc = self.com_height
+        omega = math.sqrt(GRAVITY / zc)
         s = omega * (t - T / 2)
         com = np.empty((t.size, 3))
         com[:, 0] = (L / 2) * np.sinh(s) / math.sinh(omega * T / 2)
         com[:, 1] = (W / 2) * (1 - np.cosh(s) / math.cosh(omega * T / 2))
-        com[:, 2] = self.com_height
-        tau = t / T
+        t_ds = self.double_support * T
+        t_ss = T - t_ds
+        ds = t < t_ds - 1e-12
+        lead = _arc(com[:, 0], zc)
+        if t_ds > 0:
+            u = np.clip(t / t_ds, 0.0, 1.0)  # the previous step before t = 0
+            blend = u**3 * (10 - 15 * u + 6 * u**2)
+            trail = _arc(com[:, 0] + L, zc)
+            com[:, 2] = np.where(ds, (1 - blend) * trail + blend * lead, lead)
+        else:
+            com[:, 2] = lead
+        tau = (t - t_ds) / t_ss
+        v_td = self.landing_speed(params)
         swing = np.empty((t.size, 3))
-        swing[:, 0] = -L + 2 * L * tau**3 * (10 - 15 * tau + 6 * tau**2)
+        swing[:, 0] = np.where(ds, -L, -L + 2 * L * tau**3 * (10 - 15 * tau + 6 * tau**2))
         swing[:, 1] = -W / 2
-        swing[:, 2] = 64 * h * tau**3 * (1 - tau) ** 3
+        lift = v_td * t_ss
+        swing[:, 2] = np.where(ds, 0.0, _swing_height(tau, h, lift))
         y_max = (W / 2) * (1 - 1 / math.cosh(omega * T / 2))
         roll = -math.radians(params.pelvis_roll) * com[:, 1] / y_max
         pitch = np.full(t.size, math.radians(params.pelvis_pitch))
         return com, swing, roll, pitch
+
+    def landing_speed(self, params: GaitParameters) -> float:
+        r"""Vertical swing-sole speed at heel strike ``v_td`` (m/s).
+
+        The set ``touchdown_velocity`` or, by default, the speed at which the
+        body descends along the leading leg at contact: with the centre of mass
+        at ``(L/2, z)`` moving at :math:`(\dot x, \dot z)` and the leading
+        foot at ``L``, a leg that stops shortening just before contact carries
+        the foot down at :math:`v_{td} = L\dot x z / (L^2/4 + z^2)` (its
+        vertical part), which grows as :math:`L^2` at a fixed step frequency;
+        the heel strike then dissipates the CoM's velocity component along the
+        leading leg, as in the rigid-legged walking models (Kuo 2002).
+        """
+        if self.touchdown_velocity is not None:
+            return self.touchdown_velocity
+        L, T, zc = params.step_length, params.step_duration, self.com_height
+        omega = math.sqrt(GRAVITY / zc)
+        xdot = (L / 2) * omega / math.tanh(omega * T / 2)
+        z = math.sqrt(max(zc**2 - L**2 / 4, 1e-12))
+        return L * xdot * z / (L**2 / 4 + z**2)
 
     def generate(self, params: GaitParameters) -> Gait:
         """Generate one step of the periodic gait.
@@ -256,4 +344,35 @@ class GaitGenerator:
             com_error=np.linalg.norm(err, axis=-1)[inner],
             overreach=over[inner],
             com_height=self.com_height,
+            double_support=self.double_support * params.step_duration,
+            trailing_sole=np.array([-params.step_length, -params.step_width / 2, 0.0]),
+            touchdown_velocity=self.landing_speed(params),
         )
+
+
+def _arc(dx: np.ndarray, length: float) -> np.ndarray:
+    """Height of a rigid leg of ``length`` at horizontal offset ``dx`` from its foot."""
+    return np.sqrt(np.maximum(length**2 - dx**2, 0.0))
+
+
+def _swing_height(tau: np.ndarray, clearance: float, lift: float) -> np.ndarray:
+    r"""Swing-sole height :math:`A\,64\tau^3(1-\tau)^3 + \ell\,\tau^3(1-\tau)`.
+
+    Zero height, speed and acceleration at lift-off (``tau = 0``), zero height
+    and speed ``-lift / T_ss`` at heel strike (``tau = 1``); ``A`` makes the
+    peak over ``[0, 1]`` equal ``clearance`` (two fixed-point passes on a
+    grid, exact at the grid's peak).
+    """
+    amp = _swing_amplitude(round(clearance, 12), round(lift, 12))
+    return amp * 64 * tau**3 * (1 - tau) ** 3 + lift * tau**3 * (1 - tau)
+
+
+@functools.lru_cache(maxsize=4096)
+def _swing_amplitude(clearance: float, lift: float) -> float:
+    grid = np.linspace(0.0, 1.0, 2001)
+    bump, tilt = 64 * grid**3 * (1 - grid) ** 3, lift * grid**3 * (1 - grid)
+    amp = clearance
+    for _ in range(4):
+        k = int(np.argmax(amp * bump + tilt))
+        amp = (clearance - tilt[k]) / bump[k]
+    return float(amp)

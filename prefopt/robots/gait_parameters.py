@@ -124,6 +124,33 @@ class GaitParameters:
             object.__setattr__(self, f.name, min(max(value, lo), hi))
 
     @classmethod
+    def outside_study_box(cls, **values: float) -> GaitParameters:
+        """Parameters that may lie outside :data:`GAIT_BOUNDS` (physics sweeps).
+
+        Missing fields take the nominal values. Each value must be finite and
+        positive; the study's bounds are not enforced, so the gait generator
+        can be probed beyond the box (e.g. step-length sweeps at a fixed speed).
+
+        Raises:
+            InputDataError: On an unknown name or a non-finite or non-positive
+                value.
+        """
+        unknown = set(values) - set(GAIT_PARAMETER_NAMES)
+        if unknown:
+            raise InputDataError(
+                f"Unknown gait parameters {sorted(unknown)}; expected a subset of "
+                f"{list(GAIT_PARAMETER_NAMES)}."
+            )
+        params = object.__new__(cls)
+        nominal = cls.nominal()
+        for name in GAIT_PARAMETER_NAMES:
+            value = float(values.get(name, getattr(nominal, name)))
+            if not (math.isfinite(value) and value > 0):
+                raise InputDataError(f"Expected a finite positive {name}, got {value}.")
+            object.__setattr__(params, name, value)
+        return params
+
+    @classmethod
     def nominal(cls) -> GaitParameters:
         """The grid point nearest the centre of the box."""
         return cls.from_normalized(torch.full((6,), 0.5, dtype=torch.float64))

@@ -61,15 +61,11 @@ def _dyadic(x: float) -> float:
 
 
 def _default_limits() -> dict[str, tuple[float, float, float, float]]:
-    # (lower rad, upper rad, velocity rad/s, effort N m) per joint kind
-    return {
-        "hip_yaw": (-0.6, 0.6, 4.0, 200.0),
-        "hip_roll": (-0.5, 0.5, 4.0, 400.0),
-        "hip_pitch": (-2.0, 0.5, 4.0, 400.0),
-        "knee": (0.0, 2.2, 4.0, 400.0),
-        "ankle_pitch": (-0.7, 0.5, 4.0, 300.0),
-        "ankle_roll": (-0.4, 0.4, 4.0, 300.0),
-    }
+    # (lower rad, upper rad, velocity rad/s, effort N m) per joint kind: the
+    # device limits of prefopt.robots.device (cited there)
+    from prefopt.robots.device import DEVICE_LIMITS
+
+    return dict(DEVICE_LIMITS)
 
 
 @dataclass(frozen=True)

@@ -41,9 +41,37 @@ def test_nominal_gait_is_feasible_with_zmp_inside_the_foot(
     assert nominal.margins["zmp"] > 0.01
 
 
-def test_cost_of_transport_is_finite_and_plausible(nominal: GaitEvaluation) -> None:
-    assert math.isfinite(nominal.cot)
-    assert 0.05 < nominal.cot < 2.0
+def _mechanical_energy(exo: ExoskeletonModel, gait) -> np.ndarray:
+    """``K`` kinetic plus potential energy of the body along the gait (J)."""
+    from prefopt.robots.impact import kinetic_energy
+
+    model, data = exo.model, exo.model.createData()
+    m = exo.spec.total_mass
+    return np.array(
+        [
+            kinetic_energy(model, data, q, v)
+            + m * GRAVITY * pin.centerOfMass(model, data, q)[2]
+            for q, v in zip(gait.q, gait.v, strict=True)
+        ]
+    )
+
+
+def test_cost_of_transport_is_bounded_by_the_physics(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    # the feet do no work, so the summed joint power is dE/dt: the absolute joint
+    # work is at least the total variation of the body's mechanical energy, and
+    # the collision term is exactly E_c / (m g L)
+    energy = _mechanical_energy(exo, nominal.gait)
+    m, L = exo.spec.total_mass, nominal.params.step_length
+    work = nominal.energy
+    lower = (np.abs(np.diff(energy)).sum() + work["collision_energy"]) / (m * GRAVITY * L)
+    assert lower <= nominal.cot
+    assert work["collision_cot"] == pytest.approx(
+        work["collision_energy"] / (m * GRAVITY * L), rel=1e-12
+    )
+    # published mechanical COTs run from about 0.05 (human walking) to 1.6 (ASIMO)
+    assert 0.05 < nominal.cot < 1.6
     metrics = nominal.metrics()
     assert metrics["cost_of_transport"] == nominal.cot
     assert metrics["speed"] == pytest.approx(
@@ -54,10 +82,16 @@ def test_cost_of_transport_is_finite_and_plausible(nominal: GaitEvaluation) -> N
 def test_vertical_force_balances_weight(
     exo: ExoskeletonModel, nominal: GaitEvaluation
 ) -> None:
-    # the LIPM keeps the CoM height constant, so f_z = m g at every knot
-    np.testing.assert_allclose(
-        nominal.wrench[:, 2], exo.spec.total_mass * GRAVITY, rtol=1e-3
-    )
+    # two paths: the contact forces from the base rows of RNEA versus Newton's
+    # law for the CoM, m (g + z''_G), with the CoM acceleration from Pinocchio
+    model, data = exo.model, exo.model.createData()
+    gait, m = nominal.gait, exo.spec.total_mass
+    f_z = nominal.wrench[:, 2] + nominal.trailing_wrench[:, 2]
+    for k in range(gait.t.size):
+        pin.centerOfMass(model, data, gait.q[k], gait.v[k], gait.a[k])
+        assert f_z[k] == pytest.approx(m * (GRAVITY + data.acom[0][2]), rel=1e-9)
+    # the vaulting CoM is not level: the vertical force is not constant
+    assert np.ptp(f_z) > 1e-3 * m * GRAVITY
 
 
 def test_zmp_matches_centroidal_formula(

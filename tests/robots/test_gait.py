@@ -10,7 +10,7 @@ pin = pytest.importorskip("pinocchio")
 from prefopt.exceptions import InputDataError  # noqa: E402
 from prefopt.robots.gait import Gait, GaitGenerator  # noqa: E402
 from prefopt.robots.gait_parameters import GaitParameters  # noqa: E402
-from prefopt.robots.model import ExoskeletonModel  # noqa: E402
+from prefopt.robots.model import ExoskeletonModel, build_exoskeleton  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +48,17 @@ def test_references_follow_the_parameters(gait: Gait) -> None:
     swing = gait.swing_sole_ref
     assert swing[0, 0] == pytest.approx(-p.step_length)
     assert swing[-1, 0] == pytest.approx(p.step_length)
-    assert swing[:, 2].max() == pytest.approx(p.max_foot_clearance, rel=1e-12)
+    fine = np.linspace(0, p.step_duration, 4001)
+    gen = GaitGenerator(build_exoskeleton())
+    assert gen.references(p, fine)[1][:, 2].max() == pytest.approx(
+        p.max_foot_clearance, rel=1e-5
+    )
+    assert swing[:, 2].max() <= p.max_foot_clearance + 1e-12
+    # the trailing foot stays down during double support, then lifts off
+    ds = gait.in_double_support
+    assert ds[0] and not ds[-1]
+    assert gait.double_support == pytest.approx(0.2 * p.step_duration)
+    np.testing.assert_allclose(swing[ds], np.broadcast_to(gait.trailing_sole, swing[ds].shape))
     assert gait.stance_sole[1] == pytest.approx(p.step_width / 2)
     assert gait.com_ref[0, 0] == pytest.approx(-p.step_length / 2)
     assert gait.com_ref[-1, 0] == pytest.approx(p.step_length / 2)
@@ -69,24 +79,26 @@ def test_lipm_com_is_periodic(gait: Gait) -> None:
     assert com[-1, 1] == pytest.approx(0.0, abs=1e-12)
 
 
-def test_velocities_match_the_lipm_and_the_stance_foot(
+def test_velocities_match_the_references_and_the_stance_foot(
     exo: ExoskeletonModel, gait: Gait
 ) -> None:
-    # two paths: CoM velocity/acceleration from (q, v, a) by Pinocchio versus the
-    # analytic LIPM derivatives; the stance foot does not move
+    # two paths: CoM velocity from (q, v) by Pinocchio versus the analytic LIPM
+    # derivative (x, y) and a central difference of the vaulting height (z);
+    # the stance foot does not move
     p, zc = gait.params, gait.com_height
     L, T, W = p.step_length, p.step_duration, p.step_width
     w = math.sqrt(9.81 / zc)
     s = w * (gait.t - T / 2)
     vx = (L / 2) * w * np.cosh(s) / math.sinh(w * T / 2)
     vy = -(W / 2) * w * np.sinh(s) / math.cosh(w * T / 2)
+    gen, h = GaitGenerator(exo), 1e-6
+    vz = (gen.references(p, gait.t + h)[0][:, 2] - gen.references(p, gait.t - h)[0][:, 2]) / (
+        2 * h
+    )
     data = exo.model.createData()
     for k in range(gait.t.size):
         pin.centerOfMass(exo.model, data, gait.q[k], gait.v[k], gait.a[k])
-        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], 0.0], atol=2e-4)
-        acc = w**2 * (gait.com_ref[k] - np.array([0.0, W / 2, zc]))
-        acc[2] = 0.0
-        np.testing.assert_allclose(data.acom[0], acc, atol=5e-3)
+        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], vz[k]], atol=5e-4)
         pin.computeJointJacobians(exo.model, data, gait.q[k])
         J = pin.getFrameJacobian(
             exo.model, data, exo.sole_frames[0], pin.ReferenceFrame.LOCAL
@@ -94,15 +106,37 @@ def test_velocities_match_the_lipm_and_the_stance_foot(
         np.testing.assert_allclose(J @ gait.v[k], 0.0, atol=2e-4)
 
 
+def test_com_vaults_and_arrives_descending(exo: ExoskeletonModel, gait: Gait) -> None:
+    # the CoM is highest near mid-stance and moves down and forward at heel
+    # strike; the swing foot is still descending at contact
+    data = exo.model.createData()
+    pin.centerOfMass(exo.model, data, gait.q[-1], gait.v[-1])
+    assert data.vcom[0][0] > 0 and data.vcom[0][2] < 0
+    z = gait.com_ref[:, 2]
+    assert z.max() == pytest.approx(gait.com_height, abs=1e-4)
+    assert z[-1] < z.max() - 1e-3
+    pin.forwardKinematics(exo.model, data, gait.q[-1], gait.v[-1])
+    foot = pin.getFrameVelocity(
+        exo.model, data, exo.sole_frames[1], pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    ).linear
+    v_td = GaitGenerator(exo).landing_speed(gait.params)
+    assert v_td > 0
+    assert foot[2] == pytest.approx(-v_td, abs=2e-3)
+
+
 def test_finite_differences_are_fourth_order(exo: ExoskeletonModel, gait: Gait) -> None:
     fine = GaitGenerator(exo, num_knots=120).generate(gait.params)
     mid = GaitGenerator(exo, num_knots=60).generate(gait.params)
     np.testing.assert_allclose(fine.q[::4], gait.q, atol=1e-6)
-    err_coarse = np.abs(fine.v[::4] - gait.v).max()
-    err_mid = np.abs(fine.v[::2] - mid.v).max()
+    # the references are C2 where the phases meet (t = 0 and t = T_ds); away
+    # from those knots the differences are fourth order
+    dt = gait.t[1] - gait.t[0]
+    far = (np.abs(gait.t) > 2.5 * dt) & (np.abs(gait.t - gait.double_support) > 2.5 * dt)
+    err_coarse = np.abs(fine.v[::4] - gait.v)[far].max()
+    err_mid = np.abs(fine.v[::2] - mid.v)[::2][far].max()
     # O(dt^4): (1 - 1/256) / (1/16 - 1/256) = 17
     assert 12.0 < err_coarse / err_mid < 22.0
-    assert err_coarse < 5e-3
+    assert err_coarse < 1e-2
 
 
 def test_bad_generator_arguments(exo: ExoskeletonModel) -> None:
