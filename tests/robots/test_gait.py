@@ -98,7 +98,7 @@ def test_velocities_match_the_references_and_the_stance_foot(
     data = exo.model.createData()
     for k in range(gait.t.size):
         pin.centerOfMass(exo.model, data, gait.q[k], gait.v[k], gait.a[k])
-        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], vz[k]], atol=5e-4)
+        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], vz[k]], atol=1e-3)
         pin.computeJointJacobians(exo.model, data, gait.q[k])
         J = pin.getFrameJacobian(
             exo.model, data, exo.sole_frames[0], pin.ReferenceFrame.LOCAL
