@@ -202,3 +202,112 @@ def test_evaluate_refuses_what_is_not_gait_parameters(evaluator: GaitEvaluator) 
 
     with pytest.raises(InputDataError, match="GaitParameters"):
         evaluator.evaluate((0.1, 1.0, 0.28, 0.07, 7.0, 12.0))  # type: ignore[arg-type]
+
+
+def test_collision_energy_grows_as_step_length_to_the_fourth(
+    evaluator: GaitEvaluator,
+) -> None:
+    # Donelan, Kram & Kuo 2002: at a fixed step frequency the step-to-step
+    # transition work grows as the fourth power of step length
+    lengths = np.linspace(0.08, 0.18, 8)
+    energy = [
+        evaluator.evaluate(GaitParameters.outside_study_box(step_length=L)).energy[
+            "collision_energy"
+        ]
+        for L in lengths
+    ]
+    slope = np.polyfit(np.log(lengths), np.log(energy), 1)[0]
+    assert 3.0 <= slope <= 5.0
+
+
+def test_cost_of_transport_has_an_interior_minimum_at_fixed_speed(
+    evaluator: GaitEvaluator,
+) -> None:
+    # Kuo 2001: at a fixed speed the cost falls and then rises with step length
+    nominal = GaitParameters.nominal()
+    speed = nominal.step_length / nominal.step_duration
+    lengths = np.linspace(0.08, 0.21, 14)
+    cot = np.array(
+        [
+            evaluator.evaluate(
+                GaitParameters.outside_study_box(step_length=L, step_duration=L / speed)
+            ).cot
+            for L in lengths
+        ]
+    )
+    best = int(np.argmin(cot))
+    assert 0 < best < lengths.size - 1
+    assert cot[0] > 1.5 * cot[best] and cot[-1] > cot[best]
+
+
+def test_work_terms_balance_and_the_cot_formula(exo: ExoskeletonModel) -> None:
+    params = GaitParameters.nominal()
+    plain = GaitEvaluator(exo).evaluate(params)
+    e = plain.energy
+    # the joints are the only source of work: net joint work is the change in
+    # the body's mechanical energy over the (periodic) step
+    energy = _mechanical_energy(exo, plain.gait)
+    net = e["positive_work"] - e["negative_work"]
+    assert net == pytest.approx(energy[-1] - energy[0], abs=0.02 * e["positive_work"])
+    assert 0 < e["push_off_work"] < e["positive_work"]
+    weight_distance = exo.spec.total_mass * GRAVITY * params.step_length
+    assert plain.cot == pytest.approx(
+        (e["positive_work"] + e["negative_work"] + e["collision_energy"]) / weight_distance,
+        rel=1e-12,
+    )
+    # efficiencies and regeneration enter as documented (two paths)
+    other = GaitEvaluator(
+        exo, positive_efficiency=0.25, negative_efficiency=1.2, regeneration=0.5
+    ).evaluate(params)
+    expected = (
+        e["positive_work"] / 0.25
+        + (1 / 1.2 - 0.5) * e["negative_work"]
+        + e["collision_energy"] / 0.25
+    ) / weight_distance
+    assert other.cot == pytest.approx(expected, rel=1e-9)
+    metrics = plain.metrics()
+    for name in (
+        "cost_of_transport",
+        "collision_energy",
+        "push_off_work",
+        "positive_work",
+        "negative_work",
+    ):
+        assert math.isfinite(metrics[name])
+
+
+def test_actuator_envelope_makes_part_of_the_box_infeasible(
+    exo: ExoskeletonModel, evaluator: GaitEvaluator, nominal: GaitEvaluation
+) -> None:
+    import torch
+
+    from prefopt.robots.device import available_torque
+
+    corner = evaluator.evaluate(
+        GaitParameters.from_normalized(torch.ones(6, dtype=torch.float64))
+    )
+    assert not corner.feasible and corner.margins["torque"] < 0
+    assert nominal.feasible and 0 < nominal.margins["torque"] < 0.3
+    # the torque margin is against the torque-speed line, not the peak torque
+    avail = available_torque(corner.gait.v[:, 6:], exo.effort_limits, exo.velocity_limits)
+    assert corner.margins["torque"] == pytest.approx(
+        1 - (np.abs(corner.tau) / avail).max(), rel=1e-12
+    )
+    assert (np.abs(corner.tau) < exo.effort_limits).all()  # within the peak alone
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"positive_efficiency": 0.0}, "positive_efficiency"),
+        ({"negative_efficiency": -1.0}, "negative_efficiency"),
+        ({"regeneration": 2.0}, "regeneration"),
+        ({"double_support": 0.7}, "double_support"),
+        ({"touchdown_velocity": -0.1}, "touchdown_velocity"),
+    ],
+)
+def test_evaluator_refuses_bad_physics_settings(exo, kwargs, match) -> None:
+    from prefopt.exceptions import InputDataError
+
+    with pytest.raises(InputDataError, match=match):
+        GaitEvaluator(exo, **kwargs)

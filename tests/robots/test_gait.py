@@ -83,7 +83,8 @@ def test_velocities_match_the_references_and_the_stance_foot(
     exo: ExoskeletonModel, gait: Gait
 ) -> None:
     # two paths: CoM velocity from (q, v) by Pinocchio versus the analytic LIPM
-    # derivative (x, y) and a central difference of the vaulting height (z);
+    # derivative (x, y) and a central difference of the vaulting height (z; the
+    # fourth-order differences lose accuracy where the phases meet, C2 there);
     # the stance foot does not move
     p, zc = gait.params, gait.com_height
     L, T, W = p.step_length, p.step_duration, p.step_width
@@ -98,7 +99,7 @@ def test_velocities_match_the_references_and_the_stance_foot(
     data = exo.model.createData()
     for k in range(gait.t.size):
         pin.centerOfMass(exo.model, data, gait.q[k], gait.v[k], gait.a[k])
-        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], vz[k]], atol=1e-3)
+        np.testing.assert_allclose(data.vcom[0], [vx[k], vy[k], vz[k]], atol=2e-3)
         pin.computeJointJacobians(exo.model, data, gait.q[k])
         J = pin.getFrameJacobian(
             exo.model, data, exo.sole_frames[0], pin.ReferenceFrame.LOCAL

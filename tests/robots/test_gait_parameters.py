@@ -136,3 +136,17 @@ def test_numpy_scalars_are_real_numbers_and_grid_indices_are_checked():
         indices_to_normalized(torch.tensor([[-1, 0, 0, 0, 0, 0]]))
     with pytest.raises(InputDataError, match="x 6"):
         indices_to_normalized(torch.tensor([[0, 0]]))
+
+
+def test_outside_study_box_keeps_values_and_checks_them() -> None:
+    from prefopt.exceptions import InputDataError
+
+    p = GaitParameters.outside_study_box(step_length=0.3, step_duration=2.0)
+    assert (p.step_length, p.step_duration) == (0.3, 2.0)
+    assert p.step_width == GaitParameters.nominal().step_width
+    with pytest.raises(InputDataError, match="Unknown"):
+        GaitParameters.outside_study_box(speed=1.0)
+    with pytest.raises(InputDataError, match="positive"):
+        GaitParameters.outside_study_box(step_length=float("nan"))
+    with pytest.raises(InputDataError):
+        GaitParameters(step_length=0.3)  # the study box still binds the constructor

@@ -1,0 +1,104 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio")
+
+from prefopt.exceptions import InputDataError, ModelFittingError  # noqa: E402
+from prefopt.robots.compass_gait import CompassGait  # noqa: E402
+from prefopt.robots.evaluation import GaitEvaluation, GaitEvaluator  # noqa: E402
+from prefopt.robots.gait_parameters import GaitParameters  # noqa: E402
+from prefopt.robots.impact import (  # noqa: E402
+    contact_jacobian,
+    heel_strike,
+    kinetic_energy,
+)
+from prefopt.robots.model import ExoskeletonModel  # noqa: E402
+
+# compass-gait coordinates -> the URDF's: (x, z, theta_st, theta_sw - theta_st)
+_TO_URDF = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, -1, 1]], float)
+
+
+@pytest.fixture(scope="module")
+def nominal(evaluator: GaitEvaluator) -> GaitEvaluation:
+    return evaluator.evaluate(GaitParameters.nominal())
+
+
+def _compass_states(n: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    theta_st = rng.uniform(0.1, 0.45, n)
+    theta_sw = -theta_st + rng.uniform(-0.05, 0.05, n)
+    return np.column_stack([theta_st, theta_sw, rng.uniform(-2, -0.3, n), rng.uniform(-1, 1, n)])
+
+
+@pytest.mark.parametrize("walker", [CompassGait(), CompassGait(m_leg=3.0, m_hip=12.0, b=0.3)])
+def test_compass_heel_strike_closed_form_equals_pinocchio(walker: CompassGait) -> None:
+    model = pin.buildModelFromXML(walker.urdf())
+    data = model.createData()
+    foot = model.getFrameId("swing_foot")
+    for x in _compass_states(8):
+        q = _TO_URDF @ np.array([0.0, 0.0, x[0], x[1]])
+        v = _TO_URDF @ np.array([0.0, 0.0, x[2], x[3]])
+        # the same mass matrix and swing-foot position on both paths
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        np.testing.assert_allclose(
+            _TO_URDF.T @ M @ _TO_URDF, walker.floating_mass_matrix(x[:2]), atol=1e-9
+        )
+        J = contact_jacobian(model, data, q, [foot], pin.LOCAL_WORLD_ALIGNED)[[0, 2]]
+        strike = heel_strike(model, data, q, v, J)
+        np.testing.assert_allclose(
+            strike.v_plus, _TO_URDF @ walker.impact_velocity(x), atol=1e-9
+        )
+        np.testing.assert_allclose(strike.contact_velocity, 0.0, atol=1e-9)
+        assert strike.energy_loss >= 0.0
+
+
+def test_exoskeleton_heel_strike_stops_both_feet(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    impact = nominal.impact
+    assert impact is not None
+    np.testing.assert_allclose(impact.contact_velocity, 0.0, atol=1e-9)
+    assert impact.impulse.shape == (12,)
+    # the landing foot is pushed up (the impulse in its sole frame, LOCAL)
+    assert impact.impulse[8] > 0
+    assert nominal.energy["collision_energy"] == impact.energy_loss > 0
+
+
+def test_impact_never_adds_energy_and_two_energy_paths_agree(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    model, data = exo.model, exo.model.createData()
+    q = nominal.gait.q[-1]
+    J = contact_jacobian(model, data, q, exo.sole_frames)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        v = rng.normal(size=model.nv)
+        strike = heel_strike(model, data, q, v, J)
+        before = kinetic_energy(model, data, q, v)
+        after = kinetic_energy(model, data, q, strike.v_plus)
+        assert strike.energy_loss >= 0.0
+        assert after <= before
+        assert strike.energy_loss == pytest.approx(before - after, rel=1e-9)
+        # plastic impact: the loss is the kinetic energy of the velocity jump
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        dv = v - strike.v_plus
+        assert strike.energy_loss == pytest.approx(0.5 * dv @ M @ dv, rel=1e-8)
+        np.testing.assert_allclose(J @ strike.v_plus, 0.0, atol=1e-9)
+
+
+def test_heel_strike_refuses_bad_input(exo: ExoskeletonModel) -> None:
+    model, data = exo.model, exo.model.createData()
+    q, v = pin.neutral(model), np.zeros(model.nv)
+    J = contact_jacobian(model, data, q, exo.sole_frames)
+    with pytest.raises(InputDataError, match="shape"):
+        heel_strike(model, data, q[:-1], v, J)
+    with pytest.raises(InputDataError, match="Jacobian"):
+        heel_strike(model, data, q, v, J[:, :-1])
+    with pytest.raises(InputDataError, match="finite"):
+        heel_strike(model, data, q, np.full(model.nv, np.nan), J)
+    with pytest.raises(ModelFittingError, match="rank"):
+        heel_strike(model, data, q, v, np.vstack([J[:6], J[:6]]))
