@@ -1,37 +1,51 @@
 r"""A simulated exoskeleton user: a hidden utility over the six gait parameters.
 
 The utility of a gait (normalized parameters ``x`` in ``[0, 1]^6``, snapped to
-the study grid, so evaluations are cached by grid index) is
+the study grid, so evaluations are cached by grid index) is a seeded personal
+preference plus what the wearer feels of the physics
+(:class:`~prefopt.robots.evaluation.GaitEvaluator`):
 
 .. math::
 
     u(x) = -\sum_i w_i (x_i - p_i)^2
            - w_{cot} \frac{\mathrm{COT}(x) - \mathrm{COT}_0}{\mathrm{COT}_0}
-           + w_{zmp} \frac{m_{zmp}(x)}{0.05\,\mathrm{m}}
+           - w_{c} \frac{E_c(x) - E_{c,0}}{E_{c,0}}
+           + w_{zmp} \frac{\min(m_{zmp}(x), 0.05)}{0.05\,\mathrm{m}}
+           + w_{\tau} \frac{\min(m_\tau(x), 0.3)}{0.3}
            - 5 \sum_j \max(0, -m_j(x) / s_j),
 
-with the subject's preferred gait ``p`` (uniform in ``[0.15, 0.85]^6``),
-sensitivities ``w`` (uniform in ``[0.5, 2]``, doubled for step length and
-duration, which the thesis' subjects disagreed on most), effort and stability
-weights ``w_cot``, ``w_zmp`` all drawn from the subject's seed. COT and the
-margins ``m_j`` come from :class:`~prefopt.robots.evaluation.GaitEvaluator`
-(``COT_0`` is the nominal gait's COT); infeasible gaits are penalized, never
-raised. Higher is better; values are ``O(1)``.
+* **preference**: the subject's preferred gait ``p`` (uniform in
+  ``[0.15, 0.85]^6``) and sensitivities ``w`` (uniform in ``[0.5, 2]``, doubled
+  for step length and duration, which the thesis' subjects disagreed on most);
+* **effort**: the relative cost of transport (``COT_0`` of the nominal gait);
+* **impact**: the relative collision energy of the heel strike ``E_c`` (the jolt
+  felt at every step; ``E_c0`` nominal);
+* **stability**: the ZMP margin, saturating at 5 cm;
+* **actuator reserve**: the torque margin against the device's torque-speed
+  envelope, saturating at 30 % (a device near its limits tracks poorly);
+* **infeasibility**: a penalty on every violated margin ``m_j`` (scales ``s_j``).
 
-**True optimum** (:meth:`ExoskeletonUtility.optimum`): the 162,000-point grid is
-too large to evaluate with Pinocchio, so the physics terms are evaluated on a
-coarse sub-lattice of the grid and interpolated multilinearly (a cheap
-surrogate); the preference term is exact and separable. The surrogate utility
-is maximized over the full grid, its ``top_k`` points are evaluated exactly,
-and a greedy hill-climb over grid neighbours (``+-1`` index per parameter,
-exact evaluations) refines the best. The result is a local optimum of the exact
-utility that the coarse surrogate ranks near the top; with the default lattice
-it costs a few hundred gait evaluations (about a second).
+All weights (``w_cot`` in ``[0.5, 1.5]``, ``w_c`` in ``[0.05, 0.25]``,
+``w_zmp`` in ``[0.1, 0.5]``, ``w_tau`` in ``[0.1, 0.5]``) are drawn from the
+subject's seed. Infeasible gaits are penalized, never raised. Higher is
+better; values are ``O(1)``. :meth:`ExoskeletonUtility.physics_term` computes
+the physics part from stored metrics, so a table of evaluated gaits gives the
+same utilities without re-running Pinocchio.
+
+**Optimum** (:meth:`ExoskeletonUtility.optimum`): a :class:`SubjectOptimum`
+whose ``source`` says how it was found. The hill-climb (``"hill_climb"``)
+evaluates the physics on a coarse sub-lattice of the grid, interpolates it
+multilinearly (a cheap surrogate; the preference term is exact and separable),
+evaluates the surrogate's ``top_k`` grid points exactly and climbs over grid
+neighbours (``+-1`` index per parameter). It returns a local optimum of the
+exact utility, not necessarily the best of the 162,000 grid points; an optimum
+taken from an exhaustive evaluation of the grid says so in its ``source``.
 """
 
 from __future__ import annotations
 
 import itertools
+from collections.abc import Mapping
 
 import numpy as np
 import torch
@@ -48,7 +62,7 @@ from prefopt.robots.gait_parameters import (
 )
 from prefopt.robots.model import build_exoskeleton
 
-__all__ = ["ExoskeletonUtility"]
+__all__ = ["ExoskeletonUtility", "SubjectOptimum"]
 
 # scales of the margins in the infeasibility penalty (evaluation.MARGIN_NAMES)
 _MARGIN_SCALES = {
@@ -62,6 +76,30 @@ _MARGIN_SCALES = {
     "foot_gap": 0.01,
     "ik": 1e-3,
 }
+
+
+class SubjectOptimum(tuple):  # noqa: SLOT001 - carries attributes
+    """The subject's best gait: unpacks as ``(x_star, u_star)``.
+
+    Attributes:
+        x: ``6`` normalized grid point.
+        utility: Its utility.
+        source: How it was found: ``"hill_climb"`` (a local optimum of the
+            exact utility, see the module docstring) or the name of an
+            exhaustive search (e.g. ``"lattice"``: the exact best grid point).
+    """
+
+    x: Tensor
+    utility: float
+    source: str
+
+    def __new__(cls, x: Tensor, utility: float, source: str) -> SubjectOptimum:
+        self = super().__new__(cls, (x, float(utility)))
+        self.x, self.utility, self.source = x, float(utility), str(source)
+        return self
+
+    def __getnewargs__(self) -> tuple[Tensor, float, str]:  # pickling
+        return (self.x, self.utility, self.source)
 
 
 class ExoskeletonUtility:
@@ -80,6 +118,8 @@ class ExoskeletonUtility:
         weights: ``6`` the subject's sensitivity per parameter.
         cot_weight: Weight of the relative COT term.
         zmp_weight: Weight of the ZMP-margin (stability) term.
+        impact_weight: Weight of the relative collision-energy term.
+        torque_weight: Weight of the actuator-reserve (torque margin) term.
         bounds: ``2 x 6`` the normalized domain ``[0, 1]^6`` (objective-style).
     """
 
@@ -95,13 +135,15 @@ class ExoskeletonUtility:
     ) -> None:
         if generator is None:
             generator = torch.Generator().manual_seed(int(seed))
-        draws = torch.rand(14, generator=generator, dtype=torch.float64)
+        draws = torch.rand(16, generator=generator, dtype=torch.float64)
         self.preferred = 0.15 + 0.7 * draws[:6]
         weights = 0.5 + 1.5 * draws[6:12]
         weights[:2] *= 2.0
         self.weights = weights
         self.cot_weight = float(0.5 + draws[12])
         self.zmp_weight = float(0.1 + 0.4 * draws[13])
+        self.impact_weight = float(0.05 + 0.2 * draws[14])
+        self.torque_weight = float(0.1 + 0.4 * draws[15])
         self.bounds = torch.stack(
             [torch.zeros(6, dtype=torch.float64), torch.ones(6, dtype=torch.float64)]
         )
@@ -109,7 +151,9 @@ class ExoskeletonUtility:
         self.evaluator = evaluator or GaitEvaluator(build_exoskeleton())
         self._cache: dict[tuple[int, ...], GaitEvaluation] = {}
         self._physics_cache: dict[tuple[int, ...], float] = {}
-        self.cot_nominal = self.evaluate(GaitParameters.nominal()).cot
+        nominal = self.evaluate(GaitParameters.nominal())
+        self.cot_nominal = nominal.cot
+        self.collision_nominal = float(nominal.metrics()["collision_energy"])
 
     @property
     def num_evaluations(self) -> int:
@@ -124,19 +168,40 @@ class ExoskeletonUtility:
             self._cache[key] = self.evaluator.evaluate(snapped)
         return self._cache[key]
 
+    def physics_term(
+        self, cot: float, collision_energy: float, margins: Mapping[str, float]
+    ) -> float:
+        """The physics part of the utility from a gait's metrics.
+
+        Args:
+            cot: Cost of transport.
+            collision_energy: Heel-strike energy loss per step (J).
+            margins: The feasibility margins by name
+                (:data:`~prefopt.robots.evaluation.MARGIN_NAMES`).
+
+        Returns:
+            The effort, impact, stability, reserve and infeasibility terms
+            (module docstring); ``-1e3`` where they are not finite.
+        """
+        penalty = sum(max(0.0, -margins[n] / s) for n, s in _MARGIN_SCALES.items())
+        value = (
+            -self.cot_weight * (cot - self.cot_nominal) / self.cot_nominal
+            - self.impact_weight
+            * (collision_energy - self.collision_nominal)
+            / max(self.collision_nominal, 1e-9)
+            + self.zmp_weight * min(max(margins["zmp"], 0.0), 0.05) / 0.05
+            + self.torque_weight * min(max(margins["torque"], 0.0), 0.3) / 0.3
+            - 5.0 * penalty
+        )
+        return value if np.isfinite(value) else -1e3
+
     def _physics(self, key: tuple[int, ...]) -> float:
         if key not in self._physics_cache:
             params = GaitParameters.from_tensor(grid_values(torch.tensor([key]))[0])
             ev = self.evaluate(params)
-            penalty = sum(
-                max(0.0, -ev.margins[n] / s) for n, s in _MARGIN_SCALES.items()
+            self._physics_cache[key] = self.physics_term(
+                ev.cot, ev.metrics()["collision_energy"], ev.margins
             )
-            value = (
-                -self.cot_weight * (ev.cot - self.cot_nominal) / self.cot_nominal
-                + self.zmp_weight * max(ev.margins["zmp"], 0.0) / 0.05
-                - 5.0 * penalty
-            )
-            self._physics_cache[key] = value if np.isfinite(value) else -1e3
         return self._physics_cache[key]
 
     def _preference(self, x: Tensor) -> Tensor:
@@ -168,15 +233,19 @@ class ExoskeletonUtility:
         *,
         coarse_levels: tuple[int, ...] = (3, 3, 2, 2, 2, 2),
         top_k: int = 20,
-    ) -> tuple[Tensor, float]:
-        """The subject's best gait on the study grid (see the module docstring).
+    ) -> SubjectOptimum:
+        """The subject's best gait found by the surrogate hill-climb.
+
+        See the module docstring: the result is a local optimum of the exact
+        utility on the study grid, and says so (``source == "hill_climb"``).
 
         Args:
             coarse_levels: Lattice points per parameter for the surrogate.
             top_k: Surrogate-best grid points evaluated exactly.
 
         Returns:
-            ``(x_star, u_star)``: ``6`` normalized grid point and its utility.
+            A :class:`SubjectOptimum`; it unpacks as ``(x_star, u_star)``: ``6``
+            normalized grid point and its utility.
         """
         if len(coarse_levels) != 6 or min(coarse_levels) < 1:
             raise InputDataError(
@@ -226,7 +295,7 @@ class ExoskeletonUtility:
                 if u > best_u + 1e-12:
                     best_key, best_u, improved = tuple(moved), u, True
         x_star = indices_to_normalized(torch.tensor(best_key))
-        return x_star, best_u
+        return SubjectOptimum(x_star, best_u, "hill_climb")
 
     def _exact(self, key: tuple[int, ...]) -> float:
         x = indices_to_normalized(torch.tensor(key))

@@ -92,3 +92,46 @@ def test_bad_input(subject: ExoskeletonUtility, X: torch.Tensor) -> None:
 def test_bad_optimum_arguments(subject: ExoskeletonUtility) -> None:
     with pytest.raises(InputDataError):
         subject.optimum(coarse_levels=(2, 2))
+
+
+def test_optimum_says_which_it_is(subject: ExoskeletonUtility) -> None:
+    import pickle
+
+    from prefopt.robots.user import SubjectOptimum
+
+    best = subject.optimum(coarse_levels=SMALL, top_k=3)
+    assert isinstance(best, SubjectOptimum)
+    assert best.source == "hill_climb"
+    x_star, u_star = best
+    assert x_star is best.x and u_star == best.utility
+    again = pickle.loads(pickle.dumps(best))
+    assert again.source == best.source and again.utility == best.utility
+
+
+def test_physics_term_from_metrics_equals_the_utility(subject: ExoskeletonUtility) -> None:
+    # two paths: the utility of a grid point versus preference + physics_term of
+    # its stored metrics
+    x = torch.full((6,), 0.4, dtype=torch.float64)
+    params = GaitParameters.from_normalized(x)
+    ev = subject.evaluate(params)
+    physics = subject.physics_term(ev.cot, ev.metrics()["collision_energy"], ev.margins)
+    xs = params.to_normalized()
+    pref = -((xs - subject.preferred) ** 2 * subject.weights).sum()
+    assert subject(xs.unsqueeze(0)).item() == pytest.approx(float(pref) + physics, rel=1e-12)
+
+
+def test_utility_feels_effort_impact_and_limits(subject: ExoskeletonUtility) -> None:
+    margins = dict(subject.evaluate(GaitParameters.nominal()).margins)
+    base = subject.physics_term(subject.cot_nominal, subject.collision_nominal, margins)
+    assert base == pytest.approx(
+        subject.zmp_weight * min(margins["zmp"], 0.05) / 0.05
+        + subject.torque_weight * min(margins["torque"], 0.3) / 0.3
+    )
+    assert subject.physics_term(
+        1.2 * subject.cot_nominal, subject.collision_nominal, margins
+    ) < base
+    assert subject.physics_term(
+        subject.cot_nominal, 2 * subject.collision_nominal, margins
+    ) < base
+    over = dict(margins, torque=-0.1)
+    assert subject.physics_term(subject.cot_nominal, subject.collision_nominal, over) < base - 4
