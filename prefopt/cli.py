@@ -103,6 +103,7 @@ _STUDY_OPTIONS: dict[str, tuple[str, ...]] = {
     "credit": (*RL_STUDIES, "dps-bandit"),
     "noise": (*RL_STUDIES, "dps-bandit"),
     "method": RL_STUDIES,
+    "objective": ("compass-gait",),
 }
 
 
@@ -139,6 +140,9 @@ def study(
     ),
     method: str = typer.Option(None, help="RL method: dps | epmc | psrl (default from NAME)."),
     seed: int = typer.Option(0, help="Seed of the whole study."),
+    objective: str = typer.Option(
+        None, help="compass-gait: polynomial (CoSpar's fit, default) | simulated."
+    ),
     redraws: int = typer.Option(
         None, help="linecospar-hartmann: Thompson redraws of repeated actions (POLAR: 50)."
     ),
@@ -166,6 +170,7 @@ def study(
         credit=credit,
         noise=noise,
         method=method,
+        objective=objective,
     )
     try:
         _study(name, out, runs, seed, {k: v for k, v in given.items() if v is not None})
@@ -216,6 +221,8 @@ def _study(
             )
         if name == "exo-polynomials":
             options["coactive"] = given.get("coactive", True)
+        if name == "compass-gait":
+            options["objective"] = given.get("objective", "polynomial")
         with _progress(name) as update:
             result = run_study(name, progress=update, **options)
         console.print(result.summary)

@@ -207,9 +207,24 @@ def compass_gait(
     seed: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    objective: str = "polynomial",
 ) -> StudyResult:
-    """Self-Sparring (``n = 2, b = 0``) over 24 step lengths, lower COT preferred."""
-    obj = compass_gait_objective()
+    """Self-Sparring (``n = 2, b = 0``) over 24 step lengths, lower COT preferred.
+
+    ``objective``: ``"polynomial"`` (CoSpar's fitted COT, the default) or
+    ``"simulated"`` (the simulated compass gait,
+    :func:`~prefopt.simulation.objectives.simulated_compass_gait_objective`).
+    """
+    if objective not in ("polynomial", "simulated"):
+        raise InputDataError(
+            f"Expected objective 'polynomial' or 'simulated', got {objective!r}."
+        )
+    if objective == "simulated":
+        from prefopt.simulation.objectives import simulated_compass_gait_objective
+
+        obj = simulated_compass_gait_objective()
+    else:
+        obj = compass_gait_objective()
     values = obj.values.expand(runs, -1)
     domain = GridDomain(obj.points, values)
     gen = torch.Generator().manual_seed(seed)
@@ -223,7 +238,8 @@ def compass_gait(
         generator=gen,
         progress=progress,
     )
-    frame = history_frame(hist, variant="compass_gait_n2_b0")
+    suffix = "_simulated" if objective == "simulated" else ""
+    frame = history_frame(hist, variant="compass_gait_n2_b0" + suffix)
     idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
     frame["step_length_index"] = idx.reshape(-1).numpy()
     last = idx[:, -10:]
@@ -231,12 +247,12 @@ def compass_gait(
     at_opt = (last == opt).double().mean().item()
     near = ((last - opt).abs() <= 1).double().mean().item()
     summary = (
-        f"compass-gait, n = 2, b = 0, {trials} trials, {runs} runs\n"
+        f"compass-gait ({objective}), n = 2, b = 0, {trials} trials, {runs} runs\n"
         f"  grid optimum: index {opt}, step length {float(obj.points[opt, 0]):.4f} m\n"
         f"  share of the last 10 trials at the optimum:              {at_opt:.3f}"
-        f"   (reference run 0: 0.4)\n"
+        f"{'   (reference run 0: 0.4)' if objective == 'polynomial' else ''}\n"
         f"  share of the last 10 trials at the optimum or a neighbour: {near:.3f}"
-        f"   (reference run 0: 1.0 within indices 11-14)\n"
+        f"{'   (reference run 0: 1.0 within indices 11-14)' if objective == 'polynomial' else ''}\n"
         f"  runs with most (> 5) of the last 10 trials there:      "
         f"{(((last - opt).abs() <= 1).sum(-1) > 5).double().mean().item():.3f}"
     )

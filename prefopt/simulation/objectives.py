@@ -42,6 +42,7 @@ __all__ = [
     "compass_gait_cot",
     "compass_gait_objective",
     "hartmann",
+    "simulated_compass_gait_objective",
 ]
 
 _DTYPE = torch.float64
@@ -441,3 +442,36 @@ def compass_gait_objective(num_points: int = 24) -> GridObjective:
     return GridObjective(
         x, -compass_gait_cot(x[:, 0]), grid_shape=(num_points,), name="compass_gait"
     )
+
+
+def simulated_compass_gait_objective(
+    num_points: int = 24, alpha_range: tuple[float, float] = (0.19, 0.28)
+) -> GridObjective:
+    """The compass gait simulated instead of fitted: utility ``-COT`` per step length.
+
+    Each grid point is the periodic gait of the hip-actuated compass-gait biped
+    (:class:`prefopt.robots.CompassGait`, Goswami's parameters on a 3 degree
+    slope) that strikes at half inter-leg angle ``alpha`` in
+    ``linspace(*alpha_range, num_points)``; its coordinate is the simulated step
+    length (m) and its value minus the hip-work cost of transport. Over the
+    default range the cost is U-shaped in step length. Needs
+    ``prefopt[robots]``; each point simulates a few steps (seconds).
+
+    Raises:
+        InputDataError: On fewer than 2 points or an empty ``alpha_range``.
+        ModelFittingError: If a point has no periodic gait.
+    """
+    if isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 2:
+        raise InputDataError(f"Expected an int num_points >= 2, got {num_points!r}.")
+    lo, hi = (float(a) for a in alpha_range)
+    if not lo < hi:
+        raise InputDataError(f"Expected alpha_range (lo, hi) with lo < hi, got {alpha_range}.")
+    from prefopt.robots.compass_gait import CompassGait
+
+    rows = [
+        CompassGait(alpha=float(a)).cost_of_transport()
+        for a in torch.linspace(lo, hi, num_points, dtype=_DTYPE)
+    ]
+    x = torch.tensor([[r["step_length"]] for r in rows], dtype=_DTYPE)  # N x 1
+    cot = torch.tensor([r["cot"] for r in rows], dtype=_DTYPE)
+    return GridObjective(x, -cot, grid_shape=(num_points,), name="compass_gait_simulated")

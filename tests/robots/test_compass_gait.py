@@ -95,3 +95,52 @@ def test_bad_parameters() -> None:
         CompassGait(slope=float("nan"))
     with pytest.raises(InputDataError, match="b < leg_length"):
         CompassGait(b=1.5)
+
+
+def test_simulated_objective_is_u_shaped_in_step_length() -> None:
+    from prefopt.simulation.objectives import simulated_compass_gait_objective
+
+    obj = simulated_compass_gait_objective(num_points=3)
+    steps = obj.points[:, 0]
+    assert (steps.diff() > 0).all()  # longer steps for larger alpha
+    best = int(obj.values.argmax())
+    assert best == 1  # the cost of transport has an interior minimum
+    assert (obj.values < 0).all()
+
+
+def test_simulated_objective_refuses_bad_settings() -> None:
+    from prefopt.simulation.objectives import simulated_compass_gait_objective
+
+    with pytest.raises(InputDataError, match="num_points"):
+        simulated_compass_gait_objective(num_points=1)
+    with pytest.raises(InputDataError, match="alpha_range"):
+        simulated_compass_gait_objective(alpha_range=(0.3, 0.2))
+
+
+def test_study_objective_option_is_checked() -> None:
+    from typer.testing import CliRunner
+
+    from prefopt.cli import app
+
+    runner = CliRunner()
+    wrong = runner.invoke(app, ["study", "cospar-2d", "--objective", "simulated"])
+    assert wrong.exit_code == 2
+    bad = runner.invoke(app, ["study", "compass-gait", "--objective", "fitted", "--runs", "1"])
+    assert bad.exit_code == 2
+    assert "polynomial" in bad.output
+
+
+@pytest.mark.slow
+def test_study_runs_on_the_simulated_compass_gait(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from prefopt.cli import app
+
+    result = CliRunner().invoke(
+        app,
+        ["study", "compass-gait", "--objective", "simulated", "--runs", "2",
+         "--trials", "6", "--out", str(tmp_path)],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    summary = (tmp_path / "summary.txt").read_text()
+    assert "compass-gait (simulated)" in summary

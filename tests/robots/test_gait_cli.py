@@ -26,7 +26,17 @@ def test_evaluate_json() -> None:
     payload = json.loads(result.output)
     assert payload["parameters"]["step_length"] == pytest.approx(0.15)
     assert payload["feasible"] is True
-    assert 0 < payload["metrics"]["cost_of_transport"] < 2
+    metrics = payload["metrics"]
+    assert 0.05 < metrics["cost_of_transport"] < 1.6  # published mechanical COTs
+    for name in ("collision_energy", "push_off_work", "positive_work", "negative_work"):
+        assert metrics[name] > 0
+    # every term of the COT is reported: it is rebuilt from them (defaults)
+    weight_distance = 140.0 * 9.81 * 0.15
+    assert metrics["cost_of_transport"] == pytest.approx(
+        (metrics["positive_work"] + metrics["negative_work"] + metrics["collision_energy"])
+        / weight_distance,
+        rel=1e-6,
+    )
     assert set(payload["margins"]) >= {"zmp", "torque", "friction"}
 
 
