@@ -200,9 +200,9 @@ class CompassGait:
         compass gait's vertical axis is the URDF's ``z``; the links carry the
         three point masses (zero rotational inertia).
         """
-        from prefopt.robots.model import _inertia_xml  # the shared URDF writer
-
         import pinocchio as pin
+
+        from prefopt.robots.model import _inertia_xml  # the shared URDF writer
 
         m, mh, l, a, b = self.m_leg, self.m_hip, self.leg_length, self.a, self.b
         tiny = np.zeros((3, 3))  # point masses

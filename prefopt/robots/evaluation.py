@@ -67,8 +67,8 @@ from prefopt.exceptions import InputDataError
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
 from prefopt.robots.device import available_torque
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
-from prefopt.robots.impact import HeelStrike, heel_strike
 from prefopt.robots.gait_parameters import GaitParameters
+from prefopt.robots.impact import HeelStrike, heel_strike
 from prefopt.robots.model import ExoskeletonModel
 
 __all__ = [
@@ -345,7 +345,6 @@ class GaitEvaluator:
         impact = heel_strike(
             model, data, gait.q[-1], gait.v[-1], J[-1].reshape(12, model.nv)
         )
-        mass = exo.spec.total_mass
         f_z = wrench[:, 2] + trailing[:, 2]
         safe_fz = np.where(f_z > 1e-9, f_z, 1e-9)
         # combined centre of pressure (level soles at z = 0)

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -101,7 +101,7 @@ class Gait:
     overreach: np.ndarray
     com_height: float
     double_support: float = 0.0
-    trailing_sole: np.ndarray | None = None
+    trailing_sole: np.ndarray = field(default_factory=lambda: np.zeros(3))
     touchdown_velocity: float = 0.0
 
     @property

@@ -78,7 +78,7 @@ _MARGIN_SCALES = {
 }
 
 
-class SubjectOptimum(tuple):  # noqa: SLOT001 - carries attributes
+class SubjectOptimum(tuple):  # a tuple with attributes (no __slots__)
     """The subject's best gait: unpacks as ``(x_star, u_star)``.
 
     Attributes:
