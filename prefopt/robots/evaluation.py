@@ -309,7 +309,7 @@ class GaitEvaluator:
         K = gait.t.size
         ds = gait.in_double_support
         tau = np.empty((K, model.nv))
-        J = np.empty((K, 2, 6, model.nv))
+        J = np.zeros((K, 2, 6, model.nv))  # the trailing sole only where used
         stance = np.empty((K, 3))
         swing = np.empty((K, 3))
         rnea = pin.rnea
