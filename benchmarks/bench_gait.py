@@ -5,7 +5,8 @@ Run by hand, not as a test::
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_gait.py [--repeats 200]
 
 It prints the median wall and CPU time of: generating a gait (closed-form leg IK plus
-the CoM iteration), the inverse dynamics and margins, the full evaluation, and,
+the CoM iteration), the inverse dynamics, impact, COT and margins, the full
+evaluation, the heel strike and the double-support wrench split alone, and,
 for comparison, the same gait's IK solved by the whole-body damped-Newton IK in
 Pinocchio (warm-started knot to knot). Ratios are against the 5 ms target.
 """
@@ -29,6 +30,8 @@ from prefopt.robots import (
     build_exoskeleton,
     whole_body_ik,
 )
+from prefopt.robots.contact import friction_pyramid, split_contact_wrench
+from prefopt.robots.impact import contact_jacobian, heel_strike
 from prefopt.robots.kinematics import pelvis_rotation
 
 TARGET_MS = 5.0
@@ -80,6 +83,21 @@ def main() -> None:
             lambda: evaluator.evaluate(pick()), args.repeats
         ),
     }
+    # the two new physics pieces on their own: the heel strike and the split
+    model, work = exo.model, exo.model.createData()
+    J_hs = contact_jacobian(model, work, gait.q[-1], exo.sole_frames)
+    rows["heel strike (pin.impulseDynamics)"] = _median_ms(
+        lambda: heel_strike(model, work, gait.q[-1], gait.v[-1], J_hs), args.repeats
+    )
+    ds = gait.in_double_support
+    tau_b = np.array([pin.rnea(model, work, q, v, a)[:6] for q, v, a in
+                      zip(gait.q[ds], gait.v[ds], gait.a[ds], strict=True)])  # fmt: skip
+    J_ds = np.stack([contact_jacobian(model, work, q, exo.sole_frames).reshape(2, 6, -1)
+                     for q in gait.q[ds]])  # fmt: skip
+    G = friction_pyramid(exo.spec.foot_length, exo.spec.foot_width, exo.spec.friction)
+    rows[f"double-support split ({int(ds.sum())} knots)"] = _median_ms(
+        lambda: split_contact_wrench(tau_b, J_ds, G), args.repeats
+    )
     # comparison: whole-body damped Newton per knot, warm-started knot to knot
     data = exo.model.createData()
     _, _, roll, pitch = evaluator.generator.references(gait.params, gait.t)
