@@ -10,7 +10,11 @@ Typical use::
 
     evaluator = GaitEvaluator(build_exoskeleton())
     result = evaluator.evaluate(GaitParameters.nominal())
-    result.cot, result.margins, result.feasible
+    result.cot, result.metrics(), result.margins, result.feasible
+
+``result.metrics()`` holds the cost of transport and its terms (positive and
+negative joint work, push-off work, heel-strike collision energy); the margins
+include the actuators' torque-speed envelope (:mod:`prefopt.robots.device`).
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ from prefopt.robots.compass_gait import (
     CompassGaitStep,
     cospar_cot,
 )
+from prefopt.robots.contact import friction_pyramid, split_contact_wrench
+from prefopt.robots.device import DEVICE_LIMITS, available_torque
 from prefopt.robots.evaluation import (
     MARGIN_NAMES,
     GaitEvaluation,
@@ -53,6 +59,7 @@ from prefopt.robots.gait_parameters import (
     normalized_to_indices,
     snap_normalized,
 )
+from prefopt.robots.impact import HeelStrike, contact_jacobian, heel_strike, kinetic_energy
 from prefopt.robots.kinematics import IKTarget, leg_ik, whole_body_ik
 from prefopt.robots.model import (
     ExoskeletonModel,
@@ -60,7 +67,7 @@ from prefopt.robots.model import (
     build_exoskeleton,
     exoskeleton_urdf,
 )
-from prefopt.robots.user import ExoskeletonUtility
+from prefopt.robots.user import ExoskeletonUtility, SubjectOptimum
 
 
 def __getattr__(name: str) -> object:
@@ -74,6 +81,7 @@ def __getattr__(name: str) -> object:
 
 __all__ = [
     "COSPAR_COT_FIT",
+    "DEVICE_LIMITS",
     "GAIT_BOUNDS",
     "GAIT_GRID_SIZES",
     "GAIT_PARAMETER_NAMES",
@@ -91,15 +99,23 @@ __all__ = [
     "GaitEvaluator",
     "GaitGenerator",
     "GaitParameters",
+    "HeelStrike",
     "IKTarget",
+    "SubjectOptimum",
+    "available_torque",
     "build_exoskeleton",
+    "contact_jacobian",
     "contact_wrenches",
     "cospar_cot",
     "cost_of_transport",
     "exoskeleton_urdf",
+    "friction_pyramid",
+    "heel_strike",
     "indices_to_normalized",
+    "kinetic_energy",
     "leg_ik",
     "normalized_to_indices",
     "snap_normalized",
+    "split_contact_wrench",
     "whole_body_ik",
 ]

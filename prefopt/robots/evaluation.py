@@ -63,7 +63,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import ConvexHull
 
-from prefopt.exceptions import InputDataError
+from prefopt.exceptions import InputDataError, ModelFittingError
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
 from prefopt.robots.device import available_torque
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
@@ -329,7 +329,10 @@ class GaitEvaluator:
         wrench = np.linalg.solve(Jt[:, 0, :6], tau[:, :6, None])[..., 0]  # K x 6
         trailing = np.zeros((K, 6))
         residual = np.zeros(K)
-        if ds.any():
+        broken = not (np.isfinite(tau).all() and np.isfinite(J).all())
+        if ds.any() and broken:  # reported by the margins (NaN COT), not raised
+            wrench[ds], trailing[ds], residual[ds] = np.nan, np.nan, np.nan
+        elif ds.any():
             share = np.clip(gait.t[ds] / gait.double_support, 0.0, 1.0)
             shares = np.stack([0.05 + share, 1.05 - share], -1)  # lead, trail
             split, residual[ds] = split_contact_wrench(
@@ -342,9 +345,14 @@ class GaitEvaluator:
             - (Jt[:, 1, 6:] @ trailing[..., None])[..., 0] * ds[:, None]
         )  # K x 12
         # heel strike at the end of the step: both soles held at once
-        impact = heel_strike(
-            model, data, gait.q[-1], gait.v[-1], J[-1].reshape(12, model.nv)
-        )
+        impact: HeelStrike | None = None
+        if not broken and np.isfinite(gait.v[-1]).all():
+            try:
+                impact = heel_strike(
+                    model, data, gait.q[-1], gait.v[-1], J[-1].reshape(12, model.nv)
+                )
+            except ModelFittingError:  # singular contacts: a NaN COT flags it
+                impact = None
         f_z = wrench[:, 2] + trailing[:, 2]
         safe_fz = np.where(f_z > 1e-9, f_z, 1e-9)
         # combined centre of pressure (level soles at z = 0)
@@ -389,7 +397,7 @@ class GaitEvaluator:
         )
 
     def _energy(
-        self, gait: Gait, tau: np.ndarray, impact: HeelStrike
+        self, gait: Gait, tau: np.ndarray, impact: HeelStrike | None
     ) -> dict[str, float]:
         """Work terms of the step and the COT (see the module docstring)."""
         power = tau * gait.v[:, 6:]  # K x 12
@@ -402,7 +410,7 @@ class GaitEvaluator:
         trail = self.exo.leg_slice("right")
         ds = gait.in_double_support
         push_off = float((w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1))
-        collision = max(impact.energy_loss, 0.0)
+        collision = float("nan") if impact is None else max(impact.energy_loss, 0.0)
         eta_p, eta_n, r = (
             self.positive_efficiency, self.negative_efficiency, self.regeneration
         )

@@ -311,3 +311,16 @@ def test_evaluator_refuses_bad_physics_settings(exo, kwargs, match) -> None:
 
     with pytest.raises(InputDataError, match=match):
         GaitEvaluator(exo, **kwargs)
+
+
+def test_broken_gait_is_reported_not_raised(
+    evaluator: GaitEvaluator, nominal: GaitEvaluation
+) -> None:
+    import dataclasses
+
+    v = nominal.gait.v.copy()
+    v[[0, -1]] = np.nan  # a double-support knot and the heel strike
+    result = evaluator.evaluate_gait(dataclasses.replace(nominal.gait, v=v))
+    assert not result.feasible
+    assert result.impact is None
+    assert result.margins["ik"] <= -1.0
