@@ -16,8 +16,9 @@ both soles.
 
 * ``positive_work`` :math:`W^+ = \sum_j\int \max(P_j, 0)\,dt`,
 * ``negative_work`` :math:`W^- = \sum_j\int \max(-P_j, 0)\,dt` (a magnitude),
-* ``push_off_work``: the trailing leg's positive work in double support (part
-  of :math:`W^+`),
+* ``push_off_work``: the positive work of the push-off, the stance leg's
+  before heel strike and the trailing leg's in double support (part of
+  :math:`W^+`),
 * ``collision_energy`` :math:`E_c`: kinetic energy lost at heel strike,
   resupplied by positive actuator work in every step.
 
@@ -237,6 +238,8 @@ class GaitEvaluator:
         double_support: Double-support share of a step (generator).
         touchdown_velocity: Swing-sole speed at heel strike (m/s; by default
             the body's descent along the leading leg, see the generator).
+        push_off: Share of the CoM's redirection done before heel strike
+            (generator).
         positive_efficiency: Efficiency ``eta+`` of positive work, in ``(0, 1]``.
         negative_efficiency: Efficiency ``eta-`` of negative work, positive.
         regeneration: Fraction ``r`` of negative work recovered, in
@@ -254,6 +257,7 @@ class GaitEvaluator:
         com_height: float | None = None,
         double_support: float = 0.2,
         touchdown_velocity: float | None = None,
+        push_off: float = 0.5,
         positive_efficiency: float = 1.0,
         negative_efficiency: float = 1.0,
         regeneration: float = 0.0,
@@ -278,6 +282,7 @@ class GaitEvaluator:
             com_height=com_height,
             double_support=double_support,
             touchdown_velocity=touchdown_velocity,
+            push_off=push_off,
         )
         self.positive_efficiency = float(positive_efficiency)
         self.negative_efficiency = float(negative_efficiency)
@@ -407,9 +412,14 @@ class GaitEvaluator:
         w[1:] += dt / 2
         positive = float(w @ np.maximum(power, 0.0).sum(-1))
         negative = float(w @ np.maximum(-power, 0.0).sum(-1))
-        trail = self.exo.leg_slice("right")
-        ds = gait.in_double_support
-        push_off = float((w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1))
+        # the push-off: the stance leg's before heel strike and the trailing
+        # leg's in double support (the same leg's, one step apart)
+        lead, trail = self.exo.leg_slice("left"), self.exo.leg_slice("right")
+        ds, late = gait.in_double_support, gait.in_push_off
+        push_off = float(
+            (w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1)
+            + (w * late) @ np.maximum(power[:, lead], 0.0).sum(-1)
+        )
         collision = float("nan") if impact is None else max(impact.energy_loss, 0.0)
         eta_p, eta_n, r = (
             self.positive_efficiency, self.negative_efficiency, self.regeneration

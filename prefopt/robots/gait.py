@@ -26,6 +26,13 @@ pelvis roll ``phi`` and pelvis pitch ``theta`` the step has two phases:
   centre-of-mass velocity from downward to upward. The centre of mass thus
   arrives at heel strike moving down and forward, as in the inverted-pendulum
   models of walking (Kuo, Donelan & Ruina 2005, Exerc Sport Sci Rev 33:88).
+* **Push-off before the impact**: over the last ``T_ds`` of single support the
+  stance leg (the next step's trailing leg) lifts the centre of mass above its
+  arc, a bump :math:`c \propto u^4 (1 - u)^3` spanning ``[T - T_ds, T + T_ds]``
+  that redirects the share ``p`` of the CoM's velocity change from the trailing
+  to the leading arc before heel strike (Kuo 2002: a push-off just before heel
+  strike is cheaper than one after it); the rest is left to the collision and
+  to double support.
 * **Pelvis**: constant pitch ``theta``; roll ``-phi * y_G / max(y_G)``, i.e.
   the swing-side hip is raised by up to ``phi`` at mid-stance.
 * **Whole-body IK** per knot (:mod:`prefopt.robots.kinematics`): closed-form
@@ -45,7 +52,9 @@ lasts about 10 % of the gait cycle, i.e. 20 % of a step, in unimpaired walking:
 Perry & Burnfield, *Gait Analysis*, 2nd ed., 2010); the touchdown velocity is
 the body's descent along the extended leading leg
 (:meth:`GaitGenerator.landing_speed`), so no parameter is tuned to produce
-the collision.
+the collision; the push-off share ``p = 0.5`` (an assumption: in human walking
+the trailing leg's push-off begins before the leading heel strikes and goes on
+through double support, Perry & Burnfield).
 """
 
 from __future__ import annotations
@@ -87,6 +96,7 @@ class Gait:
         double_support: Duration ``T_ds`` of the double-support phase (s).
         trailing_sole: ``3`` trailing (right) sole position in double support.
         touchdown_velocity: Vertical swing-sole speed at heel strike (m/s).
+        push_off: Share of the CoM's redirection done before heel strike.
     """
 
     params: GaitParameters
@@ -103,6 +113,13 @@ class Gait:
     double_support: float = 0.0
     trailing_sole: np.ndarray = field(default_factory=lambda: np.zeros(3))
     touchdown_velocity: float = 0.0
+    push_off: float = 0.0
+
+    @property
+    def in_push_off(self) -> np.ndarray:
+        """``K`` booleans: the stance leg's pre-impact push-off (last ``T_ds``)."""
+        T = self.params.step_duration
+        return (self.push_off > 0) & (self.t > T - self.double_support + 1e-12)
 
     @property
     def in_double_support(self) -> np.ndarray:
@@ -124,7 +141,10 @@ class GaitGenerator:
         tol: CoM tolerance of the IK (m).
         double_support: Double-support share ``ds`` of a step, in ``[0, 0.5]``.
         touchdown_velocity: Vertical swing-sole speed at heel strike ``v_td``
-            (m/s), non-negative.
+            (m/s), non-negative; by default derived (:meth:`landing_speed`).
+        push_off: Share ``p`` in ``[0, 1]`` of the CoM's redirection from the
+            trailing to the leading leg's arc done by the trailing leg's
+            push-off before the heel strike (needs ``double_support > 0``).
     """
 
     def __init__(
@@ -137,6 +157,7 @@ class GaitGenerator:
         tol: float = 1e-6,
         double_support: float = 0.2,
         touchdown_velocity: float | None = None,
+        push_off: float = 0.5,
     ) -> None:
         if isinstance(num_knots, bool) or not isinstance(num_knots, int) or num_knots < 4:
             raise InputDataError(f"Expected an int num_knots >= 4, got {num_knots!r}.")
@@ -155,6 +176,14 @@ class GaitGenerator:
                 f"Expected touchdown_velocity in [0, 2] m/s or None, got "
                 f"{touchdown_velocity}."
             )
+        if not (math.isfinite(push_off) and 0.0 <= push_off <= 1.0):
+            raise InputDataError(f"Expected push_off in [0, 1], got {push_off}.")
+        if push_off > 0 and double_support == 0:
+            raise InputDataError(
+                "A push-off (push_off > 0) needs a double-support phase "
+                "(double_support > 0); set push_off=0 for instantaneous support exchange."
+            )
+        self.push_off = float(push_off)
         self.double_support = float(double_support)
         self.touchdown_velocity = (
             None if touchdown_velocity is None else float(touchdown_velocity)
@@ -263,6 +292,17 @@ class GaitGenerator:
             com[:, 2] = np.where(ds, (1 - blend) * trail + blend * lead, lead)
         else:
             com[:, 2] = lead
+        if self.push_off > 0 and t_ds > 0:
+            # pre-emptive push-off: a bump over [T - T_ds, T + T_ds] around the
+            # heel strike (times of double-support knots count from the previous
+            # one) that redirects the share ``push_off`` of the CoM's vertical
+            # velocity before the impact; C2 at both ends
+            xdot = (L / 2) * omega / math.tanh(omega * T / 2)
+            rate = self.push_off * L * xdot / math.sqrt(max(zc**2 - L**2 / 4, 1e-12))
+            since = np.where(ds, t, t - T)
+            u = np.clip((since + t_ds) / (2 * t_ds), 0.0, 1.0)
+            # d/du u^4 (1 - u)^3 = 1/64 at u = 1/2, the heel strike
+            com[:, 2] += rate * 2 * t_ds * 64 * u**4 * (1 - u) ** 3
         tau = (t - t_ds) / t_ss
         v_td = self.landing_speed(params)
         swing = np.empty((t.size, 3))
@@ -285,7 +325,8 @@ class GaitGenerator:
         the foot down at :math:`v_{td} = L\dot x z / (L^2/4 + z^2)` (its
         vertical part), which grows as :math:`L^2` at a fixed step frequency;
         the heel strike then dissipates the CoM's velocity component along the
-        leading leg, as in the rigid-legged walking models (Kuo 2002).
+        leading leg, as in the rigid-legged walking models (Kuo 2002). A
+        pre-emptive push-off of share ``p`` leaves :math:`(1 - p)` of it.
         """
         if self.touchdown_velocity is not None:
             return self.touchdown_velocity
@@ -293,7 +334,7 @@ class GaitGenerator:
         omega = math.sqrt(GRAVITY / zc)
         xdot = (L / 2) * omega / math.tanh(omega * T / 2)
         z = math.sqrt(max(zc**2 - L**2 / 4, 1e-12))
-        return L * xdot * z / (L**2 / 4 + z**2)
+        return (1 - self.push_off) * L * xdot * z / (L**2 / 4 + z**2)
 
     def generate(self, params: GaitParameters) -> Gait:
         """Generate one step of the periodic gait.
@@ -347,6 +388,7 @@ class GaitGenerator:
             double_support=self.double_support * params.step_duration,
             trailing_sole=np.array([-params.step_length, -params.step_width / 2, 0.0]),
             touchdown_velocity=self.landing_speed(params),
+            push_off=self.push_off,
         )
 
 

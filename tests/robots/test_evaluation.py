@@ -7,6 +7,7 @@ import pytest
 
 pin = pytest.importorskip("pinocchio")
 
+from prefopt.exceptions import InputDataError  # noqa: E402
 from prefopt.robots.evaluation import (  # noqa: E402
     MARGIN_NAMES,
     GaitEvaluation,
@@ -283,9 +284,10 @@ def test_actuator_envelope_makes_part_of_the_box_infeasible(
 
     from prefopt.robots.device import available_torque
 
-    corner = evaluator.evaluate(
-        GaitParameters.from_normalized(torch.ones(6, dtype=torch.float64))
-    )
+    # long, quick steps with a large pelvis roll: the stance knee and hip run
+    # out of torque at speed
+    fast = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0, 0.0], dtype=torch.float64)
+    corner = evaluator.evaluate(GaitParameters.from_normalized(fast))
     assert not corner.feasible and corner.margins["torque"] < 0
     assert nominal.feasible and 0 < nominal.margins["torque"] < 0.3
     # the torque margin is against the torque-speed line, not the peak torque
@@ -324,3 +326,20 @@ def test_broken_gait_is_reported_not_raised(
     assert not result.feasible
     assert result.impact is None
     assert result.margins["ik"] <= -1.0
+
+
+def test_push_off_before_heel_strike_cuts_the_collision(exo: ExoskeletonModel) -> None:
+    # Kuo 2002: a push-off before heel strike leaves less of the CoM's velocity
+    # to redirect by the collision; here the landing speed scales as (1 - p), so
+    # the plastic impact's loss scales as (1 - p)^2
+    params = GaitParameters.nominal()
+    energy = {
+        p: GaitEvaluator(exo, push_off=p).evaluate(params).energy for p in (0.0, 0.5, 0.9)
+    }
+    ratio = energy[0.5]["collision_energy"] / energy[0.0]["collision_energy"]
+    assert ratio == pytest.approx(0.25, rel=0.1)
+    assert energy[0.9]["collision_energy"] < energy[0.5]["collision_energy"]
+    # the push-off's own work is counted: lifting the CoM before the impact costs
+    assert energy[0.5]["push_off_work"] > energy[0.0]["push_off_work"]
+    with pytest.raises(InputDataError, match="double-support"):
+        GaitEvaluator(exo, double_support=0.0, push_off=0.5)

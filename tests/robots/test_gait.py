@@ -108,21 +108,35 @@ def test_velocities_match_the_references_and_the_stance_foot(
 
 
 def test_com_vaults_and_arrives_descending(exo: ExoskeletonModel, gait: Gait) -> None:
-    # the CoM is highest near mid-stance and moves down and forward at heel
-    # strike; the swing foot is still descending at contact
+    # without a pre-emptive push-off the CoM is highest at mid-stance and moves
+    # down and forward at heel strike; with the default push-off (p = 0.5) half
+    # of the redirection is done before it, so it arrives moving level; the
+    # swing foot is still descending at contact either way
     data = exo.model.createData()
-    pin.centerOfMass(exo.model, data, gait.q[-1], gait.v[-1])
-    assert data.vcom[0][0] > 0 and data.vcom[0][2] < 0
-    z = gait.com_ref[:, 2]
-    assert z.max() == pytest.approx(gait.com_height, abs=1e-4)
-    assert z[-1] < z.max() - 1e-3
-    pin.forwardKinematics(exo.model, data, gait.q[-1], gait.v[-1])
-    foot = pin.getFrameVelocity(
-        exo.model, data, exo.sole_frames[1], pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    ).linear
-    v_td = GaitGenerator(exo).landing_speed(gait.params)
-    assert v_td > 0
-    assert foot[2] == pytest.approx(-v_td, abs=2e-3)
+    passive_gen = GaitGenerator(exo, push_off=0.0)
+    passive = passive_gen.generate(gait.params)
+    vz = {}
+    for name, g in (("passive", passive), ("default", gait)):
+        pin.centerOfMass(exo.model, data, g.q[-1], g.v[-1])
+        assert data.vcom[0][0] > 0
+        vz[name] = data.vcom[0][2]
+    assert vz["passive"] < -0.01
+    assert vz["default"] == pytest.approx((1 - 2 * 0.5) * vz["passive"], abs=2e-3)
+    z = passive.com_ref[:, 2]
+    mid = int(np.argmin(np.abs(passive.t - passive.params.step_duration / 2)))
+    assert z[mid] == pytest.approx(passive.com_height, abs=1e-4)
+    assert z[-1] < z[mid] - 1e-3
+    for g, gen in ((passive, passive_gen), (gait, GaitGenerator(exo))):
+        pin.forwardKinematics(exo.model, data, g.q[-1], g.v[-1])
+        foot = pin.getFrameVelocity(
+            exo.model, data, exo.sole_frames[1], pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        ).linear
+        v_td = gen.landing_speed(g.params)
+        assert v_td > 0
+        assert foot[2] == pytest.approx(-v_td, abs=2e-3)
+    assert GaitGenerator(exo).landing_speed(gait.params) == pytest.approx(
+        0.5 * passive_gen.landing_speed(gait.params), rel=1e-12
+    )
 
 
 def test_finite_differences_are_fourth_order(exo: ExoskeletonModel, gait: Gait) -> None:
