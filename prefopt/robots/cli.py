@@ -52,11 +52,23 @@ def evaluate(
     height: float = typer.Option(1.75, help="Wearer height (m)."),
     body_mass: float = typer.Option(70.0, help="Wearer mass (kg)."),
     device_mass: float = typer.Option(70.0, help="Exoskeleton mass (kg)."),
+    push_off: float = typer.Option(
+        0.5, help="Share of the CoM redirection pushed off before heel strike, [0, 1]."
+    ),
+    positive_efficiency: float = typer.Option(1.0, help="Efficiency of positive work."),
+    negative_efficiency: float = typer.Option(1.0, help="Efficiency of negative work."),
+    regeneration: float = typer.Option(
+        0.0, help="Share of negative work recovered (0: none)."
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print JSON instead of a table."
     ),
 ) -> None:
-    """Generate one gait, run inverse dynamics and print its metrics and margins."""
+    """Generate one gait, run inverse dynamics and print its metrics and margins.
+
+    The metrics hold the cost of transport and each of its terms (positive and
+    negative joint work, push-off work, heel-strike collision energy, J per step).
+    """
     from prefopt.robots import (
         ExoskeletonSpec,
         GaitEvaluator,
@@ -72,10 +84,17 @@ def evaluate(
         spec = ExoskeletonSpec(
             height=height, body_mass=body_mass, device_mass=device_mass
         )
+        evaluator = GaitEvaluator(
+            build_exoskeleton(spec),
+            push_off=push_off,
+            positive_efficiency=positive_efficiency,
+            negative_efficiency=negative_efficiency,
+            regeneration=regeneration,
+        )
     except PrefoptError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from exc
-    result = GaitEvaluator(build_exoskeleton(spec)).evaluate(params)
+    result = evaluator.evaluate(params)
     metrics = result.metrics()
     if as_json:
         payload = {

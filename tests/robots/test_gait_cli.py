@@ -40,9 +40,30 @@ def test_evaluate_json() -> None:
     assert set(payload["margins"]) >= {"zmp", "torque", "friction"}
 
 
+def test_evaluate_json_with_regeneration() -> None:
+    plain = json.loads(runner.invoke(gait_app, ["evaluate", "--json"]).output)["metrics"]
+    result = runner.invoke(
+        gait_app, ["evaluate", "--json", "--negative-efficiency", "1", "--regeneration", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    metrics = json.loads(result.output)["metrics"]
+    # full regeneration: negative work is free
+    assert metrics["cost_of_transport"] == pytest.approx(
+        plain["cost_of_transport"]
+        - plain["negative_work"] / (140.0 * 9.81 * 0.1297),
+        rel=1e-6,
+    )
+
+
 @pytest.mark.parametrize(
     "args",
-    [["--step-length", "0.5"], ["--pelvis-roll", "nan"], ["--body-mass", "-3"]],
+    [
+        ["--step-length", "0.5"],
+        ["--pelvis-roll", "nan"],
+        ["--body-mass", "-3"],
+        ["--push-off", "1.5"],
+        ["--regeneration", "-1"],
+    ],
 )
 def test_bad_input_exits_with_message(args: list[str]) -> None:
     result = runner.invoke(gait_app, ["evaluate", *args])
