@@ -20,7 +20,9 @@ both soles.
   before heel strike and the trailing leg's in double support (part of
   :math:`W^+`),
 * ``collision_energy`` :math:`E_c`: kinetic energy lost at heel strike,
-  resupplied by positive actuator work in every step.
+  resupplied by positive actuator work in every step,
+* ``collision_cot``: its share of the COT, and ``step_energy``: the numerator
+  of the COT below (J per step).
 
 **Cost of transport** (the convention used throughout prefopt): over a full
 stride (two mirrored steps, distance ``2 L``),
