@@ -64,14 +64,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
-from scipy.spatial import ConvexHull
 
 from prefopt.exceptions import InputDataError, ModelFittingError
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
-from prefopt.robots.device import available_torque
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
 from prefopt.robots.gait_parameters import GaitParameters
 from prefopt.robots.impact import HeelStrike, heel_strike
+from prefopt.robots.margins import gait_margins
 from prefopt.robots.model import ExoskeletonModel
 
 __all__ = [
@@ -379,9 +378,12 @@ class GaitEvaluator:
                 gait.overreach,
             ]
         )
-        margins = self._margins(
-            gait, tau_j, wrench, trailing, residual, zmp, swing, ik_residual
-        )
+        margins = gait_margins(
+            exo, gait, tau_j, wrench, trailing, residual, zmp, swing, ik_residual,
+            min_clearance=self.min_clearance,
+            min_foot_gap=self.min_foot_gap,
+            ik_tol=self.ik_tol,
+        )  # fmt: skip
         energy = self._energy(gait, tau_j, impact)
         cot = energy["cost_of_transport"]
         if not np.isfinite(cot):  # (min() would keep a NaN margin)
@@ -437,62 +439,3 @@ class GaitEvaluator:
             "collision_cot": collision / eta_p / weight_distance,
             "step_energy": energy,
         }
-
-    def _margins(
-        self,
-        gait: Gait,
-        tau: np.ndarray,
-        wrench: np.ndarray,
-        trailing: np.ndarray,
-        residual: np.ndarray,
-        zmp: np.ndarray,
-        swing: np.ndarray,
-        ik_residual: np.ndarray,
-    ) -> dict[str, float]:
-        exo, spec = self.exo, self.exo.spec
-        weight = spec.total_mass * GRAVITY
-        half = np.array([spec.foot_length / 2, spec.foot_width / 2])
-        ds = gait.in_double_support
-        q_j, v_j = gait.q[:, 7:], gait.v[:, 6:]
-        tau_mid = (gait.t - gait.double_support) / (
-            gait.params.step_duration - gait.double_support
-        )
-        mid = (tau_mid >= 0.25) & (tau_mid <= 0.75)
-        gap = np.abs(gait.stance_sole[1] - swing[:, 1]) - spec.foot_width
-
-        # single support: the CoP in the stance foot; double support: the
-        # combined CoP in the convex hull of both feet, minus the unbalanced wrench
-        fz = np.maximum(wrench[:, 2], 1e-9)
-        cop = np.stack([-wrench[:, 4] / fz, wrench[:, 3] / fz], -1)
-        zmp_margin = (half - np.abs(cop)).min(-1)
-        zmp_margin = np.where(wrench[:, 2] > 0, zmp_margin, -np.inf)
-        f_z = wrench[:, 2] + trailing[:, 2] * ds
-        f_t = np.hypot(wrench[:, 0] + trailing[:, 0] * ds, wrench[:, 1] + trailing[:, 1] * ds)
-        if ds.any():
-            hull = _support_hull(gait.stance_sole[:2], gait.trailing_sole[:2], half)
-            inside = -(zmp[ds] @ hull[:, :2].T + hull[:, 2]).max(-1)
-            zmp_margin[ds] = inside - half[0] * residual[ds] / weight
-        peak, speed = exo.effort_limits, exo.velocity_limits
-        avail = np.maximum(available_torque(v_j, peak, speed), 1e-3 * peak)
-        return {
-            "zmp": float(zmp_margin.min()),
-            "normal_force": float(f_z.min() / weight),
-            "friction": float(1 - (f_t / (spec.friction * np.maximum(f_z, 1e-9))).max()),
-            "joint_position": float(
-                np.minimum(q_j - exo.lower_limits, exo.upper_limits - q_j).min()
-            ),
-            "joint_velocity": float(1 - (np.abs(v_j) / speed).max()),
-            "torque": float(1 - (np.abs(tau) / avail).max()),
-            "clearance": float(swing[mid, 2].min() - self.min_clearance),
-            "foot_gap": float(gap.min() - self.min_foot_gap),
-            "ik": float(self.ik_tol - ik_residual.max()),
-        }
-
-
-def _support_hull(a: np.ndarray, b: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """Edges ``(n_x, n_y, c)`` (unit outward normals) of the hull of two level feet.
-
-    A point ``p`` is inside iff ``n . p + c <= 0`` for every edge.
-    """
-    corners = np.array([[sx * half[0], sy * half[1]] for sx in (1, -1) for sy in (1, -1)])
-    return ConvexHull(np.concatenate([a + corners, b + corners])).equations

@@ -20,19 +20,21 @@ pelvis roll ``phi`` and pelvis pitch ``theta`` the step has two phases:
   :math:`y_G = \tfrac{W}{2}(1 - \cosh(\omega(t - T/2)) / \cosh(\omega T / 2))`;
   vertically it **vaults** over the stance leg, on the arc of a rigid leg of
   length ``z_c`` pivoting about the stance foot,
-  :math:`z_G = z_c - (z_c - \sqrt{z_c^2 - (x_G - x_f)^2})`. In double support
-  the height blends (minimum-jerk weight ``s``) from the trailing foot's arc
+  :math:`z_G = \sqrt{z_c^2 - (x_G - x_f)^2}`. In double support the height
+  blends (minimum-jerk weight ``s``) from the trailing foot's arc
   (``x_f = -L``) to the leading foot's (``x_f = 0``), which redirects the
-  centre-of-mass velocity from downward to upward. The centre of mass thus
-  arrives at heel strike moving down and forward, as in the inverted-pendulum
-  models of walking (Kuo, Donelan & Ruina 2005, Exerc Sport Sci Rev 33:88).
+  centre-of-mass velocity from downward to upward. On the arc alone the centre
+  of mass arrives at heel strike moving down and forward, as in the
+  inverted-pendulum models of walking (Kuo, Donelan & Ruina 2005, Exerc Sport
+  Sci Rev 33:88).
 * **Push-off before the impact**: over the last ``T_ds`` of single support the
   stance leg (the next step's trailing leg) lifts the centre of mass above its
   arc, a bump :math:`c \propto u^4 (1 - u)^3` spanning ``[T - T_ds, T + T_ds]``
   that redirects the share ``p`` of the CoM's velocity change from the trailing
-  to the leading arc before heel strike (Kuo 2002: a push-off just before heel
-  strike is cheaper than one after it); the rest is left to the collision and
-  to double support.
+  to the leading arc before heel strike (the mechanism of Kuo 2002, J Biomech
+  Eng 124:113: a push-off just before heel strike leaves less velocity for the
+  collision to dissipate); the rest is left to the collision and to double
+  support.
 * **Pelvis**: constant pitch ``theta``; roll ``-phi * y_G / max(y_G)``, i.e.
   the swing-side hip is raised by up to ``phi`` at mid-stance.
 * **Whole-body IK** per knot (:mod:`prefopt.robots.kinematics`): closed-form
