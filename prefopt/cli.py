@@ -270,3 +270,7 @@ _mount_robots()
 def main() -> None:  # pragma: no cover
     """Entry point."""
     app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
