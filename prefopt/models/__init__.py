@@ -5,7 +5,9 @@ r"""Utility models with posteriors, as BoTorch models.
 - Bayesian linear utilities (DPS credit assignment): :class:`BayesianLinearRegressionUtility`,
   :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
 - Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood`.
-- :class:`KroneckerDeltaKernel`: the lengthscale-0 kernel of the DPS presets.
+- Kernels: :func:`default_covar_module` (BoTorch ``PairwiseGP``'s, the default),
+  :func:`prefopt_kernel` (the recommended option), :class:`KroneckerDeltaKernel`
+  (the lengthscale-0 kernel of the DPS presets).
 - :mod:`prefopt.models.laplace`: the pure batched Laplace kernels.
 - :mod:`prefopt.models.rbf_gram`: the fused pair Gram / cross-covariance of the
   default ``ScaleKernel(RBFKernel)`` with analytic hyperparameter gradients.
@@ -15,7 +17,7 @@ r"""Utility models with posteriors, as BoTorch models.
 
 from __future__ import annotations
 
-from prefopt.models.kernels import KroneckerDeltaKernel
+from prefopt.models.kernels import KroneckerDeltaKernel, prefopt_kernel
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
     LogisticLikelihood,
@@ -52,4 +54,5 @@ __all__ = [
     "bayesian_logistic_regression",
     "default_covar_module",
     "gp_regression_credit",
+    "prefopt_kernel",
 ]

@@ -2,19 +2,26 @@ r"""PreferenceGP: a Laplace preference Gaussian process as a BoTorch model.
 
 The latent utility :math:`f \sim GP(0, k)` with
 :math:`k(x, x') = k_\theta(x, x') + \sigma_n^2 \mathbb{1}[x = x']` (a kernel such
-as ``ScaleKernel(RBFKernel)`` plus a constant nugget, as in the reference
-CoSpar prior) is observed through comparisons ``[w, l]`` with likelihood
-:math:`g((f_w - f_l) / s)` (:mod:`prefopt.models.likelihoods`). The posterior
-is the Laplace approximation computed by :mod:`prefopt.models.laplace`, whose
-Newton iterations run on the ``m x m`` comparison space and are batched over
-``batch_shape``.
+as ``ScaleKernel(RBFKernel)`` plus an optional constant nugget, as in the
+reference CoSpar prior) is observed through comparisons ``[w, l]`` with
+likelihood :math:`g((f_w - f_l) / s)` (:mod:`prefopt.models.likelihoods`). The
+posterior is the Laplace approximation computed by :mod:`prefopt.models.laplace`,
+whose Newton iterations run on the ``m x m`` comparison space and are batched
+over ``batch_shape``.
 
-Differences from BoTorch's ``PairwiseGP`` (same conventions otherwise):
-torch Newton on any device instead of scipy on CPU, comparisons stored by
-index instead of a dense ``m x n`` matrix, a batched solve instead of a loop,
-per-comparison weights (0 = padding) and kinds (preference / coactive, with
-their own noise), no consolidation of near-duplicate points, warm starts in
-``condition_on_observations`` and during hyperparameter fitting.
+``PreferenceGP`` keeps BoTorch ``PairwiseGP``'s contract: the same constructor
+arguments in the same order, ``PreferenceGP(None, None)`` for a prior-only model,
+``set_train_data``, ``construct_inputs`` from a ``RankingDataset``, the
+``utility``, ``datapoints`` and ``comparisons`` attributes, consolidation of
+near-duplicate datapoints, ``state_dict`` layout and, by default, exactly
+``PairwiseGP``'s model (kernel, priors, initial values, probit link). Code written
+against ``PairwiseGP`` runs unchanged. Differences: torch Newton on any device
+instead of scipy on CPU, comparisons stored by index instead of a dense
+``m x n`` matrix, a batched solve instead of a loop, per-comparison weights
+(0 = padding) and kinds (preference / coactive, with their own noise), warm
+starts in ``condition_on_observations`` and during hyperparameter fitting, and a
+lazy mode (computed on first use and cached while the hyperparameters are
+unchanged).
 
 .. [Chu2005preference] W. Chu and Z. Ghahramani. Preference learning with
    Gaussian processes. ICML 2005.
@@ -23,6 +30,7 @@ their own noise), no consolidation of near-duplicate points, warm starts in
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from typing import Any
 
@@ -32,11 +40,10 @@ from botorch.exceptions.errors import UnsupportedError as BotorchUnsupportedErro
 from botorch.models.model import FantasizeMixin, Model
 from botorch.models.transforms.input import InputTransform
 from botorch.posteriors.gpytorch import GPyTorchPosterior
-from gpytorch.constraints import Positive
 from gpytorch.distributions import MultivariateNormal
-from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
+from gpytorch.kernels import Kernel
+from gpytorch.means import ConstantMean
 from gpytorch.models import GP
-from gpytorch.priors import GammaPrior
 from torch import Tensor
 
 from prefopt.data import (
@@ -49,57 +56,33 @@ from prefopt.data import (
 )
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.models import laplace
-from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
+from prefopt.models.botorch_likelihoods import as_comparison_likelihood
+from prefopt.models.consolidation import consolidate
+from prefopt.models.kernels import default_covar_module
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
-
-_MAX_LOG = 690.0  # exp(690) ~ 1e300: far past any sensible hyperparameter, still finite
-
-
-def _clamped_exp(raw: Tensor) -> Tensor:
-    """``exp(raw)``, finite for any raw value (an optimizer's wild line-search step)."""
-    return torch.exp(raw.clamp(max=_MAX_LOG))
-
-
-def _log_positive() -> Positive:
-    """A positivity constraint whose raw parameter is the log of the value."""
-    return Positive(transform=_clamped_exp, inv_transform=torch.log)
-
-
-def default_covar_module(dim: int, batch_shape: torch.Size = torch.Size()) -> ScaleKernel:
-    r"""The default kernel: ``ScaleKernel(RBFKernel(ard))`` with robust priors.
-
-    Inputs are expected on (roughly) the unit cube (use a ``Normalize`` input
-    transform otherwise). Lengthscale prior Gamma(2.4, 2.7) (as BoTorch's
-    ``PairwiseGP``), outputscale prior Gamma(2, 0.2) (mean 10): with probit
-    noise (BoTorch's link) this keeps nearly noise-free data from driving the
-    latent scale to infinity, where it is identified only by the prior.
-
-    Both hyperparameters are optimized on the log scale (raw value = log of the
-    value; GPyTorch's default is the inverse softplus): the fitted values are the
-    same, but the outputscale, which often ends an order of magnitude above its
-    initial value, is reached in about half the evidence evaluations
-    (``benchmarks/bench_preference_gp.py``).
-    """
-    base = RBFKernel(
-        ard_num_dims=dim,
-        batch_shape=batch_shape,
-        lengthscale_prior=GammaPrior(2.4, 2.7),
-        lengthscale_constraint=_log_positive(),
+# PairwiseGP's data-dependent buffers: a state dict saved from a PairwiseGP holds
+# them; they are not hyperparameters and are skipped when loading one.
+_PAIRWISE_GP_BUFFERS = frozenset(
+    (
+        "consolidated_datapoints",
+        "consolidated_comparisons",
+        "D",
+        "DT",
+        "utility",
+        "covar_chol",
+        "likelihood_hess",
+        "hlcov_eye",
+        "covar",
+        "covar_inv",
+        "unconsolidated_datapoints",
+        "unconsolidated_comparisons",
+        "consolidated_indices",
     )
-    kernel = ScaleKernel(
-        base,
-        batch_shape=batch_shape,
-        outputscale_prior=GammaPrior(2.0, 0.2),
-        outputscale_constraint=_log_positive(),
-    )
-    kernel = kernel.to(torch.float64)  # first: the setters round Python floats to the dtype
-    kernel.base_kernel.lengthscale = torch.tensor(0.5, dtype=torch.float64)
-    kernel.outputscale = torch.tensor(4.0, dtype=torch.float64)
-    return kernel
+)
 
 
 def _to(module: Any, like: Tensor) -> Any:
@@ -108,6 +91,12 @@ def _to(module: Any, like: Tensor) -> Any:
         if t.is_floating_point() and (t.dtype != like.dtype or t.device != like.device):
             return module.to(like)
     return module
+
+
+def _nonnegative(name: str, value: Any) -> float:
+    if not (isinstance(value, int | float) and 0 <= value < math.inf):
+        raise InputDataError(f"{name} must be a finite float >= 0, got {value!r}")
+    return float(value)
 
 
 class PreferenceGP(Model, GP, FantasizeMixin):
@@ -125,10 +114,13 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     # GP is a base only because gpytorch's MarginalLogLikelihood asserts
     # isinstance(model, GP); fitting goes through LaplaceMarginalLogLikelihood.
 
-    _datapoints: Tensor
-    _comparisons: Tensor
-    _weights: Tensor
-    _kinds: Tensor
+    _datapoints: Tensor | None
+    _comparisons: Tensor | None
+    _weights: Tensor | None
+    _kinds: Tensor | None
+    unconsolidated_datapoints: Tensor | None
+    unconsolidated_comparisons: Tensor | None
+    consolidated_indices: Tensor | None
     nugget: float
     newton_tol: float
     max_newton_iter: int
@@ -144,15 +136,20 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
     def __init__(
         self,
-        datapoints: Tensor,
-        comparisons: Tensor,
+        datapoints: Tensor | None,
+        comparisons: Tensor | None,
+        likelihood: Any = None,
+        covar_module: Kernel | None = None,
+        input_transform: InputTransform | None = None,
         *,
+        jitter: float = 1e-6,
+        xtol: float | None = None,
+        consolidate_rtol: float = 0.0,
+        consolidate_atol: float = 1e-4,
+        maxfev: int | None = None,
         weights: Tensor | None = None,
         kinds: Tensor | None = None,
-        likelihood: ComparisonLikelihood | None = None,
-        covar_module: Kernel | None = None,
-        nugget: float = 1e-6,
-        input_transform: InputTransform | None = None,
+        nugget: float = 0.0,
         newton_tol: float = 1e-10,
         max_newton_iter: int = 100,
         candidate_prior: Any = None,
@@ -164,20 +161,46 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     ) -> None:
         r"""Create the model.
 
+        The first five arguments and ``jitter`` to ``maxfev`` are BoTorch
+        ``PairwiseGP``'s, in its order and with its defaults.
+
         Args:
-            datapoints: `batch_shape x n x d` float64 points.
-            comparisons: `batch_shape x m x 2` long, row ``[w, l]`` means ``w ≻ l``.
+            datapoints: `batch_shape x n x d` float64 points, or ``None`` (with
+                ``comparisons``) for a prior-only model; add data later with
+                :meth:`set_train_data` or :meth:`condition_on_observations`.
+            comparisons: `batch_shape x m x 2` long, row ``[w, l]`` means ``w ≻ l``,
+                or ``None``.
+            likelihood: Comparison likelihood: a prefopt
+                :class:`~prefopt.models.likelihoods.ComparisonLikelihood`, or BoTorch's
+                ``PairwiseProbitLikelihood`` / ``PairwiseLogitLikelihood`` (read with
+                their meaning, :mod:`prefopt.models.botorch_likelihoods`). Default:
+                probit with unit noise, :math:`\Phi((f_w - f_l) / \sqrt 2)`,
+                BoTorch's ``PairwiseProbitLikelihood``.
+            covar_module: Kernel of the latent utility (default
+                :func:`~prefopt.models.kernels.default_covar_module`, exactly
+                ``PairwiseGP``'s; prefopt's recommended option is
+                :func:`~prefopt.models.kernels.prefopt_kernel`). Any GPyTorch kernel.
+            input_transform: A BoTorch input transform (e.g. ``Normalize``), applied
+                to the datapoints and to every ``X`` given to :meth:`posterior`.
+            jitter: ``PairwiseGP`` adds it to the diagonal where a Cholesky
+                factorization of the prior or posterior covariance fails. The
+                Laplace solve here never factors the prior covariance (its matrix
+                has eigenvalues >= 1) and posterior samples use GPyTorch's jitter
+                fallback, so it is only stored (``_jitter``); for a constant diagonal
+                term in the model use ``nugget``.
+            xtol: Tolerance of the mode (``PairwiseGP``'s ``fsolve`` tolerance): if
+                given it replaces ``newton_tol``.
+            consolidate_rtol: Relative tolerance under which two datapoints are one
+                (:mod:`prefopt.models.consolidation`, as ``PairwiseGP``).
+            consolidate_atol: Absolute tolerance of the same.
+            maxfev: Iteration limit of the mode (``PairwiseGP``'s ``fsolve`` limit):
+                if given it replaces ``max_newton_iter``.
             weights: `batch_shape x m` log-likelihood weights (default 1; 0 = padding).
             kinds: `batch_shape x m` :class:`~prefopt.data.ComparisonKind` values
                 (default all preferences).
-            likelihood: Comparison likelihood (default probit with unit noise,
-                :math:`\Phi((f_w - f_l) / \sqrt 2)`: BoTorch's ``PairwiseGP`` link).
-            covar_module: Kernel of the latent utility (default
-                :func:`default_covar_module`).
             nugget: Constant variance :math:`\sigma_n^2 \ge 0` added where two
-                inputs are equal (the reference prior's jitter term).
-            input_transform: A BoTorch input transform (e.g. ``Normalize``), applied
-                to the datapoints and to every ``X`` given to :meth:`posterior`.
+                inputs are equal (the reference prior's jitter term; 0 as in
+                ``PairwiseGP``'s model).
             newton_tol: Tolerance of the Newton solver (see
                 :func:`~prefopt.models.laplace.find_mode`).
             max_newton_iter: Newton iteration limit.
@@ -202,57 +225,52 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 :math:`\tilde A K(X, X_c)` on the attached candidate set for exactly
                 these comparisons and hyperparameters (e.g. kept up to date by a
                 loop), used for posterior means and samples on the candidates.
+
+        Raises:
+            InputDataError: On malformed data or options (shapes, NaN, indices).
+            UnsupportedError: On a likelihood of unknown meaning.
         """
         super().__init__()
-        datapoints = validate_points(datapoints)
-        if comparisons.dim() < 2:
-            raise InputDataError(
-                f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"
-            )
-        if not (isinstance(nugget, int | float) and 0 <= nugget < math.inf):
-            raise InputDataError(f"nugget must be a finite float >= 0, got {nugget!r}")
-        batch_shape = torch.broadcast_shapes(datapoints.shape[:-2], comparisons.shape[:-2])
-        m = comparisons.shape[-2]
-        if weights is None:
-            weights = torch.ones(*batch_shape, m, dtype=datapoints.dtype, device=datapoints.device)
-        if kinds is None:
-            kinds = torch.zeros(*batch_shape, m, dtype=torch.long, device=datapoints.device)
-        weights = per_comparison(weights, (*batch_shape, m), "weights")
-        kinds = per_comparison(kinds, (*batch_shape, m), "kinds")
-        comparisons = validate_comparisons(comparisons, datapoints.shape[-2], weights)
+        nugget = _nonnegative("nugget", nugget)
+        cached = (candidate_prior, candidate_index, warm_state, prior_gram, candidate_rows)
         # plain attributes (no parameters, buffers or modules) set in one go:
         # nn.Module.__setattr__ is slow, and loops build a model every iteration
         self.__dict__.update(
-            _datapoints=datapoints.expand(*batch_shape, *datapoints.shape[-2:]),
-            _comparisons=comparisons.expand(*batch_shape, m, 2),
-            _weights=weights.to(datapoints).expand(*batch_shape, m),
-            _kinds=kinds.long().expand(*batch_shape, m),
-            nugget=float(nugget),
-            newton_tol=newton_tol,
-            max_newton_iter=max_newton_iter,
-            _cache_key=None,
-            _state=None,
+            _jitter=_nonnegative("jitter", jitter),
+            _xtol=xtol,
+            _maxfev=maxfev,
+            _consolidate_rtol=_nonnegative("consolidate_rtol", consolidate_rtol),
+            _consolidate_atol=_nonnegative("consolidate_atol", consolidate_atol),
+            _consolidate=all(c is None for c in cached),
+            nugget=nugget,
+            newton_tol=newton_tol if xtol is None else float(xtol),
+            max_newton_iter=max_newton_iter if maxfev is None else int(maxfev),
+        )
+        self._set_data(datapoints, comparisons, weights, kinds)
+        self.__dict__.update(
             _warm_beta=warm_start,
             _warm_state=warm_state,
             _prior_gram=prior_gram,
-            _candidate_prior=None,
-            _candidate_index=None,
-            _rows_cache=None,
-            _fixed_key=None,
         )
-        check_weights_and_kinds(self._weights, self._kinds, self._comparisons.shape[:-1])
-        self.likelihood = _to(likelihood or ProbitLikelihood(noise=1.0), datapoints)
-        d = datapoints.shape[-1]
-        self.covar_module = _to(covar_module or default_covar_module(d), datapoints)
+        like = self._datapoints
+        self.likelihood = as_comparison_likelihood(likelihood)
+        self.mean_module = ConstantMean()  # PairwiseGP's frozen zero mean (state-dict layout)
+        self.mean_module.raw_constant.requires_grad_(False)
+        if covar_module is None:
+            d = None if like is None else like.shape[-1]
+            covar_module = default_covar_module(d, self.batch_shape)
+        self.covar_module = covar_module
+        if like is not None:
+            self.likelihood = _to(self.likelihood, like)
+            self.mean_module = _to(self.mean_module, like)
+            self.covar_module = _to(self.covar_module, like)
         if input_transform is not None:
-            input_transform.to(datapoints)
-            input_transform.train()
-            input_transform(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
-            input_transform.eval()
             self.input_transform = input_transform
+            self._learn_input_transform()
         if candidate_prior is not None:
             self._attach(candidate_prior, candidate_index)
         if candidate_rows is not None:
+            m = 0 if self._comparisons is None else self._comparisons.shape[-2]
             expected = (*self.batch_shape, m, -1)
             if self._candidate_prior is None or candidate_rows.shape[:-1] != expected[:-1]:
                 raise InputDataError(
@@ -262,6 +280,256 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             self._rows_cache = candidate_rows
         if prior_gram is not None or candidate_rows is not None or candidate_prior is not None:
             self._fixed_key = self._key()  # the values those were given for
+
+    # ------------------------------------------------------------ data setting
+    def _set_data(
+        self,
+        datapoints: Tensor | None,
+        comparisons: Tensor | None,
+        weights: Tensor | None,
+        kinds: Tensor | None,
+    ) -> None:
+        """Validate, consolidate and store the data; forget every cached result."""
+        reset = dict(
+            _cache_key=None,
+            _state=None,
+            _warm_beta=None,
+            _warm_state=None,
+            _prior_gram=None,
+            _candidate_prior=None,
+            _candidate_index=None,
+            _rows_cache=None,
+            _fixed_key=None,
+        )
+        if datapoints is None or comparisons is None:
+            self.__dict__.update(
+                reset,
+                _datapoints=None,
+                _comparisons=None,
+                _weights=None,
+                _kinds=None,
+                unconsolidated_datapoints=None,
+                unconsolidated_comparisons=None,
+                consolidated_indices=None,
+            )
+            return
+        datapoints = validate_points(datapoints)
+        if not isinstance(comparisons, Tensor) or comparisons.dim() < 2:
+            got = getattr(comparisons, "shape", type(comparisons).__name__)
+            raise InputDataError(f"comparisons must be `batch_shape x m x 2`, got {got}")
+        batch_shape = torch.broadcast_shapes(datapoints.shape[:-2], comparisons.shape[:-2])
+        m = comparisons.shape[-2]
+        if weights is None:
+            weights = torch.ones(*batch_shape, m, dtype=datapoints.dtype, device=datapoints.device)
+        if kinds is None:
+            kinds = torch.zeros(*batch_shape, m, dtype=torch.long, device=datapoints.device)
+        weights = per_comparison(weights, (*batch_shape, m), "weights")
+        kinds = per_comparison(kinds, (*batch_shape, m), "kinds")
+        comparisons = validate_comparisons(comparisons, datapoints.shape[-2], weights)
+        raw_X, raw_comps = datapoints, comparisons
+        indices = None
+        merged = None
+        if self._consolidate and not batch_shape:
+            merged = consolidate(
+                datapoints,
+                comparisons,
+                weights.to(datapoints),
+                self._consolidate_rtol,
+                self._consolidate_atol,
+            )
+        if merged is not None:
+            datapoints, comparisons, indices = merged.datapoints, merged.comparisons, merged.indices
+            weights = merged.weights
+        self.__dict__.update(
+            reset,
+            _datapoints=datapoints.expand(*batch_shape, *datapoints.shape[-2:]),
+            _comparisons=comparisons.expand(*batch_shape, m, 2),
+            _weights=weights.to(datapoints).expand(*batch_shape, m),
+            _kinds=kinds.long().expand(*batch_shape, m),
+            unconsolidated_datapoints=raw_X,
+            unconsolidated_comparisons=raw_comps,
+            consolidated_indices=indices,
+        )
+        check_weights_and_kinds(self._weights, self._kinds, comparisons.shape[:-1])
+
+    def _learn_input_transform(self) -> None:
+        """Fit the input transform's coefficients (e.g. ``Normalize`` bounds) to the data."""
+        tf = self.input_transform
+        if self._datapoints is None:
+            return
+        tf.to(self._datapoints)
+        tf.train()
+        tf(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
+        tf.eval()
+
+    def set_train_data(
+        self,
+        datapoints: Tensor | None = None,
+        comparisons: Tensor | None = None,
+        strict: bool = False,
+        update_model: bool = True,
+        *,
+        weights: Tensor | None = None,
+        kinds: Tensor | None = None,
+    ) -> None:
+        r"""Replace the data (``PairwiseGP.set_train_data``).
+
+        Cached modes and any candidate-set caches are dropped; an input transform
+        re-learns its coefficients on the new datapoints.
+
+        Args:
+            datapoints: `batch_shape x n x d` points (untransformed). If this or
+                ``comparisons`` is ``None``, nothing changes (as ``PairwiseGP``).
+            comparisons: `batch_shape x m x 2` long comparisons.
+            strict: Require the shapes, dtypes and devices of the current data.
+            update_model: Compute the Laplace mode now; otherwise on first use.
+            weights: `batch_shape x m` comparison weights (default 1).
+            kinds: `batch_shape x m` comparison kinds (default preferences).
+
+        Raises:
+            InputDataError: On malformed data, or with ``strict`` on data of another
+                shape, dtype or device.
+        """
+        if datapoints is None or comparisons is None:
+            return
+        if strict:
+            for new, old, name in (
+                (datapoints, self.unconsolidated_datapoints, "datapoints"),
+                (comparisons, self.unconsolidated_comparisons, "comparisons"),
+            ):
+                same = old is not None and all(
+                    getattr(new, a) == getattr(old, a) for a in ("shape", "dtype", "device")
+                )
+                if not same:
+                    got = (tuple(new.shape), new.dtype, new.device)
+                    want = None if old is None else (tuple(old.shape), old.dtype, old.device)
+                    raise InputDataError(
+                        f"strict: {name} must keep shape, dtype and device {want}, got {got}"
+                    )
+        self._set_data(datapoints, comparisons, weights, kinds)
+        if getattr(self, "input_transform", None) is not None:
+            self._learn_input_transform()
+        if update_model:
+            with torch.no_grad():
+                self.laplace_state()
+
+    @classmethod
+    def construct_inputs(cls, training_data: Any, **kwargs: Any) -> dict[str, Any]:
+        r"""Constructor arguments from a BoTorch ``RankingDataset`` (the path Ax uses).
+
+        As ``PairwiseGP.construct_inputs``: the datapoints are the dataset's
+        values; each ranking row ``Y`` orders the pair of indices ``X.indices``
+        (``Y = [1, 0]`` means the second item won).
+
+        Args:
+            training_data: A ``botorch.utils.datasets.RankingDataset``.
+            **kwargs: Further constructor keyword arguments (e.g. ``xtol``),
+                passed through.
+
+        Returns:
+            ``{"datapoints": n x d, "comparisons": m x 2, **kwargs}``.
+
+        Raises:
+            UnsupportedError: If ``training_data`` is not a ``RankingDataset``.
+        """
+        from botorch.utils.datasets import RankingDataset
+
+        if "ax" in sys.modules:  # Ax is driving: register the fitting routine with it
+            import prefopt.integrations.ax  # noqa: F401
+
+        if not isinstance(training_data, RankingDataset):
+            raise UnsupportedError(
+                f"{cls.__name__}.construct_inputs needs a RankingDataset, got "
+                f"{type(training_data).__name__}"
+            )
+        indices = training_data._X.indices  # m x 2
+        order = training_data.Y.long()  # m x 2: positions, winner first
+        comparisons = torch.gather(indices, -1, order)  # m x 2
+        return {"datapoints": training_data._X.values, "comparisons": comparisons, **kwargs}
+
+    # --------------------------------------------------------------- state dict
+    def load_state_dict(  # type: ignore[override]
+        self, state_dict: Any, strict: bool = False, assign: bool = False
+    ) -> Any:
+        """Load hyperparameters (e.g. from a ``PairwiseGP``) and recompute the mode.
+
+        ``PairwiseGP``'s data-dependent buffers (``utility``, ``covar_chol``, ``D``,
+        ...) are skipped: they are results, not state. Non-strict by default, as
+        ``PairwiseGP``.
+
+        Args:
+            state_dict: A state dict of this model, or of a ``PairwiseGP`` with the
+                same kernel (same keys and shapes).
+            strict: Require exactly this model's keys (after skipping those buffers).
+            assign: As ``torch.nn.Module.load_state_dict``.
+
+        Returns:
+            ``torch``'s ``_IncompatibleKeys`` (missing and unexpected keys).
+        """
+        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._cache_key = None
+        if self._datapoints is not None:
+            with torch.no_grad():
+                self.laplace_state()
+        return result
+
+    def _load_from_state_dict(
+        self,
+        state_dict: Any,
+        prefix: str,
+        local_metadata: Any,
+        strict: bool,
+        missing_keys: list[str],
+        unexpected_keys: list[str],
+        error_msgs: list[str],
+    ) -> None:
+        skipped = {prefix + name for name in _PAIRWISE_GP_BUFFERS}
+        for key in [k for k in state_dict if k in skipped]:
+            state_dict.pop(key)
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+    # ---------------------------------------------------------------- fitting
+    def custom_fit(
+        self,
+        mll: Any,
+        closure: Any = None,
+        closure_kwargs: dict[str, Any] | None = None,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Any:
+        """What ``botorch.fit.fit_gpytorch_mll`` calls for this model.
+
+        Accepts prefopt's :class:`~prefopt.models.mll.LaplaceMarginalLogLikelihood`
+        and BoTorch's ``PairwiseLaplaceMarginalLogLikelihood`` (the same Laplace
+        evidence; it is fitted through prefopt's), then runs BoTorch's own fitting
+        routine (L-BFGS-B with retries from prior samples), by default with
+        :func:`~prefopt.models.mll.fit_laplace_scipy` as the optimizer (restarts
+        where the line search stalls on a prior's edge).
+
+        Returns:
+            The fitted MLL (prefopt's; ``mll`` itself is set to eval mode too).
+
+        Raises:
+            UnsupportedError: For any other MLL (e.g. an exact Gaussian MLL).
+        """
+        from botorch.fit import _fit_fallback
+
+        from prefopt.models.mll import as_laplace_mll, fit_laplace_scipy
+
+        ours = as_laplace_mll(mll)
+        kwargs.setdefault("optimizer", fit_laplace_scipy)
+        fitted = _fit_fallback(
+            ours,
+            closure=closure,
+            closure_kwargs=closure_kwargs,
+            optimizer_kwargs=optimizer_kwargs,
+            **kwargs,
+        )
+        if ours is not mll:
+            mll.train(fitted.training)
+        return fitted
 
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
@@ -311,40 +579,110 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._candidate_prior, self._candidate_index = None, None
 
     # ----------------------------------------------------------------- data API
+    def _has_no_data(self) -> bool:
+        """True for a prior-only model (``PreferenceGP(None, None)``)."""
+        return self._datapoints is None
+
+    def _require_data(self, what: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        if (
+            self._datapoints is None
+            or self._comparisons is None
+            or self._weights is None
+            or self._kinds is None
+        ):
+            raise InputDataError(
+                f"{what} needs data: this PreferenceGP was built without datapoints and "
+                "comparisons (add them with set_train_data or condition_on_observations)"
+            )
+        return self._datapoints, self._comparisons, self._weights, self._kinds
+
     @property
-    def datapoints(self) -> Tensor:
-        """`batch_shape x n x d` datapoints (untransformed)."""
+    def datapoints(self) -> Tensor | None:
+        """`batch_shape x n x d` datapoints (untransformed, consolidated), or ``None``."""
         return self._datapoints
 
     @property
-    def comparisons(self) -> Tensor:
-        """`batch_shape x m x 2` long comparisons."""
+    def comparisons(self) -> Tensor | None:
+        """`batch_shape x m x 2` long comparisons into :attr:`datapoints`, or ``None``."""
         return self._comparisons
 
     @property
-    def weights(self) -> Tensor:
+    def weights(self) -> Tensor | None:
         """`batch_shape x m` comparison weights."""
         return self._weights
 
     @property
-    def kinds(self) -> Tensor:
+    def kinds(self) -> Tensor | None:
         """`batch_shape x m` comparison kinds."""
         return self._kinds
 
     @property
-    def train_inputs(self) -> tuple[Tensor]:
-        """``(datapoints,)``, as BoTorch's fitting code expects."""
-        return (self._datapoints,)
+    def n(self) -> int:
+        """Number of (consolidated) datapoints (0 without data)."""
+        return 0 if self._datapoints is None else self._datapoints.shape[-2]
 
     @property
-    def train_targets(self) -> Tensor:
-        """The comparisons, as BoTorch's fitting code expects."""
-        return self._comparisons
+    def m(self) -> int:
+        """Number of comparisons (0 without data)."""
+        return 0 if self._comparisons is None else self._comparisons.shape[-2]
+
+    @property
+    def dim(self) -> int | None:
+        """Input dimension ``d`` (``None`` without data)."""
+        return None if self._datapoints is None else self._datapoints.shape[-1]
+
+    @property
+    def D(self) -> Tensor | None:
+        r"""`batch_shape x m x n` dense comparison matrix (``+1`` winner, ``-1`` loser).
+
+        ``PairwiseGP`` stores it; here it is built on request from the indices
+        (rows of weight 0 are zero).
+        """
+        if self._comparisons is None or self._datapoints is None or self._weights is None:
+            return None
+        X, comps = self._datapoints, self._comparisons
+        D = X.new_zeros(*comps.shape[:-1], X.shape[-2])  # batch x m x n
+        live = (self._weights > 0).to(X)  # batch x m
+        D.scatter_add_(-1, comps[..., :1], live.unsqueeze(-1))
+        D.scatter_add_(-1, comps[..., 1:], -live.unsqueeze(-1))
+        return D
+
+    @property
+    def utility(self) -> Tensor | None:
+        r"""`batch_shape x n` the posterior mode :math:`\hat f` at :attr:`datapoints`.
+
+        Differentiable in the hyperparameters in training mode (as ``PairwiseGP``'s).
+        """
+        if self._datapoints is None:
+            return None
+        state = self.laplace_state(differentiable=self.training)
+        X = self._transform(self._datapoints)
+        cross = self._observations().cross(self.prior_covariance(X, X))  # batch x m x n
+        return (state.beta.unsqueeze(-1) * cross).sum(-2)  # batch x n
+
+    @property
+    def unconsolidated_utility(self) -> Tensor | None:
+        """`batch_shape x n0` the mode at every datapoint as given (before consolidation)."""
+        utility = self.utility
+        if utility is None or self.consolidated_indices is None:
+            return utility
+        return utility[..., self.consolidated_indices]
+
+    @property
+    def train_inputs(self) -> tuple[Tensor, ...]:
+        """``(datapoints,)`` as given (``()`` without data), as BoTorch's code expects."""
+        X = self.unconsolidated_datapoints
+        return () if X is None else (X,)
+
+    @property
+    def train_targets(self) -> Tensor | None:
+        """The comparisons as given, as BoTorch's code expects."""
+        return self.unconsolidated_comparisons
 
     @property
     def batch_shape(self) -> torch.Size:
-        """The batch shape of the model."""
-        return self._datapoints.shape[:-2]
+        """The batch shape of the model (empty without data)."""
+        return torch.Size() if self._datapoints is None else self._datapoints.shape[:-2]
 
     @property
     def num_outputs(self) -> int:
@@ -380,11 +718,12 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         return K
 
     def _observations(self) -> laplace.PairObservations:
-        scale = self.likelihood.scale(self._kinds).to(self._datapoints)
-        return laplace.PairObservations(self._comparisons, scale)
+        X, comps, _, kinds = self._require_data("the Laplace posterior")
+        scale = self.likelihood.scale(kinds).to(X)
+        return laplace.PairObservations(comps, scale)
 
     def _gram(self) -> tuple[Tensor, Tensor, laplace.PairObservations]:
-        X = self._transform(self._datapoints)
+        X = self._transform(self._require_data("the Laplace posterior")[0])
         obs = self._observations()
         if self._prior_gram is not None and not torch.is_grad_enabled():
             return X, self._prior_gram, obs
@@ -436,7 +775,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         BoTorch's ``sample_all_priors``) do not bump a parameter's version.
         """
         f64 = torch.float64
-        flat = [torch.tensor([self.nugget], dtype=f64, device=self._datapoints.device)]
+        flat = [torch.tensor([self.nugget], dtype=f64)]
         stack: list[torch.nn.Module] = [self]
         with torch.no_grad():  # values only: no autograd views of the parameters
             while stack:  # a plain walk: nn.Module.parameters() is slow for this hot path
@@ -448,7 +787,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                         if t is not None
                     ]
                 stack += [c for c in module._modules.values() if c is not None]
-            return torch.cat(flat).cpu()
+            return torch.cat([t.cpu() for t in flat])
 
     def _cache_valid(self, key: Tensor) -> bool:
         return (
@@ -465,6 +804,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             differentiable: Re-attach the mode to the hyperparameters' graph with
                 one Newton step (for evidence gradients).
         """
+        _, _, weights, _ = self._require_data("the Laplace mode")
         key = self._key()
         self._drop_stale_fixed(key)
         valid = self._cache_valid(key)
@@ -474,7 +814,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 self._state = laplace.find_mode(
                     M,
                     self.likelihood,
-                    self._weights,
+                    weights,
                     init=self._warm_beta,
                     tol=self.newton_tol,
                     max_iter=self.max_newton_iter,
@@ -484,7 +824,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 self._cache_key = key
         assert self._state is not None
         if differentiable:
-            return laplace.differentiable_state(M, self._state, self.likelihood, self._weights)
+            return laplace.differentiable_state(M, self._state, self.likelihood, weights)
         return self._state
 
     def log_marginal_likelihood(self) -> Tensor:
@@ -493,6 +833,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         Newton is warm-started from the last mode; the gradient is analytic
         (:func:`~prefopt.models.laplace.laplace_evidence`).
         """
+        X, _, weights, _ = self._require_data("the evidence")
         key = self._key()
         self._drop_stale_fixed(key)
         options: dict[str, Any] = dict(
@@ -503,29 +844,36 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         )
         fused = None
         if torch.is_grad_enabled():  # the default kernel: kernel and evidence in one node
-            X = self._transform(self._datapoints)
             fused = rbf_laplace_evidence(
                 self.covar_module,
-                X,
+                self._transform(X),
                 self._observations(),
                 self.nugget,
                 self.likelihood,
-                self._weights,
+                weights,
                 **options,
             )
         if fused is None:
             _, M, _ = self._gram()
-            fused = laplace.laplace_evidence(M, self.likelihood, self._weights, **options)
+            fused = laplace.laplace_evidence(M, self.likelihood, weights, **options)
         value, state = fused
         self._state, self._cache_key, self._warm_beta = state, key, state.beta
         return value
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PreferenceGP:
         self = super()._apply(fn, *args, **kwargs)
-        for name in ("_datapoints", "_weights"):
-            setattr(self, name, fn(getattr(self, name)))
-        self._comparisons = fn(self._comparisons)
-        self._kinds = fn(self._kinds)
+        for name in (
+            "_datapoints",
+            "_weights",
+            "_comparisons",
+            "_kinds",
+            "unconsolidated_datapoints",
+            "unconsolidated_comparisons",
+            "consolidated_indices",
+        ):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, fn(value))
         self._state, self._cache_key, self._warm_beta = None, None, None
         self._warm_state = None
         self._prior_gram = None
@@ -535,8 +883,15 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
     # -------------------------------------------------------------- prediction
     def forward(self, X: Tensor) -> MultivariateNormal:
-        """The Laplace posterior at ``X`` (`batch x q x d`) as a MultivariateNormal."""
+        """The Laplace posterior at ``X`` (`batch x q x d`) as a MultivariateNormal.
+
+        Without data (``PreferenceGP(None, None)``), the prior.
+        """
         Xt = self._transform(X)
+        if self._datapoints is None:
+            V = Xt.new_zeros(*Xt.shape[:-2], 0, Xt.shape[-2])  # batch x 0 x q
+            prior = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
+            return MultivariateNormal(Xt.new_zeros(Xt.shape[:-1]), prior)
         Xtrain = self._transform(self._datapoints)
         state = self.laplace_state(differentiable=self.training)
         obs = self._observations()
@@ -577,11 +932,11 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         if output_indices is not None and list(output_indices) != [0]:
             raise UnsupportedError("PreferenceGP has one output; output_indices must be None")
         X = validate_points(X, "X")
-        if X.shape[-1] != self._datapoints.shape[-1]:
-            raise InputDataError(
-                f"X must be `... x q x {self._datapoints.shape[-1]}`, got {tuple(X.shape)}"
-            )
-        mvn = self.forward(X.to(self._datapoints.dtype))  # (the model's dtype, as BoTorch)
+        like = self._datapoints
+        if like is not None and X.shape[-1] != like.shape[-1]:
+            raise InputDataError(f"X must be `... x q x {like.shape[-1]}`, got {tuple(X.shape)}")
+        dtype = X.dtype if like is None else like.dtype  # (the model's dtype, as BoTorch)
+        mvn = self.forward(X.to(dtype))
         post = GPyTorchPosterior(mvn)
         return post if posterior_transform is None else posterior_transform(post)
 
@@ -610,9 +965,21 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 "PreferenceGP.condition_on_observations expects `... x m x 2` long "
                 f"comparison indices into X, got {Y.dtype} of shape {tuple(Y.shape)}"
             )
-        check_new_observations(X, Y, self._datapoints.shape[-1])
         weights = kwargs.get("weights")
         kinds = kwargs.get("kinds")
+        if self._datapoints is None:  # a prior-only model: X and Y become the data
+            check_new_observations(X, Y, X.shape[-1])
+            first = self.__class__(
+                X,
+                Y.long(),
+                input_transform=self._copy(getattr(self, "input_transform", None)),
+                weights=weights,
+                kinds=kinds,
+                **self._options(),
+            )
+            return first.train(self.training)
+        _, own_comps, own_weights, own_kinds = self._require_data("conditioning")
+        check_new_observations(X, Y, self._datapoints.shape[-1])
         n = self._datapoints.shape[-2]
         batch = torch.broadcast_shapes(Y.shape[:-2], X.shape[:-2], self.batch_shape)
         X_all = torch.cat(
@@ -623,14 +990,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             dim=-2,
         )  # batch x (n + q) x d
         m_new = Y.shape[-2]
-        ones = torch.ones(*batch, m_new, dtype=self._weights.dtype, device=Y.device)
+        ones = torch.ones(*batch, m_new, dtype=own_weights.dtype, device=Y.device)
         comps = torch.cat(
-            [self._comparisons.expand(*batch, -1, 2), (Y.long() + n).expand(*batch, m_new, 2)],
+            [own_comps.expand(*batch, -1, 2), (Y.long() + n).expand(*batch, m_new, 2)],
             dim=-2,
         )  # batch x (m + m') x 2
         w = torch.cat(
             [
-                self._weights.expand(*batch, -1),
+                own_weights.expand(*batch, -1),
                 ones
                 if weights is None
                 else per_comparison(weights, ones.shape, "weights").to(ones),
@@ -639,24 +1006,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         )
         k = torch.cat(
             [
-                self._kinds.expand(*batch, -1),
+                own_kinds.expand(*batch, -1),
                 torch.zeros_like(ones, dtype=torch.long)
                 if kinds is None
                 else per_comparison(kinds, ones.shape, "kinds").long(),
             ],
             dim=-1,
         )
-        new = self.__class__(
-            X_all,
-            comps,
-            weights=w,
-            kinds=k,
-            likelihood=self._copy(self.likelihood),
-            covar_module=self._copy(self.covar_module),
-            nugget=self.nugget,
-            newton_tol=self.newton_tol,
-            max_newton_iter=self.max_newton_iter,
-        )
+        new = self.__class__(X_all, comps, weights=w, kinds=k, **self._options())
         transform = self._copy(getattr(self, "input_transform", None))
         if transform is not None:  # as learned on this model's data: not refitted to X
             new.input_transform = transform.eval()
@@ -668,6 +1025,19 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 new._warm_state = state
         new.train(self.training)
         return new
+
+    def _options(self) -> dict[str, Any]:
+        """Constructor options of a model like this one (copies of its modules)."""
+        return dict(
+            likelihood=self._copy(self.likelihood),
+            covar_module=self._copy(self.covar_module),
+            jitter=self._jitter,
+            consolidate_rtol=self._consolidate_rtol,
+            consolidate_atol=self._consolidate_atol,
+            nugget=self.nugget,
+            newton_tol=self.newton_tol,
+            max_newton_iter=self.max_newton_iter,
+        )
 
     @staticmethod
     def _copy(module: Any) -> Any:
