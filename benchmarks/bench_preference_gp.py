@@ -182,9 +182,9 @@ def shared_kernel(d: int, batch_shape: torch.Size = NO_BATCH) -> ScaleKernel:
     edge where, on nearly noise-free data, the optimum sits and L-BFGS-B's line search
     can fail (``ABNORMAL``), which ``fit_gpytorch_mll`` treats as a failed attempt."""
     if KERNEL == "prefopt":
-        from prefopt.models import default_covar_module
+        from prefopt.models import prefopt_kernel
 
-        return default_covar_module(d, batch_shape)
+        return prefopt_kernel(d, batch_shape)
     return botorch_default_kernel(d, batch_shape)
 
 

@@ -93,6 +93,19 @@ def _to(module: Any, like: Tensor) -> Any:
     return module
 
 
+def _frozen_zero_mean() -> ConstantMean:
+    """``PairwiseGP``'s frozen constant mean 0, its constant a buffer, not a parameter.
+
+    The state-dict key (``mean_module.raw_constant``) is ``PairwiseGP``'s, and
+    ``model.parameters()`` holds only what can be fitted.
+    """
+    mean = ConstantMean()
+    raw = mean._parameters.pop("raw_constant")
+    assert raw is not None
+    mean.register_buffer("raw_constant", raw.detach().clone())
+    return mean
+
+
 def _nonnegative(name: str, value: Any) -> float:
     if not (isinstance(value, int | float) and 0 <= value < math.inf):
         raise InputDataError(f"{name} must be a finite float >= 0, got {value!r}")
@@ -254,8 +267,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         )
         like = self._datapoints
         self.likelihood = as_comparison_likelihood(likelihood)
-        self.mean_module = ConstantMean()  # PairwiseGP's frozen zero mean (state-dict layout)
-        self.mean_module.raw_constant.requires_grad_(False)
+        self.mean_module = _frozen_zero_mean()
         if covar_module is None:
             d = None if like is None else like.shape[-1]
             covar_module = default_covar_module(d, self.batch_shape)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import pytest
 import torch
 from botorch.fit import fit_gpytorch_mll
 
@@ -85,15 +86,15 @@ def test_batched_fit_equals_separate_fits():
 
 
 def test_log_scale_parametrization_reaches_the_softplus_optimum():
-    """The default kernel's raw parameters are logs; the fitted values are the same."""
+    """prefopt_kernel's raw parameters are logs; the fitted values are the same."""
     from gpytorch.constraints import Positive
 
-    from prefopt.models import default_covar_module
+    from prefopt.models import prefopt_kernel
 
     X, comps, _ = _branin_data(120, 60, 3)
     fitted = []
     for log_scale in (True, False):
-        kernel = default_covar_module(2)
+        kernel = prefopt_kernel(2)
         if not log_scale:  # GPyTorch's default transform (softplus)
             kernel.register_constraint("raw_outputscale", Positive())
             kernel.base_kernel.register_constraint("raw_lengthscale", Positive())
@@ -123,20 +124,51 @@ def test_gamma_prior_fast_path_equals_torch_log_prob():
     assert torch.equal(_log_prior(other, x), other.log_prob(x))
 
 
-def test_extreme_raw_hyperparameters_give_finite_values_or_a_typed_error():
+def _evidence_and_gradients(model):
+    value = LaplaceMarginalLogLikelihood(model)()
+    value.backward()
+    return value, [p.grad for p in model.parameters() if p.grad is not None]
+
+
+@pytest.mark.parametrize(
+    ("raw_s", "raw_l"), [(50.0, 0.0), (800.0, 0.0), (0.0, 800.0), (0.0, -50.0), (-50.0, 0.0)]
+)
+def test_extreme_raw_hyperparameters_give_finite_values(raw_s, raw_l):
     """A wild line-search step on the log scale must not produce NaN (exp overflow)."""
-    from prefopt.exceptions import PrefoptError
+    from prefopt.models import prefopt_kernel
 
     X, comps, _ = _branin_data(60, 30, 4)
-    for raw_s, raw_l in [(50.0, 0.0), (800.0, 0.0), (0.0, 800.0), (0.0, -50.0), (-50.0, 0.0)]:
-        model = PreferenceGP(X, comps)
-        model.covar_module.raw_outputscale.data.fill_(raw_s)
-        model.covar_module.base_kernel.raw_lengthscale.data.fill_(raw_l)
-        try:
-            value = LaplaceMarginalLogLikelihood(model)()
-        except PrefoptError:
-            continue
-        value.backward()
-        assert torch.isfinite(value)
-        for p in model.parameters():
-            assert p.grad is None or torch.isfinite(p.grad).all()
+    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
+    model.covar_module.raw_outputscale.data.fill_(raw_s)
+    model.covar_module.base_kernel.raw_lengthscale.data.fill_(raw_l)
+    value, grads = _evidence_and_gradients(model)  # none of these may raise
+    assert torch.isfinite(value)
+    assert len(grads) == 2 and all(torch.isfinite(g).all() for g in grads)
+
+
+def test_a_vanishing_lengthscale_gives_a_finite_value_or_a_typed_error():
+    """``exp(-800)`` underflows the lengthscale to 0: the only case allowed to raise."""
+    from prefopt.exceptions import ModelFittingError
+    from prefopt.models import prefopt_kernel
+
+    X, comps, _ = _branin_data(60, 30, 4)
+    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
+    model.covar_module.base_kernel.raw_lengthscale.data.fill_(-800.0)
+    try:
+        value, grads = _evidence_and_gradients(model)
+    except ModelFittingError as err:
+        assert "Cholesky" in str(err)
+    else:
+        assert torch.isfinite(value) and all(torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize(("scale", "lengthscale"), [(5e-3, 1e-4), (200.0, 1e-4), (200.0, 1e6)])
+def test_default_kernel_at_its_bounds_gives_finite_values(scale, lengthscale):
+    """PairwiseGP's kernel: the optimizer's bounds (outputscale in [0.005, 200],
+    lengthscale >= 1e-4) keep every evaluation finite."""
+    X, comps, _ = _branin_data(60, 30, 4)
+    model = PreferenceGP(X, comps)
+    model.covar_module.outputscale = scale
+    model.covar_module.base_kernel.raw_lengthscale.data.fill_(lengthscale)
+    value, grads = _evidence_and_gradients(model)
+    assert torch.isfinite(value) and all(torch.isfinite(g).all() for g in grads)

@@ -4,7 +4,7 @@ import pytest
 import torch
 from gpytorch.kernels import MaternKernel, ScaleKernel
 
-from prefopt.models import PreferenceGP, default_covar_module, laplace
+from prefopt.models import PreferenceGP, prefopt_kernel, laplace
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance, column_squares
 from prefopt.models.rbf_gram import fused_pair_cross, fused_posterior_root
 
@@ -14,7 +14,7 @@ def _model(n=40, m=60, d=2, seed=0, nugget=1e-6, covar_module=None, batch=()):
     X = torch.rand(*batch, n, d, dtype=torch.float64, generator=g)
     first = torch.randint(0, n, (*batch, m), generator=g)
     comps = torch.stack([first, (first + torch.randint(1, n, (*batch, m), generator=g)) % n], -1)
-    kernel = covar_module or default_covar_module(d)
+    kernel = covar_module or prefopt_kernel(d)
     model = PreferenceGP(X, comps, covar_module=kernel, nugget=nugget).eval()
     return model, X, g
 
@@ -137,7 +137,7 @@ def _saturated_model(batch=()):
     wins = u.gather(-1, first) >= u.gather(-1, first + 1)
     second = first + 1
     comps = torch.stack([torch.where(wins, first, second), torch.where(wins, second, first)], -1)
-    kernel = default_covar_module(1)
+    kernel = prefopt_kernel(1)
     kernel.outputscale = 400.0
     kernel.base_kernel.lengthscale = 0.3
     weights = torch.ones(*batch, m, dtype=torch.float64)
@@ -284,7 +284,7 @@ def test_batched_padding_row_kept_for_another_member_gives_a_finite_exact_mean()
 def test_known_prior_diagonal_gives_the_dense_variance_over_batches():
     """The fused RBF path passes the outputscale as the prior's diagonal: the variance
     is the dense covariance's diagonal for batched kernels and t-batched points."""
-    kernel = default_covar_module(2, torch.Size([3]))
+    kernel = prefopt_kernel(2, torch.Size([3]))
     kernel.outputscale = torch.tensor([0.5, 2.0, 7.0], dtype=torch.float64)
     model, _, g = _model(batch=(3,), covar_module=kernel, nugget=1e-3)
     Xt = torch.rand(4, 3, 7, 2, dtype=torch.float64, generator=g)

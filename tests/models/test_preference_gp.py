@@ -206,7 +206,7 @@ def test_no_comparisons_gives_the_prior():
     with torch.no_grad():
         post = model.posterior(X)
     assert torch.allclose(post.mean, torch.zeros(3, 1, dtype=DT))
-    assert torch.allclose(post.variance.squeeze(-1), torch.full((3,), 1.5 + 1e-6, dtype=DT))
+    assert torch.allclose(post.variance.squeeze(-1), torch.full((3,), 1.5, dtype=DT))
 
 
 @pytest.mark.parametrize(
@@ -315,9 +315,15 @@ def test_fit_without_comparisons_gives_the_prior_mode():
 
     from prefopt.models import LaplaceMarginalLogLikelihood
 
-    model = PreferenceGP(torch.rand(5, 2, dtype=DT), torch.zeros(0, 2, dtype=torch.long))
+    from prefopt.models import prefopt_kernel
+
+    model = PreferenceGP(
+        torch.rand(5, 2, dtype=DT),
+        torch.zeros(0, 2, dtype=torch.long),
+        covar_module=prefopt_kernel(2),
+    )
     fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
-    # the default outputscale prior Gamma(2, 0.2) has its mode at 5
+    # prefopt_kernel's outputscale prior Gamma(2, 0.2) has its mode at 5
     assert abs(float(model.covar_module.outputscale.detach()) - 5.0) < 1e-3
 
 
@@ -368,13 +374,14 @@ def test_a_candidate_prior_is_dropped_when_the_hyperparameters_change():
 
 
 def test_preset_values_are_exact_and_lengthscale_zero_is_a_delta_kernel():
-    from prefopt.models import KroneckerDeltaKernel, default_covar_module
+    from prefopt.models import KroneckerDeltaKernel, default_covar_module, prefopt_kernel
     from prefopt.models.presets import DPS_GP_PREFERENCE
 
     k = COSPAR_2D.covar_module(2)
     assert float(k.base_kernel.lengthscale.detach()) == 0.15
     assert abs(float(k.outputscale.detach()) - 1e-4) < 1e-19
-    assert float(default_covar_module(2).outputscale.detach()) == 4.0
+    assert float(prefopt_kernel(2).outputscale.detach()) == 4.0
+    assert abs(float(default_covar_module(2).outputscale.detach()) - 1.0) < 1e-6  # PairwiseGP's
     X = torch.rand(6, 3, dtype=DT)
     model = DPS_GP_PREFERENCE.make_model(X, torch.tensor([[0, 1], [2, 3]]))
     assert isinstance(model.covar_module.base_kernel, KroneckerDeltaKernel)

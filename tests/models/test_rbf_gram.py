@@ -4,7 +4,7 @@ import pytest
 import torch
 from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
 
-from prefopt.models import PreferenceGP, default_covar_module, laplace
+from prefopt.models import PreferenceGP, prefopt_kernel, laplace
 from prefopt.models.rbf_gram import fused_pair_gram, rbf_pair_gram
 
 
@@ -88,13 +88,13 @@ def test_rbf_pair_gram_broadcasts_a_shared_kernel_over_batched_points():
 
 def test_preference_gp_evidence_gradient_is_the_same_with_the_fused_gram(monkeypatch):
     X, comps, _, _ = _data(n=40, m=60, d=2, seed=3)
-    model = PreferenceGP(X, comps, covar_module=default_covar_module(2))
+    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
     value = model.log_marginal_likelihood()
     grads = torch.autograd.grad(value, list(model.parameters()))
     import prefopt.models.preference_gp as module
 
     monkeypatch.setattr(module, "fused_pair_gram", lambda *args: None)
-    slow = PreferenceGP(X, comps, covar_module=default_covar_module(2))
+    slow = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
     slow_value = slow.log_marginal_likelihood()
     slow_grads = torch.autograd.grad(slow_value, list(slow.parameters()))
     assert torch.allclose(value, slow_value, rtol=1e-12)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from prefopt.exceptions import ModelFittingError
-from prefopt.models import PreferenceGP, default_covar_module, laplace, triangular
+from prefopt.models import PreferenceGP, prefopt_kernel, laplace, triangular
 
 
 @contextlib.contextmanager
@@ -95,7 +95,7 @@ def _model(n=640, d=3, seed=0, nugget=0.0):
     comps = torch.stack(
         [torch.where(wins, first, first + 1), torch.where(wins, first + 1, first)], -1
     )
-    model = PreferenceGP(X, comps, covar_module=default_covar_module(d), nugget=nugget).eval()
+    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(d), nugget=nugget).eval()
     return model, g
 
 
@@ -171,7 +171,7 @@ def _saturated_model(n=1400, m=700):
     comps = torch.stack(
         [torch.where(wins, first, first + 1), torch.where(wins, first + 1, first)], -1
     )
-    kernel = default_covar_module(1)
+    kernel = prefopt_kernel(1)
     kernel.outputscale = 30.0
     kernel.base_kernel.lengthscale = 0.3
     weights = torch.ones(m, dtype=torch.float64)
