@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from prefopt.experiments.exo_demo import run_exoskeleton_demo as run_exoskeleton_demo
-from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP
+from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP, prefopt_kernel
 
 __all__ = ["run_gp_demo"]
 
@@ -36,7 +36,7 @@ def run_gp_demo(out: Path, *, seed: int = 0, num_points: int = 200) -> str:
     comps = torch.where(
         (noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1)
     )
-    model = PreferenceGP(X, comps)
+    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2), nugget=1e-6)
     fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
     axis = torch.linspace(0, 1, 60, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)

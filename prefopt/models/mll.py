@@ -134,8 +134,9 @@ def fit_laplace_scipy(mll: Any, closure: Any = None, max_restarts: int = 5, **kw
     the other hyperparameters have converged; with up to 100 (``maxls``, the
     default here) it converges. A remaining ``ABNORMAL`` stop is restarted from
     its point with a fresh Hessian approximation, and one that no longer lowers
-    the loss is taken as the optimum (the kink). Other outcomes are reported as ``fit_gpytorch_mll_scipy`` reports
-    them (its ``OptimizationWarning`` s, which ``fit_gpytorch_mll`` acts on).
+    the loss is taken as the optimum (the kink). Other outcomes are reported as
+    ``fit_gpytorch_mll_scipy`` reports them (its ``OptimizationWarning`` s, which
+    ``fit_gpytorch_mll`` acts on).
 
     Args:
         mll: The MLL to maximize.
@@ -153,7 +154,6 @@ def fit_laplace_scipy(mll: Any, closure: Any = None, max_restarts: int = 5, **kw
 
     options = {"maxls": 100, **kwargs.pop("options", {})}
     best = None
-    caught: list[Any] = []
     for _ in range(1 + max_restarts):
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

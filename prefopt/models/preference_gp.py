@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 import sys
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import torch
 from botorch.acquisition.objective import PosteriorTransform
@@ -106,6 +106,11 @@ def _frozen_zero_mean() -> ConstantMean:
     return mean
 
 
+def _expanded(t: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """``t`` itself where it has ``shape`` already (so ``model.datapoints is X``), else expanded."""
+    return t if t.shape == shape else t.expand(shape)
+
+
 def _nonnegative(name: str, value: Any) -> float:
     if not (isinstance(value, int | float) and 0 <= value < math.inf):
         raise InputDataError(f"{name} must be a finite float >= 0, got {value!r}")
@@ -135,6 +140,12 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     unconsolidated_comparisons: Tensor | None
     consolidated_indices: Tensor | None
     nugget: float
+    _jitter: float
+    _xtol: float | None
+    _maxfev: int | None
+    _consolidate_rtol: float
+    _consolidate_atol: float
+    _consolidate: bool
     newton_tol: float
     max_newton_iter: int
     _cache_key: Tensor | None
@@ -352,17 +363,19 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         if merged is not None:
             datapoints, comparisons, indices = merged.datapoints, merged.comparisons, merged.indices
             weights = merged.weights
+        weights = weights.to(datapoints).expand(*batch_shape, m)
+        kinds = kinds.long().expand(*batch_shape, m)
         self.__dict__.update(
             reset,
-            _datapoints=datapoints.expand(*batch_shape, *datapoints.shape[-2:]),
-            _comparisons=comparisons.expand(*batch_shape, m, 2),
-            _weights=weights.to(datapoints).expand(*batch_shape, m),
-            _kinds=kinds.long().expand(*batch_shape, m),
+            _datapoints=_expanded(datapoints, (*batch_shape, *datapoints.shape[-2:])),
+            _comparisons=_expanded(comparisons, (*batch_shape, m, 2)),
+            _weights=weights,
+            _kinds=kinds,
             unconsolidated_datapoints=raw_X,
             unconsolidated_comparisons=raw_comps,
             consolidated_indices=indices,
         )
-        check_weights_and_kinds(self._weights, self._kinds, comparisons.shape[:-1])
+        check_weights_and_kinds(weights, kinds, comparisons.shape[:-1])
 
     def _learn_input_transform(self) -> None:
         """Fit the input transform's coefficients (e.g. ``Normalize`` bounds) to the data."""
@@ -454,10 +467,10 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 f"{cls.__name__}.construct_inputs needs a RankingDataset, got "
                 f"{type(training_data).__name__}"
             )
-        indices = training_data._X.indices  # m x 2
-        order = training_data.Y.long()  # m x 2: positions, winner first
-        comparisons = torch.gather(indices, -1, order)  # m x 2
-        return {"datapoints": training_data._X.values, "comparisons": comparisons, **kwargs}
+        container: Any = training_data._X  # a SliceContainer: values and index pairs
+        order = cast(Tensor, training_data.Y).long()  # m x 2: positions, winner first
+        comparisons = torch.gather(container.indices, -1, order)  # m x 2
+        return {"datapoints": container.values, "comparisons": comparisons, **kwargs}
 
     # --------------------------------------------------------------- state dict
     def load_state_dict(  # type: ignore[override]
@@ -558,14 +571,15 @@ class PreferenceGP(Model, GP, FantasizeMixin):
 
         if not prior.matches_hyperparameters(self):
             raise InputDataError("candidate_prior was computed for other hyperparameters")
+        X = self._require_data("a candidate prior")[0]
         if index is None:
-            index = locate(self._datapoints, prior.candidates)
+            index = locate(X, prior.candidates)
         index = index.expand(self.batch_shape + index.shape[-1:])
-        if index.shape[-1] != self._datapoints.shape[-2] or bool((index < 0).any()):
+        if index.shape[-1] != X.shape[-2] or bool((index < 0).any()):
             raise InputDataError(
                 "candidate_index must give, for every datapoint, its row in the "
                 f"candidate set; got shape {tuple(index.shape)} for "
-                f"{self._datapoints.shape[-2]} datapoints"
+                f"{X.shape[-2]} datapoints"
             )
         self._candidate_prior, self._candidate_index = prior, index
         self._rows_cache = None
@@ -609,24 +623,24 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         return self._datapoints, self._comparisons, self._weights, self._kinds
 
     @property
-    def datapoints(self) -> Tensor | None:
-        """`batch_shape x n x d` datapoints (untransformed, consolidated), or ``None``."""
-        return self._datapoints
+    def datapoints(self) -> Tensor:
+        """`batch_shape x n x d` datapoints (untransformed, consolidated); ``None`` without data."""
+        return cast(Tensor, self._datapoints)  # None only for a prior-only model
 
     @property
-    def comparisons(self) -> Tensor | None:
-        """`batch_shape x m x 2` long comparisons into :attr:`datapoints`, or ``None``."""
-        return self._comparisons
+    def comparisons(self) -> Tensor:
+        """`batch_shape x m x 2` long comparisons into :attr:`datapoints`; ``None`` without data."""
+        return cast(Tensor, self._comparisons)  # None only for a prior-only model
 
     @property
-    def weights(self) -> Tensor | None:
-        """`batch_shape x m` comparison weights."""
-        return self._weights
+    def weights(self) -> Tensor:
+        """`batch_shape x m` comparison weights; ``None`` without data."""
+        return cast(Tensor, self._weights)  # None only for a prior-only model
 
     @property
-    def kinds(self) -> Tensor | None:
-        """`batch_shape x m` comparison kinds."""
-        return self._kinds
+    def kinds(self) -> Tensor:
+        """`batch_shape x m` comparison kinds; ``None`` without data."""
+        return cast(Tensor, self._kinds)  # None only for a prior-only model
 
     @property
     def n(self) -> int:
@@ -897,13 +911,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     def forward(self, X: Tensor) -> MultivariateNormal:
         """The Laplace posterior at ``X`` (`batch x q x d`) as a MultivariateNormal.
 
-        Without data (``PreferenceGP(None, None)``), the prior.
+        Without data (``PreferenceGP(None, None)``), the prior (in eval mode: in
+        training mode there is nothing to fit, as ``PairwiseGP``).
         """
-        Xt = self._transform(X)
         if self._datapoints is None:
-            V = Xt.new_zeros(*Xt.shape[:-2], 0, Xt.shape[-2])  # batch x 0 x q
-            prior = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
-            return MultivariateNormal(Xt.new_zeros(Xt.shape[:-1]), prior)
+            if self.training:
+                self._require_data("a training-mode forward pass")
+            return self._prior(X)
+        Xt = self._transform(X)
         Xtrain = self._transform(self._datapoints)
         state = self.laplace_state(differentiable=self.training)
         obs = self._observations()
@@ -920,6 +935,13 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             self.covar_module(Xt, Xt), V, Xt, self.nugget, prior_diag=prior_diag
         )
         return MultivariateNormal(mean, cov)
+
+    def _prior(self, X: Tensor) -> MultivariateNormal:
+        """The prior at ``X`` (`batch x q x d`): mean 0, covariance :math:`k(X, X)`."""
+        Xt = self._transform(X)
+        V = Xt.new_zeros(*Xt.shape[:-2], 0, Xt.shape[-2])  # batch x 0 x q
+        prior = LaplacePosteriorCovariance(self.covar_module(Xt, Xt), V, Xt, self.nugget)
+        return MultivariateNormal(Xt.new_zeros(Xt.shape[:-1]), prior)
 
     def posterior(  # type: ignore[override]
         self,
@@ -948,7 +970,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         if like is not None and X.shape[-1] != like.shape[-1]:
             raise InputDataError(f"X must be `... x q x {like.shape[-1]}`, got {tuple(X.shape)}")
         dtype = X.dtype if like is None else like.dtype  # (the model's dtype, as BoTorch)
-        mvn = self.forward(X.to(dtype))
+        X = X.to(dtype)
+        mvn = self._prior(X) if like is None else self.forward(X)
         post = GPyTorchPosterior(mvn)
         return post if posterior_transform is None else posterior_transform(post)
 
