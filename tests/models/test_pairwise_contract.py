@@ -131,7 +131,8 @@ def test_custom_kernels_are_accepted():
 @pytest.mark.parametrize("likelihood_cls", LIKELIHOODS)
 def test_botorch_likelihoods_mean_what_they_mean_in_botorch(likelihood_cls):
     model = PreferenceGP(*_mini(), likelihood=likelihood_cls())
-    expected = ProbitLikelihood if likelihood_cls is PairwiseProbitLikelihood else LogisticLikelihood
+    probit = likelihood_cls is PairwiseProbitLikelihood
+    expected = ProbitLikelihood if probit else LogisticLikelihood
     assert type(model.likelihood) is expected
     # the probability of a comparison at utility difference 0.7, as BoTorch computes it
     utility = torch.tensor([0.7, 0.0], dtype=DT)
@@ -272,7 +273,8 @@ def test_an_mll_that_cannot_fit_a_preference_gp_says_what_to_use():
     with pytest.raises(UnsupportedError, match="LaplaceMarginalLogLikelihood"):
         fit_gpytorch_mll(MarginalLogLikelihood(model.likelihood, model))
     with pytest.raises(UnsupportedError, match="log_marginal_likelihood"):
-        LaplaceMarginalLogLikelihood(SingleTaskGP(torch.rand(3, 1, dtype=DT), torch.rand(3, 1, dtype=DT)))
+        gp = SingleTaskGP(torch.rand(3, 1, dtype=DT), torch.rand(3, 1, dtype=DT))
+        LaplaceMarginalLogLikelihood(gp)
 
 
 # ---------------------------------------------------------------- state dicts
@@ -284,10 +286,10 @@ def test_state_dicts_load_across_and_loading_recomputes_the_mode(batch):
     ref.covar_module.base_kernel.lengthscale = 0.3
     ref.set_train_data(X, comps, update_model=True)
     ours = PreferenceGP(X, comps)
-    ours.utility  # the mode at the initial hyperparameters, cached
+    assert ours.utility is not None  # the mode at the initial hyperparameters, cached
     ours.load_state_dict(ref.state_dict())  # PairwiseGP's data buffers are skipped
     assert ours.covar_module.raw_outputscale.shape == torch.Size(batch)  # one per member
-    assert ours._state is not None and ours._cache_key is not None  # recomputed on load
+    assert ours._cache_valid(ours._key())  # the mode was recomputed for the loaded values
     with torch.no_grad():
         assert torch.allclose(ours.utility, ref.utility, atol=1e-7)
     back = PairwiseGP(X, comps)
