@@ -30,7 +30,6 @@ unchanged).
 from __future__ import annotations
 
 import math
-import sys
 import warnings
 from typing import Any, cast
 
@@ -59,31 +58,11 @@ from prefopt.models import laplace
 from prefopt.models.botorch_likelihoods import as_comparison_likelihood
 from prefopt.models.consolidation import consolidate
 from prefopt.models.kernels import default_covar_module
+from prefopt.models.pairwise_contract import PairwiseGPContract
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
 
 __all__ = ["PreferenceGP", "default_covar_module"]
-
-# PairwiseGP's data-dependent buffers: a state dict saved from a PairwiseGP holds
-# them; they are not hyperparameters and are skipped when loading one.
-_PAIRWISE_GP_BUFFERS = frozenset(
-    (
-        "consolidated_datapoints",
-        "consolidated_comparisons",
-        "D",
-        "DT",
-        "utility",
-        "covar_chol",
-        "likelihood_hess",
-        "hlcov_eye",
-        "covar",
-        "covar_inv",
-        "unconsolidated_datapoints",
-        "unconsolidated_comparisons",
-        "consolidated_indices",
-    )
-)
-
 
 def _to(module: Any, like: Tensor) -> Any:
     """``module.to(like)`` unless its floating tensors already match (cheap check)."""
@@ -117,7 +96,7 @@ def _nonnegative(name: str, value: Any) -> float:
     return float(value)
 
 
-class PreferenceGP(Model, GP, FantasizeMixin):
+class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
     r"""Laplace preference GP over ``batch_shape`` independent problems.
 
     Example:
@@ -387,175 +366,6 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         tf(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
         tf.eval()
 
-    def set_train_data(
-        self,
-        datapoints: Tensor | None = None,
-        comparisons: Tensor | None = None,
-        strict: bool = False,
-        update_model: bool = True,
-        *,
-        weights: Tensor | None = None,
-        kinds: Tensor | None = None,
-    ) -> None:
-        r"""Replace the data (``PairwiseGP.set_train_data``).
-
-        Cached modes and any candidate-set caches are dropped; an input transform
-        re-learns its coefficients on the new datapoints.
-
-        Args:
-            datapoints: `batch_shape x n x d` points (untransformed). If this or
-                ``comparisons`` is ``None``, nothing changes (as ``PairwiseGP``).
-            comparisons: `batch_shape x m x 2` long comparisons.
-            strict: Require the shapes, dtypes and devices of the current data.
-            update_model: Compute the Laplace mode now; otherwise on first use.
-            weights: `batch_shape x m` comparison weights (default 1).
-            kinds: `batch_shape x m` comparison kinds (default preferences).
-
-        Raises:
-            InputDataError: On malformed data, or with ``strict`` on data of another
-                shape, dtype or device.
-        """
-        if datapoints is None or comparisons is None:
-            return
-        if strict:
-            for new, old, name in (
-                (datapoints, self.unconsolidated_datapoints, "datapoints"),
-                (comparisons, self.unconsolidated_comparisons, "comparisons"),
-            ):
-                same = old is not None and all(
-                    getattr(new, a) == getattr(old, a) for a in ("shape", "dtype", "device")
-                )
-                if not same:
-                    got = (tuple(new.shape), new.dtype, new.device)
-                    want = None if old is None else (tuple(old.shape), old.dtype, old.device)
-                    raise InputDataError(
-                        f"strict: {name} must keep shape, dtype and device {want}, got {got}"
-                    )
-        self._set_data(datapoints, comparisons, weights, kinds)
-        if getattr(self, "input_transform", None) is not None:
-            self._learn_input_transform()
-        if update_model:
-            with torch.no_grad():
-                self.laplace_state()
-
-    @classmethod
-    def construct_inputs(cls, training_data: Any, **kwargs: Any) -> dict[str, Any]:
-        r"""Constructor arguments from a BoTorch ``RankingDataset`` (the path Ax uses).
-
-        As ``PairwiseGP.construct_inputs``: the datapoints are the dataset's
-        values; each ranking row ``Y`` orders the pair of indices ``X.indices``
-        (``Y = [1, 0]`` means the second item won).
-
-        Args:
-            training_data: A ``botorch.utils.datasets.RankingDataset``.
-            **kwargs: Further constructor keyword arguments (e.g. ``xtol``),
-                passed through.
-
-        Returns:
-            ``{"datapoints": n x d, "comparisons": m x 2, **kwargs}``.
-
-        Raises:
-            UnsupportedError: If ``training_data`` is not a ``RankingDataset``.
-        """
-        from botorch.utils.datasets import RankingDataset
-
-        if "ax" in sys.modules:  # Ax is driving: register the fitting routine with it
-            import prefopt.integrations.ax  # noqa: F401
-
-        if not isinstance(training_data, RankingDataset):
-            raise UnsupportedError(
-                f"{cls.__name__}.construct_inputs needs a RankingDataset, got "
-                f"{type(training_data).__name__}"
-            )
-        container: Any = training_data._X  # a SliceContainer: values and index pairs
-        order = cast(Tensor, training_data.Y).long()  # m x 2: positions, winner first
-        comparisons = torch.gather(container.indices, -1, order)  # m x 2
-        return {"datapoints": container.values, "comparisons": comparisons, **kwargs}
-
-    # --------------------------------------------------------------- state dict
-    def load_state_dict(  # type: ignore[override]
-        self, state_dict: Any, strict: bool = False, assign: bool = False
-    ) -> Any:
-        """Load hyperparameters (e.g. from a ``PairwiseGP``) and recompute the mode.
-
-        ``PairwiseGP``'s data-dependent buffers (``utility``, ``covar_chol``, ``D``,
-        ...) are skipped: they are results, not state. Non-strict by default, as
-        ``PairwiseGP``.
-
-        Args:
-            state_dict: A state dict of this model, or of a ``PairwiseGP`` with the
-                same kernel (same keys and shapes).
-            strict: Require exactly this model's keys (after skipping those buffers).
-            assign: As ``torch.nn.Module.load_state_dict``.
-
-        Returns:
-            ``torch``'s ``_IncompatibleKeys`` (missing and unexpected keys).
-        """
-        result = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        self._cache_key = None
-        if self._datapoints is not None:
-            with torch.no_grad():
-                self.laplace_state()
-        return result
-
-    def _load_from_state_dict(
-        self,
-        state_dict: Any,
-        prefix: str,
-        local_metadata: Any,
-        strict: bool,
-        missing_keys: list[str],
-        unexpected_keys: list[str],
-        error_msgs: list[str],
-    ) -> None:
-        skipped = {prefix + name for name in _PAIRWISE_GP_BUFFERS}
-        for key in [k for k in state_dict if k in skipped]:
-            state_dict.pop(key)
-        super()._load_from_state_dict(
-            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
-        )
-
-    # ---------------------------------------------------------------- fitting
-    def custom_fit(
-        self,
-        mll: Any,
-        closure: Any = None,
-        closure_kwargs: dict[str, Any] | None = None,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        **kwargs: Any,
-    ) -> Any:
-        """What ``botorch.fit.fit_gpytorch_mll`` calls for this model.
-
-        Accepts prefopt's :class:`~prefopt.models.mll.LaplaceMarginalLogLikelihood`
-        and BoTorch's ``PairwiseLaplaceMarginalLogLikelihood`` (the same Laplace
-        evidence; it is fitted through prefopt's), then runs BoTorch's own fitting
-        routine (L-BFGS-B with retries from prior samples), by default with
-        :func:`~prefopt.models.mll.fit_laplace_scipy` as the optimizer (restarts
-        where the line search stalls on a prior's edge).
-
-        Returns:
-            The fitted MLL (prefopt's; ``mll`` itself is set to eval mode too).
-
-        Raises:
-            UnsupportedError: For any other MLL (e.g. an exact Gaussian MLL).
-        """
-        from botorch.fit import _fit_fallback
-
-        from prefopt.models.mll import as_laplace_mll, fit_laplace_scipy
-
-        ours = as_laplace_mll(mll)
-        kwargs.setdefault("optimizer", fit_laplace_scipy)
-        fitted = _fit_fallback(
-            ours,
-            closure=closure,
-            closure_kwargs=closure_kwargs,
-            optimizer_kwargs=optimizer_kwargs,
-            **kwargs,
-        )
-        if ours is not mll:
-            mll.train(fitted.training)
-        return fitted
-
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
 
@@ -641,58 +451,6 @@ class PreferenceGP(Model, GP, FantasizeMixin):
     def kinds(self) -> Tensor:
         """`batch_shape x m` comparison kinds; ``None`` without data."""
         return cast(Tensor, self._kinds)  # None only for a prior-only model
-
-    @property
-    def n(self) -> int:
-        """Number of (consolidated) datapoints (0 without data)."""
-        return 0 if self._datapoints is None else self._datapoints.shape[-2]
-
-    @property
-    def m(self) -> int:
-        """Number of comparisons (0 without data)."""
-        return 0 if self._comparisons is None else self._comparisons.shape[-2]
-
-    @property
-    def dim(self) -> int | None:
-        """Input dimension ``d`` (``None`` without data)."""
-        return None if self._datapoints is None else self._datapoints.shape[-1]
-
-    @property
-    def D(self) -> Tensor | None:
-        r"""`batch_shape x m x n` dense comparison matrix (``+1`` winner, ``-1`` loser).
-
-        ``PairwiseGP`` stores it; here it is built on request from the indices
-        (rows of weight 0 are zero).
-        """
-        if self._comparisons is None or self._datapoints is None or self._weights is None:
-            return None
-        X, comps = self._datapoints, self._comparisons
-        D = X.new_zeros(*comps.shape[:-1], X.shape[-2])  # batch x m x n
-        live = (self._weights > 0).to(X)  # batch x m
-        D.scatter_add_(-1, comps[..., :1], live.unsqueeze(-1))
-        D.scatter_add_(-1, comps[..., 1:], -live.unsqueeze(-1))
-        return D
-
-    @property
-    def utility(self) -> Tensor | None:
-        r"""`batch_shape x n` the posterior mode :math:`\hat f` at :attr:`datapoints`.
-
-        Differentiable in the hyperparameters in training mode (as ``PairwiseGP``'s).
-        """
-        if self._datapoints is None:
-            return None
-        state = self.laplace_state(differentiable=self.training)
-        X = self._transform(self._datapoints)
-        cross = self._observations().cross(self.prior_covariance(X, X))  # batch x m x n
-        return (state.beta.unsqueeze(-1) * cross).sum(-2)  # batch x n
-
-    @property
-    def unconsolidated_utility(self) -> Tensor | None:
-        """`batch_shape x n0` the mode at every datapoint as given (before consolidation)."""
-        utility = self.utility
-        if utility is None or self.consolidated_indices is None:
-            return utility
-        return utility[..., self.consolidated_indices]
 
     @property
     def train_inputs(self) -> tuple[Tensor, ...]:

@@ -138,7 +138,8 @@ def test_bope_loop_uses_preference_gp_as_the_learned_objective():
         run = adapter.gen(n=2)
     model = _preference_model(adapter)
     # 3 fresh pairs and 3 among earlier arms: 6 comparisons of the distinct arms
-    assert (model.n, model.m) == (len(exploration.arms_by_name), 6)
+    compared = {arm.name for trial in exploration.trials.values() for arm in trial.arms}
+    assert (model.n, model.m) == (len(compared), 6)
     objective = adapter.generator._acquisition.acqf.objective
     assert isinstance(objective, LearnedObjective) and objective.pref_model is model
     assert len(run.arms) == 2

@@ -4,7 +4,7 @@ import pytest
 import torch
 from gpytorch.kernels import MaternKernel, ScaleKernel
 
-from prefopt.models import PreferenceGP, prefopt_kernel, laplace
+from prefopt.models import PreferenceGP, laplace, prefopt_kernel
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance, column_squares
 from prefopt.models.rbf_gram import fused_pair_cross, fused_posterior_root
 

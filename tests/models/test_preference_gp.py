@@ -313,9 +313,7 @@ def test_condition_on_observations_refuses_bad_input():
 def test_fit_without_comparisons_gives_the_prior_mode():
     from botorch.fit import fit_gpytorch_mll
 
-    from prefopt.models import LaplaceMarginalLogLikelihood
-
-    from prefopt.models import prefopt_kernel
+    from prefopt.models import LaplaceMarginalLogLikelihood, prefopt_kernel
 
     model = PreferenceGP(
         torch.rand(5, 2, dtype=DT),

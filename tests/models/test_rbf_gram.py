@@ -4,7 +4,7 @@ import pytest
 import torch
 from gpytorch.kernels import MaternKernel, RBFKernel, ScaleKernel
 
-from prefopt.models import PreferenceGP, prefopt_kernel, laplace
+from prefopt.models import PreferenceGP, laplace, prefopt_kernel
 from prefopt.models.rbf_gram import fused_pair_gram, rbf_pair_gram
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from prefopt.exceptions import ModelFittingError
-from prefopt.models import PreferenceGP, prefopt_kernel, laplace, triangular
+from prefopt.models import PreferenceGP, laplace, prefopt_kernel, triangular
 
 
 @contextlib.contextmanager
