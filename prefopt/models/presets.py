@@ -97,6 +97,9 @@ class GPPreset:
         kwargs.setdefault("likelihood", self.likelihood())
         kwargs.setdefault("covar_module", self.covar_module(datapoints.shape[-1]))
         kwargs.setdefault("nugget", self.nugget)
+        # only exactly equal points are one item (which changes nothing, the prior
+        # being singular there): the reference codes merge no near-duplicates
+        kwargs.setdefault("consolidate_atol", 0.0)
         return PreferenceGP(datapoints, comparisons, **kwargs).eval()
 
 
