@@ -163,3 +163,31 @@ def test_construct_inputs_reads_a_ranking_dataset_as_pairwise_gp_does():
     assert torch.equal(ours["datapoints"], theirs["datapoints"])
     assert torch.equal(ours["comparisons"], theirs["comparisons"])
     assert ours["xtol"] == 1e-8  # further constructor options pass through
+
+
+@pytest.mark.parametrize("mll_name", ["laplace", "pairwise_laplace", "exact"])
+def test_axs_fitting_dispatch_fits_a_preference_gp_with_a_laplace_evidence(mll_name):
+    from ax.generators.torch.botorch_modular.utils import fit_botorch_model
+    from botorch.models.pairwise_gp import PairwiseLaplaceMarginalLogLikelihood
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    mll_class = {
+        "laplace": LaplaceMarginalLogLikelihood,
+        "pairwise_laplace": PairwiseLaplaceMarginalLogLikelihood,
+        "exact": ExactMarginalLogLikelihood,  # Ax's default for classes not PairwiseGP
+    }[mll_name]
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(20, 2, generator=g, dtype=torch.float64)
+    comps = torch.arange(20).view(10, 2)
+    comps = torch.where(
+        (X[comps[:, 0]].sum(-1) > X[comps[:, 1]].sum(-1)).unsqueeze(-1), comps, comps.flip(-1)
+    )
+    model = PreferenceGP(X, comps)
+    reference = PreferenceGP(X, comps)
+    from botorch.fit import fit_gpytorch_mll
+
+    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(reference.likelihood, reference))
+    fit_botorch_model(model, mll_class=mll_class)
+    assert torch.allclose(
+        model.covar_module.outputscale, reference.covar_module.outputscale, rtol=1e-6
+    )

@@ -416,3 +416,13 @@ def test_errors_and_warnings_are_botorchs_classes():
         model.condition_on_observations(torch.rand(2, 2, dtype=DT), torch.rand(1, 2, dtype=DT))
     with pytest.raises(UnsupportedError):  # the same error, caught as prefopt's
         model.condition_on_observations(torch.rand(2, 2, dtype=DT), torch.rand(1, 2, dtype=DT))
+
+
+def test_pairwise_gps_solver_options_have_their_documented_meaning():
+    X, comps = _data()
+    model = PreferenceGP(X, comps, xtol=1e-4, maxfev=7, jitter=1e-5, consolidate_atol=0.0)
+    assert (model.newton_tol, model.max_newton_iter, model._jitter) == (1e-4, 7, 1e-5)
+    assert PreferenceGP(X, comps).newton_tol == 1e-10  # None: prefopt's tighter default
+    for option in ("jitter", "consolidate_atol", "consolidate_rtol", "nugget"):
+        with pytest.raises(InputDataError, match=option):
+            PreferenceGP(X, comps, **{option: -1.0})
