@@ -36,6 +36,30 @@ class Consolidated:
     indices: Tensor
 
 
+def _any_close(X: Tensor, rtol: float, atol: float) -> bool:
+    r"""Whether two rows of ``X`` (`n x d`) might be duplicates within the tolerances.
+
+    Conservative (a ``True`` is then decided exactly by BoTorch's
+    ``consolidate_duplicates``): looks for two rows within
+    :math:`b = atol + rtol \max|X|` of each other in every coordinate. With the
+    rows sorted by their first coordinate, such a pair ``k`` places apart has
+    every pair between it within ``b`` in that coordinate too, so offsets
+    ``k = 1, 2, ...`` are compared (one vectorized difference each) until no
+    pair ``k`` apart is within ``b`` in the first coordinate: a few offsets for
+    scattered points, one per point of a grid line on a grid.
+    """
+    bound = atol + rtol * float(X.abs().max())
+    S = X[X[:, 0].argsort()]  # n x d, sorted by the first coordinate
+    for k in range(1, S.shape[-2]):
+        window = (S[k:, 0] - S[:-k, 0]) <= bound  # n - k
+        if not bool(window.any()):
+            return False
+        close = (S[k:] - S[:-k]).abs().amax(-1) <= bound  # n - k
+        if bool((close & window).any()):
+            return True
+    return False
+
+
 def consolidate(
     datapoints: Tensor, comparisons: Tensor, weights: Tensor, rtol: float, atol: float
 ) -> Consolidated | None:
@@ -53,6 +77,8 @@ def consolidate(
     """
     if datapoints.dim() != 2 or datapoints.shape[-2] < 2:
         return None
+    if not _any_close(datapoints, rtol, atol):
+        return None  # the usual case, decided without BoTorch's per-pair Python loop
     X, comps, indices = consolidate_duplicates(datapoints, comparisons, rtol=rtol, atol=atol)
     if X.shape[-2] == datapoints.shape[-2]:
         return None

@@ -72,7 +72,7 @@ def _to(module: Any, like: Tensor) -> Any:
     return module
 
 
-def _frozen_zero_mean() -> ConstantMean:
+def _build_frozen_zero_mean() -> ConstantMean:
     """``PairwiseGP``'s frozen constant mean 0, its constant a buffer, not a parameter.
 
     The state-dict key (``mean_module.raw_constant``) is ``PairwiseGP``'s, and
@@ -82,6 +82,28 @@ def _frozen_zero_mean() -> ConstantMean:
     raw = mean._parameters.pop("raw_constant")
     assert raw is not None
     mean.register_buffer("raw_constant", raw.detach().clone())
+    return mean
+
+
+_ZERO_MEAN = _build_frozen_zero_mean()
+
+
+def _frozen_zero_mean() -> ConstantMean:
+    """A new frozen zero mean: a clone of one template with its own containers.
+
+    Building a GPyTorch ``ConstantMean`` costs about as much as the rest of a
+    model's construction, and loops build a model every iteration; the clone
+    copies the template's dictionaries and sets (parameters, buffers, hooks,
+    priors) and gets its own zero, so no state is shared.
+    """
+    mean = ConstantMean.__new__(ConstantMean)
+    mean.__dict__.update(
+        {
+            k: v.copy() if isinstance(v, dict | set) else v
+            for k, v in _ZERO_MEAN.__dict__.items()
+        }
+    )
+    mean._buffers["raw_constant"] = torch.zeros(())
     return mean
 
 
