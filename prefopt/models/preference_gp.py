@@ -88,7 +88,7 @@ def _build_frozen_zero_mean() -> ConstantMean:
 _ZERO_MEAN = _build_frozen_zero_mean()
 
 
-def _frozen_zero_mean() -> ConstantMean:
+def _frozen_zero_mean(like: Tensor | None = None) -> ConstantMean:
     """A new frozen zero mean: a clone of one template with its own containers.
 
     Building a GPyTorch ``ConstantMean`` costs about as much as the rest of a
@@ -103,7 +103,8 @@ def _frozen_zero_mean() -> ConstantMean:
             for k, v in _ZERO_MEAN.__dict__.items()
         }
     )
-    mean._buffers["raw_constant"] = torch.zeros(())
+    dtype, device = (torch.float64, None) if like is None else (like.dtype, like.device)
+    mean._buffers["raw_constant"] = torch.zeros((), dtype=dtype, device=device)
     return mean
 
 
@@ -279,14 +280,13 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         )
         like = self._datapoints
         self.likelihood = as_comparison_likelihood(likelihood)
-        self.mean_module = _frozen_zero_mean()
+        self.mean_module = _frozen_zero_mean(like)  # in the data's dtype and device
         if covar_module is None:
             d = None if like is None else like.shape[-1]
             covar_module = default_covar_module(d, self.batch_shape)
         self.covar_module = covar_module
         if like is not None:
             self.likelihood = _to(self.likelihood, like)
-            self.mean_module = _to(self.mean_module, like)
             self.covar_module = _to(self.covar_module, like)
         if input_transform is not None:
             self.input_transform = input_transform
