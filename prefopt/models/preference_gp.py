@@ -217,7 +217,9 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             xtol: Tolerance of the mode (``PairwiseGP``'s ``fsolve`` tolerance): if
                 given it replaces ``newton_tol``.
             consolidate_rtol: Relative tolerance under which two datapoints are one
-                (:mod:`prefopt.models.consolidation`, as ``PairwiseGP``).
+                (:mod:`prefopt.models.consolidation`, as ``PairwiseGP``; as there,
+                batched data is not consolidated, nor data given with candidate-set
+                caches, whose rows index the datapoints as given).
             consolidate_atol: Absolute tolerance of the same.
             maxfev: Iteration limit of the mode (``PairwiseGP``'s ``fsolve`` limit):
                 if given it replaces ``max_newton_iter``.
