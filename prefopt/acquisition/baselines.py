@@ -2,10 +2,10 @@ r"""Baseline query strategies: uniformly random pairs, EUBO on all pairs, qEUBO 
 
 - :class:`RandomQuery`: two distinct candidates uniformly at random (or two
   uniform points of a box).
-- :class:`DiscreteEUBO`: BoTorch's ``AnalyticExpectedUtilityOfBestOption``
-  [Lin2022bope]_ evaluated on every pair of a discrete candidate set, in chunks,
-  from one joint posterior over the candidates (so each pair costs a lookup, not
-  a model call).
+- :class:`DiscreteEUBO`: the value of BoTorch's ``AnalyticExpectedUtilityOfBestOption``
+  [Lin2022bope]_ on every pair of a discrete candidate set, in chunks, in closed
+  form from one joint posterior over the candidates (so each pair costs a
+  lookup, not a model call).
 - :class:`ContinuousQEUBO`: ``qExpectedUtilityOfBestOption`` [Astudillo2023qeubo]_
   maximized with ``optimize_acqf`` over a box.
 
@@ -19,18 +19,14 @@ r"""Baseline query strategies: uniformly random pairs, EUBO on all pairs, qEUBO 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
-from botorch.acquisition.preference import (
-    AnalyticExpectedUtilityOfBestOption,
-    qExpectedUtilityOfBestOption,
-)
+from botorch.acquisition.preference import SIGMA_JITTER, qExpectedUtilityOfBestOption
 from botorch.models.model import Model
 from botorch.optim import optimize_acqf
-from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.sampling.normal import SobolQMCNormalSampler
-from gpytorch.distributions import MultivariateNormal
 from torch import Tensor
 
 from prefopt import random as prandom
@@ -40,10 +36,19 @@ from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
 
-__all__ = ["ContinuousQEUBO", "DiscreteEUBO", "RandomQuery"]
+__all__ = ["ContinuousQEUBO", "DiscreteEUBO", "RandomQuery", "pair_query"]
 
 
-def _pair_query(points: Tensor, idx: Tensor | None) -> Query:
+def pair_query(points: Tensor, idx: Tensor | None) -> Query:
+    """A query executing two actions (`batch x 2 x d`) and asking which is better.
+
+    Args:
+        points: `batch x 2 x d` the pair.
+        idx: `batch x 2` their candidate rows, or None (box points).
+
+    Returns:
+        The :class:`Query` (the pair is not asked where both actions are equal).
+    """
     batch = points.shape[:-2]
     pairs = torch.tensor([[0, 1]]).expand(*batch, 1, 2)
     mask = (points[..., 0, :] != points[..., 1, :]).any(-1, keepdim=True)  # batch x 1
@@ -73,34 +78,36 @@ class RandomQuery(QueryStrategy):
         cand = candidates.expand(*batch, *candidates.shape[-2:])
         d = cand.shape[-1]
         points = cand.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, d))  # batch x 2 x d
-        return _pair_query(points, idx)
+        return pair_query(points, idx)
 
 
-class _LookupModel(Model):
-    """A joint Gaussian over N discrete items, addressed by float indices `... x q x 1`."""
+def pair_eubo(mean: Tensor, cov: Tensor, pairs: Tensor) -> Tensor:
+    r"""Analytic EUBO :math:`E[\max(f_i, f_j)]` of pairs under a joint Gaussian.
 
-    def __init__(self, mean: Tensor, cov: Tensor) -> None:
-        super().__init__()
-        self._mean, self._cov = mean, cov  # batch x N, batch x N x N
-        self.datapoints = mean.new_zeros(1, 1)  # for EUBO's dtype lookup
+    With :math:`\delta = \mu_i - \mu_j` and :math:`s^2 = \Sigma_{ii} + \Sigma_{jj}
+    - 2 \Sigma_{ij}` (clamped below at BoTorch's ``SIGMA_JITTER``, as BoTorch's
+    ``AnalyticExpectedUtilityOfBestOption`` does),
+    :math:`E[\max] = \mu_j + s\,(\varphi(u) + u\,\Phi(u))`, :math:`u = \delta / s`:
+    the same value as BoTorch's acquisition function, read from one joint
+    posterior instead of one model call per pair.
 
-    @property
-    def num_outputs(self) -> int:
-        return 1
+    Args:
+        mean: `batch x N` posterior means; cov: `batch x N x N` covariance.
+        pairs: `P x 2` long candidate indices.
 
-    @property
-    def batch_shape(self) -> torch.Size:
-        return self._mean.shape[:-1]
-
-    def posterior(self, X: Tensor, *args: Any, **kwargs: Any) -> GPyTorchPosterior:
-        idx = X.squeeze(-1).long()  # t x batch x q
-        mean = self._mean.unsqueeze(0).expand(idx.shape[0], *self._mean.shape).gather(-1, idx)
-        cov = self._cov.unsqueeze(0).expand(idx.shape[0], *self._cov.shape)
-        q = idx.shape[-1]
-        N = cov.shape[-1]
-        rows = cov.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, N))  # t x batch x q x N
-        sub = rows.gather(-1, idx.unsqueeze(-2).expand(*idx.shape[:-1], q, q))
-        return GPyTorchPosterior(MultivariateNormal(mean, sub))
+    Returns:
+        `P x batch` values.
+    """
+    i, j = pairs[:, 0], pairs[:, 1]
+    mi, mj = mean[..., i], mean[..., j]  # batch x P
+    diag = cov.diagonal(dim1=-2, dim2=-1)  # batch x N
+    cij = cov[..., i, j]  # batch x P
+    var = diag[..., i] + diag[..., j] - 2 * cij
+    sigma = var.clamp_min(SIGMA_JITTER).sqrt()
+    u = (mi - mj) / sigma
+    pdf = torch.exp(-0.5 * u * u) / math.sqrt(2 * math.pi)
+    val = mj + sigma * (pdf + u * torch.special.ndtr(u))
+    return val.movedim(-1, 0)
 
 
 class DiscreteEUBO(QueryStrategy):
@@ -123,8 +130,16 @@ class DiscreteEUBO(QueryStrategy):
         buffer: Tensor | None = None,
         buffer_mask: Tensor | None = None,
         generator: GeneratorLike = None,
+        candidate_mask: Tensor | None = None,
     ) -> Query:
-        """The pair of candidates with the largest EUBO (ties: the first)."""
+        """The pair of candidates with the largest EUBO (ties: the first).
+
+        Args:
+            candidates: `N x d` or `batch x N x d`.
+            buffer, buffer_mask, generator: Unused (EUBO is deterministic).
+            candidate_mask: `batch x N` bool, False for padding candidates, which
+                are never chosen.
+        """
         candidates = check_candidates(candidates, self.model)
         N = candidates.shape[-2]
         if N < 2:
@@ -133,17 +148,16 @@ class DiscreteEUBO(QueryStrategy):
             post: Any = self.model.posterior(candidates)
             mean = post.mean.squeeze(-1)  # batch x N
             cov = post.covariance_matrix  # batch x N x N
-            lookup = _LookupModel(mean, cov)
-            acqf = AnalyticExpectedUtilityOfBestOption(pref_model=lookup)
             pairs = torch.combinations(torch.arange(N), 2)  # P x 2
             batch = mean.shape[:-1]
             best_val = torch.full(batch, -float("inf"), dtype=mean.dtype)
             best_idx = torch.zeros(*batch, 2, dtype=torch.long)
             for start in range(0, pairs.shape[0], self.chunk_size):
                 chunk = pairs[start : start + self.chunk_size]  # c x 2
-                Xc = chunk.to(mean).view(-1, *([1] * len(batch)), 2, 1)
-                Xc = Xc.expand(-1, *batch, 2, 1)  # c x batch x 2 x 1
-                vals = acqf(Xc)  # c x batch
+                vals = pair_eubo(mean, cov, chunk)  # c x batch
+                if candidate_mask is not None:
+                    ok = candidate_mask[..., chunk[:, 0]] & candidate_mask[..., chunk[:, 1]]
+                    vals = vals.masked_fill(~ok.movedim(-1, 0), -float("inf"))  # c x batch
                 v, i = vals.max(0)
                 better = v > best_val
                 best_val = torch.where(better, v, best_val)
@@ -151,7 +165,7 @@ class DiscreteEUBO(QueryStrategy):
         cand = candidates.expand(*best_idx.shape[:-1], *candidates.shape[-2:])
         d = cand.shape[-1]
         points = cand.gather(-2, best_idx.unsqueeze(-1).expand(*best_idx.shape, d))
-        return _pair_query(points, best_idx)
+        return pair_query(points, best_idx)
 
 
 class ContinuousQEUBO(QueryStrategy):
@@ -206,4 +220,4 @@ class ContinuousQEUBO(QueryStrategy):
                 raw_samples=self.raw_samples,
                 options={"seed": seed + 1},
             )
-        return _pair_query(points.detach(), None)
+        return pair_query(points.detach(), None)

@@ -16,6 +16,17 @@ Two action domains:
 - :class:`BoxDomain`: a box explored by LineCoSpar; the datapoints are each run's
   registry of distinct visited actions, keyed by their coordinates.
 
+Any query strategy runs in either domain through one protocol
+(:mod:`prefopt.acquisition.protocol`): each iteration the strategy receives a
+:class:`~prefopt.acquisition.protocol.QueryContext` (the batched model, the grid
+or the box with each run's visited actions, the buffer of recent actions, one
+generator per run) and returns a :class:`~prefopt.acquisition.Query` (the
+actions to execute and the pairs to ask about). The default is CoSpar on a grid
+and LineCoSpar in a box; ``strategy=`` takes a name of
+:mod:`prefopt.acquisition.strategies` or any
+:class:`~prefopt.acquisition.protocol.Strategy`. Strategies that cannot batch
+(``batched = False``) are called run by run with unbatched models.
+
 The result is a :class:`History` of tensors; :func:`history_frame` turns it into
 the tidy table of :mod:`prefopt.experiments.results`.
 """
@@ -30,14 +41,16 @@ import pandas as pd
 import torch
 from torch import Tensor
 
-from prefopt.acquisition import CoSpar, LineCoSpar, Query
+from prefopt.acquisition import CoSpar, Query
+from prefopt.acquisition.protocol import QueryContext, Strategy, stack_queries
+from prefopt.acquisition.strategies import LineCoSparStrategy, make_strategy
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.experiments.reference_numerics import apply_reference_numerics
 from prefopt.models import PreferenceGP
+from prefopt.models.candidates import CandidateCache, CandidatePrior
 from prefopt.models.laplace import LaplaceState
 from prefopt.models.presets import GPPreset
-from prefopt.models.sampling import CandidatePrior
 from prefopt.random import GeneratorLike, RunGenerators, make_run_generators
 
 __all__ = ["BoxDomain", "GridDomain", "History", "history_frame", "run_preference_loop"]
@@ -59,6 +72,8 @@ class History:
         num_preferences: Answered preferences so far (after the trial's iteration).
         num_suggestions: Coactive suggestions so far.
         model: The final batched model.
+        extra: Optional `R x T` records (``collapsed`` under reference numerics).
+        strategy: Name of the query strategy.
     """
 
     points: Tensor
@@ -70,10 +85,15 @@ class History:
     num_suggestions: Tensor
     model: PreferenceGP | None = None
     extra: dict[str, Tensor] = field(default_factory=dict)
+    strategy: str | None = None
 
 
 def history_frame(history: History, *, variant: str | None = None) -> pd.DataFrame:
-    """Tidy results: one row per run x trial (``trial`` is 1-based)."""
+    """Tidy results: one row per run x trial (``trial`` is 1-based).
+
+    Columns ``variant`` (if given) and ``strategy`` (if the history names one)
+    come first.
+    """
     R, T = history.values.shape
     frame = pd.DataFrame(
         {
@@ -89,6 +109,8 @@ def history_frame(history: History, *, variant: str | None = None) -> pd.DataFra
     )
     for j in range(history.points.shape[-1]):
         frame[f"x{j}"] = history.points[..., j].reshape(-1).numpy()
+    if history.strategy is not None:
+        frame.insert(0, "strategy", history.strategy)
     if variant is not None:
         frame.insert(0, "variant", variant)
     return frame
@@ -225,8 +247,9 @@ def run_preference_loop(
     generator: torch.Generator | RunGenerators | Sequence[torch.Generator] | None = None,
     progress: Callable[[int, int], None] | None = None,
     reference_numerics: bool = False,
+    strategy: Strategy | str | None = None,
 ) -> History:
-    r"""Run ``R`` simulated studies of CoSpar (grid) or LineCoSpar (box) in lockstep.
+    r"""Run ``R`` simulated studies of one query strategy in lockstep.
 
     Args:
         domain: A :class:`GridDomain` or :class:`BoxDomain`.
@@ -234,8 +257,10 @@ def run_preference_loop(
         user: A ``SimulatedUser``-like object with ``compare_values(values: R x k,
             pairs: R x p x 2, generator=...)`` returning ``comparisons`` and
             ``weights``.
-        num_trials: ``T`` executed actions per run (``ceil(T / n)`` iterations).
-        num_samples: ``n``; buffer_size: ``b``.
+        num_trials: ``T`` executed actions per run (``ceil(T / k)`` iterations of
+            ``k`` new actions each).
+        num_samples: ``n``; buffer_size: ``b`` of CoSpar and LineCoSpar (the
+            default strategies, and those named ``"cospar"``/``"linecospar"``).
         runs: ``R`` for a :class:`BoxDomain` (a grid takes it from ``values``).
         generator: One generator per run (a sequence or :class:`RunGenerators`), or
             one generator from which per-run seeds are drawn. Run ``r`` of a batch
@@ -245,23 +270,73 @@ def run_preference_loop(
             failure (grid only; :mod:`prefopt.experiments.reference_numerics`):
             runs whose data make its L-BFGS-B stop at ``f = 0`` use the Laplace
             state there. ``History.extra["collapsed"]`` records them.
+        strategy: The query strategy: None (CoSpar on a grid, LineCoSpar with the
+            box's options in a box, with ``n, b``), a name of
+            :data:`~prefopt.acquisition.strategies.STRATEGY_NAMES`, or a
+            :class:`~prefopt.acquisition.protocol.Strategy`.
 
     Returns:
         The :class:`History`.
+
+    Raises:
+        InputDataError: On bad counts, an unknown strategy name, or a query that
+            breaks the protocol (wrong shapes, no candidate rows on a grid).
+        UnsupportedError: If the strategy does not run on the domain.
     """
     if num_trials < 1:
         raise InputDataError(f"num_trials must be >= 1, got {num_trials}")
-    CoSpar.check_schedule(num_samples, buffer_size)
+    kind = "grid" if isinstance(domain, GridDomain) else "box"
+    chosen = _choose_strategy(strategy, domain, num_samples, buffer_size)
+    chosen.check_domain(kind)
     if isinstance(domain, GridDomain):
-        loop: _LoopBase = _GridLoop(domain, preset, user, num_samples, buffer_size)
+        loop: _LoopBase = _GridLoop(domain, preset, user, chosen)
         loop.reference_numerics = reference_numerics
     else:
         if reference_numerics:
             raise UnsupportedError("reference_numerics reproduces the CoSpar grid code only")
         if runs is None or runs < 1:
             raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
-        loop = _BoxLoop(domain, preset, user, num_samples, buffer_size, runs)
+        loop = _BoxLoop(domain, preset, user, chosen, runs)
     return loop.run(num_trials, make_run_generators(loop.R, generator), progress)
+
+
+def _choose_strategy(
+    strategy: Strategy | str | None,
+    domain: GridDomain | BoxDomain,
+    num_samples: int,
+    buffer_size: int,
+) -> Strategy:
+    """The strategy instance for ``run_preference_loop``'s ``strategy`` argument."""
+    box = isinstance(domain, BoxDomain)
+    if strategy is None:
+        strategy = "linecospar" if box else "cospar"
+    if isinstance(strategy, str):
+        if strategy in ("cospar", "linecospar"):
+            CoSpar.check_schedule(num_samples, buffer_size)
+        if box and strategy == "linecospar":
+            assert isinstance(domain, BoxDomain)
+            return LineCoSparStrategy(
+                num_samples,
+                buffer_size,
+                coordinate_aligned=domain.coordinate_aligned,
+                max_redraws=domain.max_redraws,
+            )
+        return make_strategy(
+            strategy,
+            "box" if box else "grid",
+            num_samples=num_samples,
+            buffer_size=buffer_size,
+        )
+    if not isinstance(strategy, Strategy):
+        raise InputDataError(
+            f"strategy must be None, a name or a Strategy, got {type(strategy).__name__}"
+        )
+    k, b = getattr(strategy, "num_new", None), getattr(strategy, "buffer_size", None)
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise InputDataError(f"strategy.num_new must be an int >= 1, got {k!r}")
+    if isinstance(b, bool) or not isinstance(b, int) or b < 0:
+        raise InputDataError(f"strategy.buffer_size must be an int >= 0, got {b!r}")
+    return strategy
 
 
 class _LoopBase:
@@ -272,8 +347,9 @@ class _LoopBase:
     reference_numerics: bool = False
     collapsed: Tensor
 
-    def __init__(self, preset: GPPreset, user: object, n: int, b: int) -> None:
-        self.preset, self.user, self.n, self.b = preset, user, n, b
+    def __init__(self, preset: GPPreset, user: object, strategy: Strategy) -> None:
+        self.preset, self.user, self.strategy = preset, user, strategy
+        self.n, self.b = strategy.num_new, strategy.buffer_size
         self.likelihood = preset.likelihood()
         self.warm_state: LaplaceState | None = None  # the last model's mode (see warm)
 
@@ -321,18 +397,69 @@ class _LoopBase:
         out = {k: torch.cat(v, dim=1)[:, :T] for k, v in rec.items()}
         extra = {"collapsed": out["collapsed"]} if self.reference_numerics else {}
         return History(
-            out["x"], out["v"], out["vn"], out["iv"], out["ivn"], out["np"], out["ns"], model, extra
+            out["x"],
+            out["v"],
+            out["vn"],
+            out["iv"],
+            out["ivn"],
+            out["np"],
+            out["ns"],
+            model,
+            extra,
+            strategy=getattr(self.strategy, "name", type(self.strategy).__name__),
         )
+
+    def propose(self, context: QueryContext) -> Query:
+        """The strategy's query, run by run for strategies that cannot batch; validated."""
+        if self.strategy.batched:
+            query = self.strategy.propose(context)
+        else:
+            query = stack_queries(
+                [
+                    self.strategy.propose(context.run(r, self.run_model(context.model, r)))
+                    for r in range(self.R)
+                ]
+            )
+        d = context.candidates.shape[-1]
+        name = getattr(self.strategy, "name", type(self.strategy).__name__)
+        if query.points.shape != (self.R, self.n, d):
+            raise InputDataError(
+                f"strategy {name!r} must return `R x k x d` = {(self.R, self.n, d)} points "
+                f"(k = its num_new), got {tuple(query.points.shape)}"
+            )
+        items = query.items.shape[-2]
+        p = query.pairs
+        if p.shape[:1] != (self.R,) or p.shape[-1] != 2 or query.pair_mask.shape != p.shape[:-1]:
+            raise InputDataError(
+                f"strategy {name!r} must return `R x p x 2` pairs and an `R x p` mask, got "
+                f"{tuple(p.shape)} and {tuple(query.pair_mask.shape)}"
+            )
+        if p.numel() and (int(p.min()) < 0 or int(p.max()) >= items):
+            raise InputDataError(f"strategy {name!r} returned pairs outside its {items} items")
+        return query
+
+    def run_model(self, model: PreferenceGP, r: int) -> PreferenceGP:
+        """Run ``r``'s model alone (unbatched, same hyperparameters and data)."""
+        return PreferenceGP(
+            model.datapoints[r],
+            model.comparisons[r],
+            weights=model.weights[r],
+            kinds=model.kinds[r],
+            covar_module=self.kernel,
+            likelihood=self.likelihood,
+            nugget=self.preset.nugget,
+            newton_tol=1e-6,
+        ).eval()
 
     def asked_pairs(self, query: Query, num_buffer: int) -> tuple[Tensor, Tensor]:
         """The query's pairs (`R x p x 2`) and mask (`R x p`) over ``[new..., buffered...]``.
 
-        The strategy pads a buffer of ``b' < b`` actions (the first iterations) on
-        the left to ``b`` masked slots; the loop's items have no padding, so the
+        A strategy may pad a buffer of ``b' < b`` actions (the first iterations) on
+        the left to ``b`` masked slots (as CoSpar does); the loop's items have no padding, so the
         pairs that involve a padding slot are dropped and the later buffer slots
         renumbered (the same for every run, which all have ``b'`` buffered actions).
         """
-        pad = self.b - num_buffer
+        pad = query.items.shape[-2] - query.num_new - num_buffer
         if pad <= 0:
             return query.pairs, query.pair_mask
         pattern = query.pairs.reshape(-1, *query.pairs.shape[-2:])[0]  # p x 2, shared
@@ -366,9 +493,12 @@ class _LoopBase:
             likelihood=self.likelihood,
             nugget=self.preset.nugget,
             warm_start=warm,
-            warm_state=self.warm_state if warm is not None else None,
             newton_tol=1e-6,
         )
+
+    def cache(self, warm: Tensor | None) -> CandidateCache:
+        """What the next model reuses: the previous mode (with a warm start)."""
+        return CandidateCache(warm_state=self.warm_state if warm is not None else None)
 
     # domain-specific
     def shared_K(self) -> Tensor | None:
@@ -394,8 +524,10 @@ class _LoopBase:
 
 
 class _GridLoop(_LoopBase):
-    def __init__(self, domain: GridDomain, preset: GPPreset, user: object, n: int, b: int) -> None:
-        super().__init__(preset, user, n, b)
+    def __init__(
+        self, domain: GridDomain, preset: GPPreset, user: object, strategy: Strategy
+    ) -> None:
+        super().__init__(preset, user, strategy)
         self.domain = domain
         self.R, self.N = domain.values.shape
         d = domain.points.shape[-1]
@@ -409,6 +541,7 @@ class _GridLoop(_LoopBase):
         )
         self.prior = CandidatePrior.compute(probe, domain.points)
         self.index = torch.arange(self.N)
+        self.current = CandidateCache(prior=self.prior)
         lo = domain.values.amin(-1, keepdim=True)
         hi = domain.values.amax(-1, keepdim=True)
         self.lo, self.span = lo, (hi - lo).clamp_min(1e-300)
@@ -418,14 +551,15 @@ class _GridLoop(_LoopBase):
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         X = self.domain.points.expand(self.R, *self.domain.points.shape)
+        self.current = CandidateCache(
+            prior=self.prior,
+            index=self.index.expand(self.R, self.N),
+            gram=self.data.gram,
+            rows=self.data.rows,
+            warm_state=self.cache(warm).warm_state,
+        )
         model = PreferenceGP(
-            X,
-            self.data.comps,
-            **self.model_options(warm),
-            candidate_prior=self.prior,
-            candidate_index=self.index.expand(self.R, self.N),
-            prior_gram=self.data.gram,
-            candidate_rows=self.data.rows,
+            X, self.data.comps, **self.model_options(warm), candidates=self.current
         ).eval()
         if self.reference_numerics:
             self.collapsed = apply_reference_numerics(model, self.N)
@@ -433,15 +567,22 @@ class _GridLoop(_LoopBase):
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.domain.points[self.buffer_indices()]  # R x b' x d
-        strategy = CoSpar(model, self.n, self.b, prior=self.prior)
-        query = strategy(self.domain.points, buffer=buf, generator=generator)
+        context = QueryContext(
+            model, self.domain.points, None, None, None, False, buf, generator, self.current
+        )
+        query = self.propose(context)
+        if query.candidate_indices is None:
+            raise InputDataError(
+                "on a grid a strategy must return the candidate rows it chose "
+                "(Query.candidate_indices), got None"
+            )
         mean = model.candidate_mean()  # R x N
         inc = mean.argmax(-1, keepdim=True)  # R x 1
         inc_v = self.domain.values.gather(-1, inc).squeeze(-1)
         return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
 
     def executed_indices(self, query: Query) -> Tensor:
-        assert query.candidate_indices is not None  # CoSpar picks grid rows
+        assert query.candidate_indices is not None  # checked in ask
         return query.candidate_indices
 
     def values(self, idx: Tensor) -> Tensor:
@@ -459,9 +600,9 @@ class _GridLoop(_LoopBase):
 
 class _BoxLoop(_LoopBase):
     def __init__(
-        self, domain: BoxDomain, preset: GPPreset, user: object, n: int, b: int, R: int
+        self, domain: BoxDomain, preset: GPPreset, user: object, strategy: Strategy, R: int
     ) -> None:
-        super().__init__(preset, user, n, b)
+        super().__init__(preset, user, strategy)
         self.domain, self.R = domain, R
         d = domain.bounds.shape[-1]
         self.kernel = preset.covar_module(d)
@@ -474,26 +615,35 @@ class _BoxLoop(_LoopBase):
         return (self.data.version, self.registry.shape[-2], int(self.count.sum()))
 
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
-        return PreferenceGP(self.registry, self.data.comps, **self.model_options(warm)).eval()
+        return PreferenceGP(
+            self.registry, self.data.comps, **self.model_options(warm), candidates=self.cache(warm)
+        ).eval()
 
     def ask(self, model: PreferenceGP, generator: GeneratorLike) -> tuple:
         buf = self.registry.gather(
             1, self.buffer_indices().unsqueeze(-1).expand(-1, -1, self.registry.shape[-1])
         )
-        strategy = LineCoSpar(
-            model,
-            self.domain.bounds,
-            self.domain.step,
-            self.n,
-            self.b,
-            coordinate_aligned=self.domain.coordinate_aligned,
-            snap=self.domain.snap,
-            max_redraws=self.domain.max_redraws,
+        dom = self.domain
+        context = QueryContext(
+            model, self.registry, self.valid, dom.bounds, dom.step, dom.snap, buf, generator
         )
-        query = strategy(self.registry, buffer=buf, visited_mask=self.valid, generator=generator)
-        assert query.incumbent is not None
-        inc_v = self.domain.utility(query.incumbent.unsqueeze(-2)).squeeze(-1)
+        query = self.propose(context)
+        incumbent = getattr(query, "incumbent", None)  # LineCoSpar's, drawn with its line
+        if incumbent is None:
+            incumbent = self.incumbent(model)
+        inc_v = self.domain.utility(incumbent.unsqueeze(-2)).squeeze(-1)
         return query, inc_v, self.normalize(inc_v.unsqueeze(-1)).squeeze(-1)
+
+    def incumbent(self, model: PreferenceGP) -> Tensor:
+        """Posterior-mean argmax over each run's visited actions (`R x d`; the box's center
+        before any action)."""
+        with torch.no_grad():
+            mean = model.posterior(self.registry).mean.squeeze(-1)  # R x V
+        mean = mean.masked_fill(~self.valid, float("-inf"))
+        best = mean.argmax(-1)  # R
+        x = self.registry[torch.arange(self.R), best]  # R x d
+        center = self.domain.bounds.mean(0).expand_as(x)
+        return torch.where(self.valid.any(-1, keepdim=True), x, center)
 
     def executed_indices(self, query: Query) -> Tensor:
         return self.register(query.points)

@@ -49,6 +49,7 @@ from prefopt.data import (
 )
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.models import laplace
+from prefopt.models.candidates import CandidateCache, CandidatePrior, locate
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
@@ -155,12 +156,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         input_transform: InputTransform | None = None,
         newton_tol: float = 1e-10,
         max_newton_iter: int = 100,
-        candidate_prior: Any = None,
-        candidate_index: Tensor | None = None,
         warm_start: Tensor | None = None,
-        warm_state: laplace.LaplaceState | None = None,
-        prior_gram: Tensor | None = None,
-        candidate_rows: Tensor | None = None,
+        candidates: CandidateCache | None = None,
     ) -> None:
         r"""Create the model.
 
@@ -181,27 +178,14 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             newton_tol: Tolerance of the Newton solver (see
                 :func:`~prefopt.models.laplace.find_mode`).
             max_newton_iter: Newton iteration limit.
-            candidate_prior: A :class:`~prefopt.models.sampling.CandidatePrior` of
-                this kernel on a fixed candidate set containing every datapoint
-                (e.g. CoSpar's grid); prior covariances are then read from it
-                instead of evaluating the kernel.
-            candidate_index: `batch_shape x n` indices of the datapoints in
-                ``candidate_prior.candidates`` (located by exact match if omitted).
             warm_start: `batch_shape x m` dual variable to start Newton from
                 (see :mod:`prefopt.models.laplace`).
-            warm_state: The Laplace state of a model of the leading comparisons of
-                these (e.g. the previous iteration's model of a loop that appends
-                answers) under the same hyperparameters; its factor, bordered with
-                the new rows, drives cheap chord steps from ``warm_start`` (see
-                :func:`~prefopt.models.laplace.find_mode`). Only the work differs.
-            prior_gram: `batch_shape x m x m` precomputed
-                :math:`\tilde A K \tilde A^\top` for exactly these comparisons, kinds
-                and (fixed) hyperparameters, e.g. updated incrementally by a loop;
-                used whenever gradients are off. Rows of weight 0 may be stale.
-            candidate_rows: `batch_shape x m x N` precomputed
-                :math:`\tilde A K(X, X_c)` on the attached candidate set for exactly
-                these comparisons and hyperparameters (e.g. kept up to date by a
-                loop), used for posterior means and samples on the candidates.
+            candidates: A :class:`~prefopt.models.candidates.CandidateCache` kept by
+                a loop: a prior factor on a fixed candidate set containing every
+                datapoint (prior covariances are then read from it instead of
+                evaluating the kernel), the datapoints' rows in it, a precomputed
+                Gram matrix and candidate rows for exactly these comparisons, and
+                the previous model's Laplace state. Only the work differs.
         """
         super().__init__()
         datapoints = validate_points(datapoints)
@@ -233,8 +217,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             _cache_key=None,
             _state=None,
             _warm_beta=warm_start,
-            _warm_state=warm_state,
-            _prior_gram=prior_gram,
+            _warm_state=None if candidates is None else candidates.warm_state,
+            _prior_gram=None if candidates is None else candidates.gram,
             _candidate_prior=None,
             _candidate_index=None,
             _rows_cache=None,
@@ -250,18 +234,30 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             input_transform(self._datapoints)  # learn coefficients (e.g. Normalize bounds)
             input_transform.eval()
             self.input_transform = input_transform
-        if candidate_prior is not None:
-            self._attach(candidate_prior, candidate_index)
+        cache = candidates or CandidateCache()
+        candidate_rows = cache.rows
+        if cache.prior is not None:
+            self._attach(cache.prior, cache.index)
         if candidate_rows is not None:
             expected = (*self.batch_shape, m, -1)
             if self._candidate_prior is None or candidate_rows.shape[:-1] != expected[:-1]:
                 raise InputDataError(
-                    "candidate_rows needs a candidate_prior and shape `batch_shape x m x N` "
-                    f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
-                )
+                "candidate rows need a candidate prior and shape `batch_shape x m x N` "
+                f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
+            )
             self._rows_cache = candidate_rows
-        if prior_gram is not None or candidate_rows is not None or candidate_prior is not None:
+        if cache.gram is not None or candidate_rows is not None or cache.prior is not None:
             self._fixed_key = self._key()  # the values those were given for
+
+    @property
+    def candidate_prior(self) -> CandidatePrior | None:
+        """The attached :class:`~prefopt.models.candidates.CandidatePrior` (None if none)."""
+        return self._candidate_prior
+
+    @property
+    def candidate_index(self) -> Tensor | None:
+        """`batch_shape x n` rows of the datapoints in the attached candidate set."""
+        return self._candidate_index
 
     def attach_candidate_prior(self, prior: Any, index: Tensor | None = None) -> None:
         """Read prior covariances from ``prior`` (a ``CandidatePrior``) from now on.
@@ -274,8 +270,6 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         self._fixed_key = self._key()
 
     def _attach(self, prior: Any, index: Tensor | None) -> None:
-        from prefopt.models.sampling import locate
-
         if not prior.matches_hyperparameters(self):
             raise InputDataError("candidate_prior was computed for other hyperparameters")
         if index is None:

@@ -11,11 +11,11 @@ the Laplace posterior is the exact posterior of the Gaussian pseudo-observations
     \qquad \xi \sim N(0, I_m),
 
 with :math:`C = \tilde A K(X, X_*)`. The prior draw needs a factor of
-:math:`K(X_*, X_*)`, which :class:`CandidatePrior` computes once and reuses while
-the candidates and hyperparameters stay fixed (CoSpar's grid): an iteration then
-costs one ``N x N`` by ``N x s`` product and ``m x m`` triangular solves instead
-of an ``N x N`` Cholesky. When some datapoints are not candidates, they are
-appended to the prior draw.
+:math:`K(X_*, X_*)`, which :class:`~prefopt.models.candidates.CandidatePrior`
+computes once and reuses while the candidates and hyperparameters stay fixed
+(CoSpar's grid): an iteration then costs one ``N x N`` by ``N x s`` product and
+``m x m`` triangular solves instead of an ``N x N`` Cholesky. When some
+datapoints are not candidates, they are appended to the prior draw.
 
 For any other BoTorch model, :func:`joint_samples` draws
 ``posterior.rsample_from_base_samples`` with base samples from the caller's
@@ -27,85 +27,23 @@ generator (for the linear models these are weight draws).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from botorch.models.model import Model
 from torch import Tensor
 
-from prefopt.data import equal_points
 from prefopt.exceptions import InputDataError
 from prefopt.models import laplace
+from prefopt.models.candidates import CandidatePrior, locate, psd_cholesky, transformed
 from prefopt.models.preference_gp import PreferenceGP
 from prefopt.random import GeneratorLike, randn, randn_where
 
 __all__ = ["CandidatePrior", "joint_samples", "locate"]
 
 
-@dataclass
-class CandidatePrior:
-    r"""A cached prior factor on a fixed candidate set.
-
-    Attributes:
-        candidates: `N x d` (untransformed) candidate points.
-        covariance: `batch x N x N` prior covariance of the model's kernel there.
-        root: `batch x N x N` lower Cholesky factor of ``covariance``.
-        key: The model hyperparameter key the factor was computed for.
-    """
-
-    candidates: Tensor
-    covariance: Tensor
-    root: Tensor
-    key: tuple
-
-    @classmethod
-    def compute(cls, model: PreferenceGP, candidates: Tensor) -> CandidatePrior:
-        """Factor the prior of ``model`` on ``candidates`` (`N x d`)."""
-        with torch.no_grad():
-            Xc = model._transform(candidates)
-            K = model.prior_covariance(Xc, Xc)  # batch x N x N
-            root = _psd_cholesky(K)
-        return cls(candidates, K, root, _hyper_key(model))
-
-    def matches(self, model: PreferenceGP, candidates: Tensor) -> bool:
-        """Whether this factor is valid for ``model`` on ``candidates``."""
-        return (
-            self.candidates.shape == candidates.shape
-            and (self.candidates is candidates or torch.equal(self.candidates, candidates))
-            and self.matches_hyperparameters(model)
-        )
-
-    def matches_hyperparameters(self, model: PreferenceGP) -> bool:
-        """Whether this factor was computed with ``model``'s kernel values."""
-        return self.key == _hyper_key(model)
-
-
-def _hyper_key(model: PreferenceGP) -> tuple:
-    values = [p.detach().cpu() for p in model.covar_module.parameters()]
-    tf = getattr(model, "input_transform", None)
-    if tf is not None:
-        values += [b.detach().cpu() for b in tf.buffers()]
-    return tuple(tuple(v.reshape(-1).tolist()) for v in values) + (model.nugget,)
-
-
-def _psd_cholesky(K: Tensor) -> Tensor:
-    L, info = torch.linalg.cholesky_ex(K)
-    jitter = 1e-12 * K.diagonal(dim1=-2, dim2=-1).mean().clamp_min(1e-300).item()
-    eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
-    while bool((info > 0).any()):
-        if jitter > 1e-3 * K.diagonal(dim1=-2, dim2=-1).abs().max().item():
-            raise InputDataError("prior covariance on the candidates is not positive definite")
-        L, info = torch.linalg.cholesky_ex(K + jitter * eye)
-        jitter *= 10.0
-    return L
-
-
-def locate(datapoints: Tensor, candidates: Tensor) -> Tensor:
-    """Index of each datapoint in ``candidates`` (-1 if absent): `batch x n`."""
-    eq = equal_points(datapoints, candidates)  # batch x n x N
-    found = eq.any(-1)
-    idx = eq.to(torch.int8).argmax(-1)
-    return torch.where(found, idx, torch.full_like(idx, -1))
+def _observations(model: PreferenceGP) -> laplace.PairObservations:
+    """The model's comparisons as index pairs with their likelihood scales."""
+    scale = model.likelihood.scale(model.kinds).to(model.datapoints)
+    return laplace.PairObservations(model.comparisons, scale)
 
 
 def joint_samples(
@@ -176,19 +114,19 @@ def _pathwise(
     batch = model.batch_shape
     with torch.no_grad():
         state = model.laplace_state()
-        obs = model._observations()
+        obs = _observations(model)
         X = model.datapoints  # batch x n x d
         K_all: Tensor | None = None
         idx: Tensor | None
         if candidates.dim() == 2:
-            attached = model._candidate_prior
+            attached = model.candidate_prior
             if prior is None and attached is not None and attached.candidates is candidates:
                 prior = attached
             if prior is None or not prior.matches(model, candidates):
                 prior = CandidatePrior.compute(model, candidates)
             cand_all, root, K_all = candidates, prior.root, prior.covariance
-            if prior is attached and model._candidate_index is not None:
-                idx = model._candidate_index
+            if prior is attached and model.candidate_index is not None:
+                idx = model.candidate_index
             else:
                 idx = locate(X, candidates)  # batch x n
         else:  # batched candidates: factor their prior now
@@ -199,9 +137,9 @@ def _pathwise(
             idx, root, K_all = None, None, None
         N = candidates.shape[-2]
         if root is None:
-            Xc = model._transform(cand_all)
+            Xc = transformed(model, cand_all)
             K_all = model.prior_covariance(Xc, Xc)  # batch x N' x N'
-            root = _psd_cholesky(K_all)
+            root = psd_cholesky(K_all)
         assert K_all is not None
         # independent prior draws for every sample and every batch member; with a
         # valid-first candidate order, padding gets z = 0 and no random numbers
@@ -226,7 +164,7 @@ def _pathwise(
         rhs = state.sqrt_lam * Af + xi  # s x batch x m
         sol = laplace.chol_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)  # s x batch x m
         w = state.beta.unsqueeze(0) - state.sqrt_lam * sol  # s x batch x m
-        if K_all.dim() == 2 and prior is not None and model._candidate_prior is prior:
+        if K_all.dim() == 2 and prior is not None and model.candidate_prior is prior:
             update = model.candidate_adjoint_times(w)  # s x batch x N (cached K rows)
         elif K_all.dim() == 2:  # shared prior: K rows of the comparisons, or one GEMM
             update = obs_c.adjoint_times(w, K_all, N)  # s x batch x N

@@ -12,7 +12,8 @@ from prefopt.acquisition import (
 )
 from prefopt.exceptions import InputDataError
 from prefopt.models.presets import COSPAR_2D
-from prefopt.models.sampling import CandidatePrior, joint_samples
+from prefopt.models.candidates import CandidateCache, CandidatePrior
+from prefopt.models.sampling import joint_samples
 from prefopt.random import RunGenerators
 
 DT = torch.float64
@@ -140,17 +141,15 @@ def test_precomputed_candidate_rows_give_the_same_means_and_samples():
     base = COSPAR_2D.make_model(X, comps)
     prior = CandidatePrior.compute(base, GRID)
     index = torch.tensor([0, 7, 14, 21, 28, 35])
-    plain = COSPAR_2D.make_model(X, comps, candidate_prior=prior, candidate_index=index)
+    plain = COSPAR_2D.make_model(X, comps, candidates=CandidateCache(prior, index))
     inv_s = 1.0 / plain.likelihood.scale(plain.kinds)
     rows = (prior.covariance[index[comps[:, 0]]] - prior.covariance[index[comps[:, 1]]]) * inv_s[
         :, None
     ]
-    fast = COSPAR_2D.make_model(
-        X, comps, candidate_prior=prior, candidate_index=index, candidate_rows=rows
-    )
+    fast = COSPAR_2D.make_model(X, comps, candidates=CandidateCache(prior, index, rows=rows))
     assert torch.allclose(fast.candidate_mean(), plain.candidate_mean(), atol=1e-14)
     a = joint_samples(fast, GRID, 3, generator=torch.Generator().manual_seed(4), prior=prior)
     b = joint_samples(plain, GRID, 3, generator=torch.Generator().manual_seed(4), prior=prior)
     assert torch.allclose(a, b, atol=1e-14)
-    with pytest.raises(InputDataError, match="candidate_rows"):
-        COSPAR_2D.make_model(X, comps, candidate_prior=prior, candidate_rows=rows[:2])
+    with pytest.raises(InputDataError, match="candidate rows"):
+        COSPAR_2D.make_model(X, comps, candidates=CandidateCache(prior, rows=rows[:2]))

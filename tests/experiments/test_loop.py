@@ -139,7 +139,15 @@ def test_history_bookkeeping_and_tidy_frame():
     assert (h.num_preferences[:, -1] <= 9).all()  # n = 1, b = 1: at most T - 1 questions
     assert (h.num_preferences.diff(dim=1) >= 0).all()
     frame = history_frame(h, variant="x")
-    assert list(frame.columns[:5]) == ["variant", "run", "trial", "value", "normalized_value"]
+    assert list(frame.columns[:6]) == [
+        "variant",
+        "strategy",
+        "run",
+        "trial",
+        "value",
+        "normalized_value",
+    ]
+    assert (frame["strategy"] == "cospar").all()
     assert frame["trial"].min() == 1 and len(frame) == 20
 
 

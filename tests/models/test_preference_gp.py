@@ -17,6 +17,7 @@ from gpytorch.kernels import RBFKernel, ScaleKernel
 
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.models import PreferenceGP, ProbitLikelihood
+from prefopt.models.candidates import CandidateCache
 from prefopt.models.presets import COSPAR_2D
 
 DT = torch.float64
@@ -261,7 +262,8 @@ def test_warm_state_of_the_leading_comparisons_gives_the_same_model():
     old = PreferenceGP(X, comps[:37], covar_module=_kernel(2)).eval()
     state = old.laplace_state()
     init = torch.cat([state.beta, torch.zeros(3, dtype=DT)])
-    warm = PreferenceGP(X, comps, covar_module=_kernel(2), warm_start=init, warm_state=state).eval()
+    cache = CandidateCache(warm_state=state)
+    warm = PreferenceGP(X, comps, covar_module=_kernel(2), warm_start=init, candidates=cache).eval()
     fresh = PreferenceGP(X, comps, covar_module=_kernel(2)).eval()
     with torch.no_grad():
         pw, pf = warm.posterior(Xt), fresh.posterior(Xt)
@@ -347,13 +349,12 @@ def test_bad_weights_kinds_and_nugget(kwargs, match):
 
 
 def test_a_candidate_prior_is_dropped_when_the_hyperparameters_change():
-    from prefopt.models.sampling import CandidatePrior
-
     g = torch.Generator().manual_seed(0)
     C = torch.rand(30, 2, dtype=DT, generator=g)
     comps = torch.tensor([[0, 1], [2, 3], [4, 5], [6, 7], [8, 9]])
     base = PreferenceGP(C[:10], comps)
-    model = PreferenceGP(C[:10], comps, candidate_prior=CandidatePrior.compute(base, C)).eval()
+    cache = CandidateCache.for_candidates(base, C)
+    model = PreferenceGP(C[:10], comps, candidates=cache).eval()
     model.candidate_mean()
     model.covar_module.outputscale = 20.0
     model.covar_module.base_kernel.lengthscale = 0.1
