@@ -100,6 +100,7 @@ _STUDY_OPTIONS: dict[str, tuple[str, ...]] = {
     "coactive": ("linecospar-hartmann", "exo-polynomials"),
     "redraws": ("linecospar-hartmann",),
     "reference_numerics": ("cospar-2d",),
+    "strategy": PREFERENCE_STUDIES,
     "credit": (*RL_STUDIES, "dps-bandit"),
     "noise": (*RL_STUDIES, "dps-bandit"),
     "method": RL_STUDIES,
@@ -147,6 +148,11 @@ def study(
         "--reference-numerics/--no-reference-numerics",
         help="cospar-2d: reproduce the reference code's silent MAP failure (not a fix).",
     ),
+    strategy: str = typer.Option(
+        None,
+        help="Preference studies: query strategy cospar (default; LineCoSpar in a box) | "
+        "linecospar (box) | dps | eubo | qeubo (box) | random.",
+    ),
 ) -> None:
     """Run a named study; writes results.csv, a plot and summary.txt to the output folder.
 
@@ -163,6 +169,7 @@ def study(
         coactive=coactive,
         redraws=redraws,
         reference_numerics=reference_numerics,
+        strategy=strategy,
         credit=credit,
         noise=noise,
         method=method,
@@ -204,6 +211,8 @@ def _study(
 
         if "trials" in given:
             options["trials"] = given["trials"]
+        if "strategy" in given:
+            options["strategy"] = given["strategy"]
         if name == "cospar-2d":
             options["variant"] = given.get("variant", "n1_b1_coactive")
             options["reference_numerics"] = bool(given.get("reference_numerics", False))

@@ -87,3 +87,37 @@ def test_demo_gp(tmp_path):
     result = runner.invoke(app, ["demo-gp", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "posterior.png").exists()
+
+
+@pytest.mark.parametrize(
+    ("study", "strategy", "extra"),
+    [
+        ("cospar-2d", "dps", ["--variant", "n1_b1"]),
+        ("cospar-2d", "random", ["--variant", "n2_b0"]),
+        ("exo-polynomials", "random", ["--no-coactive"]),
+    ],
+)
+def test_study_takes_a_strategy_and_records_it(tmp_path, study, strategy, extra):
+    import pandas as pd
+
+    result = runner.invoke(
+        app,
+        ["study", study, "--strategy", strategy, "--runs", "2", "--trials", "4"]
+        + [*extra, "--out", str(tmp_path)],
+    )
+    assert result.exit_code == 0, result.output
+    frame = pd.read_csv(tmp_path / "results.csv")
+    assert (frame["strategy"] == strategy).all() and len(frame) == 8
+
+
+def test_study_refuses_an_unknown_or_misplaced_strategy(tmp_path):
+    result = runner.invoke(
+        app, ["study", "cospar-2d", "--strategy", "nope", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 2 and "unknown strategy" in " ".join(result.output.split())
+    result = runner.invoke(
+        app, ["study", "cospar-2d", "--strategy", "qeubo", "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 2 and "box" in result.output
+    result = runner.invoke(app, ["study", "dps-riverswim", "--strategy", "dps"])
+    assert result.exit_code == 2 and "--strategy does not apply" in " ".join(result.output.split())

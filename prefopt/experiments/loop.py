@@ -439,12 +439,20 @@ class _LoopBase:
         return query
 
     def run_model(self, model: PreferenceGP, r: int) -> PreferenceGP:
-        """Run ``r``'s model alone (unbatched, same hyperparameters and data)."""
+        """Run ``r``'s model alone (unbatched, same hyperparameters and data).
+
+        A run without comparisons gets one padding comparison (weight 0), which
+        leaves the model unchanged: the posterior at batched inputs needs ``m >= 1``.
+        """
+        comps, weights, kinds = model.comparisons[r], model.weights[r], model.kinds[r]
+        if comps.shape[0] == 0:
+            comps = comps.new_zeros(1, 2)
+            weights, kinds = weights.new_zeros(1), kinds.new_zeros(1)
         return PreferenceGP(
             model.datapoints[r],
-            model.comparisons[r],
-            weights=model.weights[r],
-            kinds=model.kinds[r],
+            comps,
+            weights=weights,
+            kinds=kinds,
             covar_module=self.kernel,
             likelihood=self.likelihood,
             nugget=self.preset.nugget,

@@ -15,6 +15,15 @@ table. ``t`` counts objective evaluations (trials), 1-based.
 - ``exo-polynomials``: random separable polynomials over the exoskeleton box,
   ``n = 1, b = 1``, with and without coactive feedback (§3.3; no published
   numbers).
+
+Every study takes ``strategy``, a name of
+:data:`~prefopt.acquisition.strategies.STRATEGY_NAMES` (or a
+:class:`~prefopt.acquisition.protocol.Strategy`), so that strategies compare on
+the same functions, simulated people and seeds. The default is the published
+one: CoSpar on the grid studies, LineCoSpar on the box studies (where
+``"cospar"`` means LineCoSpar too). The variant's ``n, b`` apply to CoSpar and
+LineCoSpar; the other strategies ask one pair of two new actions per
+iteration. ``results.csv`` has a ``strategy`` column.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ import pandas as pd
 import torch
 from torch import Tensor
 
+from prefopt.acquisition.protocol import Strategy
 from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
@@ -54,6 +64,7 @@ from prefopt.simulation import (
 __all__ = ["STUDIES", "StudyResult", "run_study"]
 
 Progress = Callable[[int, int], None]
+StrategyLike = Strategy | str | None
 
 REFERENCE_TRIALS = 150  # trials per run in the shipped CoSpar results
 
@@ -121,6 +132,19 @@ def _write(
     return StudyResult(frame, summary, files)
 
 
+def _box_strategy(strategy: StrategyLike) -> StrategyLike:
+    """A box study's strategy: CoSpar in a box is LineCoSpar."""
+    return "linecospar" if strategy == "cospar" else strategy
+
+
+def _label(strategy: StrategyLike) -> str:
+    """The strategy's name for titles (empty for the study's default)."""
+    if strategy is None:
+        return ""
+    name = strategy if isinstance(strategy, str) else getattr(strategy, "name", "custom")
+    return f", strategy {name}"
+
+
 def _marks(trials: int, base: tuple[int, ...] = DEFAULT_TRIALS) -> list[int]:
     """The trials a summary reports: the reference trials up to ``trials``, and the last."""
     return sorted({t for t in base if t <= trials} | {trials})
@@ -144,8 +168,9 @@ def cospar_2d(
     reference_numerics: bool = False,
     out: Path | None = None,
     progress: Progress | None = None,
+    strategy: StrategyLike = None,
 ) -> StudyResult:
-    """CoSpar on the 100 shipped 2-D functions; run ``r`` uses function ``r``.
+    """CoSpar (or ``strategy``) on the 100 shipped 2-D functions; run ``r`` uses function ``r``.
 
     ``reference_numerics=True`` reproduces the reference code's silent MAP
     failure (:mod:`prefopt.experiments.reference_numerics`), which is what makes
@@ -184,10 +209,14 @@ def cospar_2d(
             generator=gen,
             progress=progress,
             reference_numerics=reference_numerics,
+            strategy=strategy,
         )
         frame = history_frame(hist, variant=v)
         which = "" if runs == 100 else f" on functions 0-{runs - 1}"
-        title = f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results{which})"
+        title = (
+            f"cospar-2d {v} ({runs} runs{_label(strategy)}; "
+            f"reference: shipped CoSpar results{which})"
+        )
         if reference_numerics:
             frame["collapsed"] = hist.extra["collapsed"].reshape(-1).numpy()
             share = hist.extra["collapsed"][:, -1].double().mean().item()
@@ -207,8 +236,9 @@ def compass_gait(
     seed: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    strategy: StrategyLike = None,
 ) -> StudyResult:
-    """Self-Sparring (``n = 2, b = 0``) over 24 step lengths, lower COT preferred."""
+    """Self-Sparring (``n = 2, b = 0``; or ``strategy``) over 24 step lengths, lower COT better."""
     obj = compass_gait_objective()
     values = obj.values.expand(runs, -1)
     domain = GridDomain(obj.points, values)
@@ -222,6 +252,7 @@ def compass_gait(
         buffer_size=0,
         generator=gen,
         progress=progress,
+        strategy=strategy,
     )
     frame = history_frame(hist, variant="compass_gait_n2_b0")
     idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
@@ -231,7 +262,7 @@ def compass_gait(
     at_opt = (last == opt).double().mean().item()
     near = ((last - opt).abs() <= 1).double().mean().item()
     summary = (
-        f"compass-gait, n = 2, b = 0, {trials} trials, {runs} runs\n"
+        f"compass-gait, n = 2, b = 0, {trials} trials, {runs} runs{_label(strategy)}\n"
         f"  grid optimum: index {opt}, step length {float(obj.points[opt, 0]):.4f} m\n"
         f"  share of the last 10 trials at the optimum:              {at_opt:.3f}"
         f"   (reference run 0: 0.4)\n"
@@ -254,8 +285,9 @@ def linecospar_hartmann(
     max_redraws: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    strategy: StrategyLike = None,
 ) -> StudyResult:
-    """LineCoSpar on negated Hartmann 3 or 6 (step 0.1, deterministic answers).
+    """LineCoSpar (or ``strategy``) on negated Hartmann 3 or 6 (step 0.1, deterministic answers).
 
     ``max_redraws = 0`` lets Thompson draws repeat an action (the reference Python
     code); 50 redraws repeats as POLAR does (:class:`~prefopt.acquisition.LineCoSpar`).
@@ -289,12 +321,16 @@ def linecospar_hartmann(
         runs=runs,
         generator=gen,
         progress=progress,
+        strategy=_box_strategy(strategy),
     )
     name = f"{function}_{variant}" + ("_coactive" if coactive else "")
     label = name + (f"_redraws{max_redraws}" if max_redraws else "")
     frame = history_frame(hist, variant=label)
     summary = _linecospar_summary(
-        frame, name, f"linecospar-hartmann {label} ({runs} runs, seed {seed})", trials
+        frame,
+        name,
+        f"linecospar-hartmann {label} ({runs} runs, seed {seed}{_label(strategy)})",
+        trials,
     )
     return _write(frame, summary, out, f"LineCoSpar, Hartmann {dims[function]}", ylim=(0.0, 1.0))
 
@@ -347,8 +383,9 @@ def exo_polynomials(
     seed: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    strategy: StrategyLike = None,
 ) -> StudyResult:
-    """LineCoSpar (``n = 1, b = 1``) on seeded random polynomials over the exoskeleton box.
+    """LineCoSpar (``n = 1, b = 1``; or ``strategy``) on random polynomials over the exo box.
 
     Actions are normalized to ``[0, 1]^6`` (the reference applies lengthscale 0.15
     to raw units, ``docs/algorithms.md`` §6.3); the step is the exoskeleton step over
@@ -387,12 +424,15 @@ def exo_polynomials(
         runs=runs,
         generator=loop_gen,
         progress=progress,
+        strategy=_box_strategy(strategy),
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)
     marks = _marks(trials, (10, 25, 50, 100, 150))
     cmp = compare_to_reference(frame, {t: float("nan") for t in marks})
-    summary = _table(cmp, f"exo-polynomials {name} ({runs} runs; no published numbers)")
+    summary = _table(
+        cmp, f"exo-polynomials {name} ({runs} runs{_label(strategy)}; no published numbers)"
+    )
     return _write(frame, summary, out, "LineCoSpar, exoskeleton polynomials", ylim=(0.0, 1.0))
 
 

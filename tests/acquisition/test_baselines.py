@@ -59,3 +59,16 @@ def test_continuous_qeubo_leaves_the_global_rng_alone_and_follows_the_generator(
 def test_discrete_eubo_refuses_a_bad_chunk_size(chunk_size):
     with pytest.raises(InputDataError, match="chunk_size"):
         DiscreteEUBO(_model(), chunk_size=chunk_size)
+
+
+def test_discrete_eubo_never_chooses_masked_candidates_and_handles_equal_points():
+    model = _model()
+    cand = torch.rand(2, 9, 2, dtype=DT, generator=torch.Generator().manual_seed(3))
+    cand[:, 5] = cand[:, 4]  # identical candidates: a zero-variance difference
+    full = DiscreteEUBO(model)(cand)
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[0, full.candidate_indices[0]] = False
+    masked = DiscreteEUBO(model, chunk_size=5)(cand, candidate_mask=mask)
+    assert not set(masked.candidate_indices[0].tolist()) & set(full.candidate_indices[0].tolist())
+    assert torch.equal(masked.candidate_indices[1], full.candidate_indices[1])
+    assert torch.isfinite(masked.points).all()

@@ -11,8 +11,8 @@ from prefopt.acquisition import (
     select_argmax,
 )
 from prefopt.exceptions import InputDataError
-from prefopt.models.presets import COSPAR_2D
 from prefopt.models.candidates import CandidateCache, CandidatePrior
+from prefopt.models.presets import COSPAR_2D
 from prefopt.models.sampling import joint_samples
 from prefopt.random import RunGenerators
 
