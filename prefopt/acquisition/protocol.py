@@ -222,10 +222,10 @@ def stack_queries(queries: list[Query]) -> Query:
     """Stack the per-run queries of an unbatched strategy into one `R x ...` query."""
     if not queries:
         raise InputDataError("stack_queries needs at least one query")
-    idx = [q.candidate_indices for q in queries]
+    idx = [q.candidate_indices for q in queries if q.candidate_indices is not None]
     return Query(
         points=torch.stack([q.points for q in queries]),
-        candidate_indices=None if any(i is None for i in idx) else torch.stack(idx),  # type: ignore[misc]
+        candidate_indices=torch.stack(idx) if len(idx) == len(queries) else None,
         items=torch.stack([q.items for q in queries]),
         pairs=torch.stack([q.pairs for q in queries]),
         pair_mask=torch.stack([q.pair_mask for q in queries]),

@@ -29,6 +29,7 @@ from prefopt.acquisition.linecospar import LineCoSpar
 from prefopt.acquisition.posterior_sampling import CoSpar, DuelingPosteriorSampling
 from prefopt.acquisition.protocol import QueryContext, Strategy, box_candidates
 from prefopt.exceptions import InputDataError
+from prefopt.models.candidates import CandidatePrior
 
 __all__ = [
     "STRATEGY_NAMES",
@@ -42,7 +43,7 @@ __all__ = [
 ]
 
 
-def _cached_prior(context: QueryContext) -> object:
+def _cached_prior(context: QueryContext) -> CandidatePrior | None:
     cache = context.cache
     return None if cache is None else cache.prior
 
@@ -62,7 +63,7 @@ class CoSparStrategy(Strategy):
         """CoSpar's query on the grid, reusing the loop's cached prior factor."""
         strategy = CoSpar(
             context.model, self.num_new, self.buffer_size, prior=_cached_prior(context)
-        )  # type: ignore[arg-type]
+        )
         return strategy(context.candidates, buffer=context.buffer, generator=context.generator)
 
 
@@ -129,7 +130,7 @@ class DPSStrategy(Strategy):
     def propose(self, context: QueryContext) -> Query:
         """Two joint draws on the grid (or on visited ∪ uniform points of the box)."""
         if context.bounds is None:
-            dps = DuelingPosteriorSampling(context.model, prior=_cached_prior(context))  # type: ignore[arg-type]
+            dps = DuelingPosteriorSampling(context.model, prior=_cached_prior(context))
             return dps(context.candidates, generator=context.generator)
         cand, mask = box_candidates(context, self.num_random)
         dps = DuelingPosteriorSampling(context.model)

@@ -438,7 +438,7 @@ class _LoopBase:
             raise InputDataError(f"strategy {name!r} returned pairs outside its {items} items")
         return query
 
-    def run_model(self, model: PreferenceGP, r: int) -> PreferenceGP:
+    def run_model(self, model: Any, r: int) -> PreferenceGP:
         """Run ``r``'s model alone (unbatched, same hyperparameters and data).
 
         A run without comparisons gets one padding comparison (weight 0), which
