@@ -2,10 +2,12 @@ from __future__ import annotations
 
 import pytest
 import torch
+from scipy import stats
 
 from prefopt.acquisition import LineCoSpar, random_line_candidates, snap_to_grid
 from prefopt.exceptions import InputDataError
 from prefopt.models.presets import LINECOSPAR
+from prefopt.random import RunGenerators
 
 DT = torch.float64
 BOX = torch.tensor([[0.0] * 4, [1.0] * 4], dtype=DT)
@@ -62,11 +64,40 @@ def test_linecospar_query_is_on_visited_or_line_and_in_box():
 
 
 def test_linecospar_without_visited_actions_uses_a_random_incumbent():
-    X = torch.rand(1, 4, dtype=DT)
+    X = torch.rand(1, 4, dtype=DT, generator=torch.Generator().manual_seed(9))
     model = LINECOSPAR.make_model(X, torch.zeros(0, 2, dtype=torch.long))
     strategy = LineCoSpar(model, BOX, 0.1, num_samples=2, buffer_size=0)
-    q = strategy(torch.zeros(0, 4, dtype=DT), generator=torch.Generator().manual_seed(0))
+    none = torch.zeros(0, 4, dtype=DT)
+    q = strategy(none, generator=torch.Generator().manual_seed(0))
     assert q.points.shape == (2, 4) and torch.isfinite(q.points).all()
+    assert torch.equal(
+        q.incumbent, strategy.incumbent(none, generator=torch.Generator().manual_seed(0))
+    )
+    # uniform on the box: over 400 generators, each coordinate passes a KS test against
+    # U(0, 1), the draws are distinct, and a generator reproduces its draw
+    draws = torch.stack(
+        [strategy.incumbent(none, generator=torch.Generator().manual_seed(s)) for s in range(400)]
+    )  # 400 x 4
+    assert len(torch.unique(draws, dim=0)) == 400
+    for j in range(4):
+        assert stats.kstest(draws[:, j].numpy(), "uniform").pvalue > 1e-3
+    assert abs(float(torch.corrcoef(draws.T)[0, 1])) < 0.2  # coordinates independent
+    again = strategy.incumbent(none, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(again, draws[7])
+
+
+def test_runs_without_visited_actions_get_independent_random_incumbents():
+    X = torch.rand(3, 1, 4, dtype=DT, generator=torch.Generator().manual_seed(9))
+    model = LINECOSPAR.make_model(X, torch.zeros(3, 0, 2, dtype=torch.long))
+    strategy = LineCoSpar(model, BOX, 0.1, num_samples=1, buffer_size=1)
+    visited = torch.rand(3, 2, 4, dtype=DT)
+    mask = torch.tensor([[False, False], [True, False], [False, False]])
+    inc = strategy.incumbent(visited, mask, generator=RunGenerators.from_seeds([1, 2, 3]))
+    assert torch.equal(inc[1], visited[1, 0])  # a run with a visited action takes it
+    assert not torch.equal(inc[0], inc[2])  # the others draw from their own generators
+    for r in (0, 2):
+        alone = strategy.incumbent(visited, mask, generator=RunGenerators.from_seeds([r + 1] * 3))
+        assert torch.equal(alone[r], inc[r])
 
 
 def test_bad_input():
