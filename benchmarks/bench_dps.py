@@ -5,6 +5,15 @@ Run by hand: ``OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_dps.py``
 
 Reference timings (docs/algorithms.md §6.1, one BLAS thread, per 200-iteration run):
 BLR 0.8-2.6 s, GP regression about 1.5 s, GP preference 5-7 s, logistic 15-19 s.
+
+Measured regrets of the logistic credit model's variants (:mod:`prefopt.rl.credit`),
+RiverSwim, 100 runs (seeds 0-99), cumulative regret over 400 trajectories:
+
+- link scale ``c = 2`` (default) vs ``c = 1``: 494 ± 13 vs 501 ± 11 for slope 1,
+  563 ± 15 vs 572 ± 13 for slope 0.5, 803 ± 43 vs 1061 ± 79 for slope 1000;
+- ``curvature_scale=4`` (the reference code's Hessian): 353 ± 9 for slope 1,
+  405 ± 16 for slope 0.5, 898 ± 85 for slope 1000 (reference table, 20 runs:
+  411, 413, 816; the reference code rerun over seeds 0-59: 377 ± 17 for slope 1).
 """
 
 from __future__ import annotations

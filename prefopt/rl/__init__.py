@@ -10,6 +10,7 @@ generalized linear dueling bandit (:mod:`~prefopt.rl.bandits`,
 
 from __future__ import annotations
 
+from prefopt.random import RunGenerators, make_run_generators
 from prefopt.rl.bandit_study import (
     BanditStudy,
     InformationRatio,
@@ -47,7 +48,6 @@ from prefopt.rl.planning import (
     policy_value,
     value_iteration,
 )
-from prefopt.rl.rng import RunGenerators, make_run_generators
 from prefopt.rl.rollouts import Trajectories, rollout, trajectory_returns, visit_counts
 from prefopt.rl.study import METHODS, STUDIES, run_rl_study, summarize
 from prefopt.rl.trace import RLTrace

@@ -19,7 +19,10 @@ Methods (:data:`BANDIT_METHODS`):
 
 - ``dps``: Dueling Posterior Sampling [Novoseller2020dps]_: two independent
   weight draws from the credit-assignment posterior, the argmax of each over
-  the action set, one preference between them, refit on all preferences.
+  the action set (the selection of
+  :class:`~prefopt.acquisition.DuelingPosteriorSampling`,
+  :func:`~prefopt.acquisition.select_argmax`), one preference between them,
+  refit on all preferences.
   Credit models (:data:`BANDIT_CREDITS`), with prior :math:`r \sim N(0, v I)`
   (``prior_var`` :math:`v`):
 
@@ -53,7 +56,7 @@ Methods (:data:`BANDIT_METHODS`):
   loser's :math:`L` grow by one.
 - ``random``: two uniformly random actions.
 
-Randomness: every run has its own generator (:mod:`prefopt.rl.rng`), so a
+Randomness: every run has its own generator (:mod:`prefopt.random`), so a
 batch of runs equals the same runs one by one; all arithmetic is batched over
 runs. :mod:`prefopt.rl.bandit_study` estimates the information ratio and
 runs the studies.
@@ -81,6 +84,7 @@ import torch
 from torch import Tensor
 
 from prefopt import random as prandom
+from prefopt.acquisition.posterior_sampling import select_argmax
 from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.models.likelihoods import (
@@ -94,7 +98,7 @@ from prefopt.models.linear import (
     bayesian_logistic_regression,
     gp_regression_credit,
 )
-from prefopt.rl.rng import make_run_generators
+from prefopt.random import make_run_generators
 
 __all__ = [
     "BANDIT_CREDITS",
@@ -572,8 +576,11 @@ def run_dueling_bandit(
             means[:, t], trils[:, t] = post.mean, post.scale_tril
             r = post.mean.unsqueeze(-2) + (
                 post.scale_tril.unsqueeze(-3) @ base[t].unsqueeze(-1)
-            ).squeeze(-1)
-            idx = (r @ A.transpose(-1, -2)).argmax(-1)  # R x 2
+            ).squeeze(-1)  # R x 2 weight draws
+            samples = (r @ A.transpose(-1, -2)).movedim(-2, 0)  # 2 x R x K utilities
+            query = select_argmax(samples, A)  # DPS's selection, as in the preference loop
+            assert query.candidate_indices is not None
+            idx = query.candidate_indices  # R x 2
         elif method == "random":
             idx = (unif[t, :, 1:] * K).long().clamp(max=K - 1)
         elif method == "sparring":

@@ -27,12 +27,12 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
+from prefopt.random import make_run_generators
 from prefopt.rl.dps import _check_iterations, optimal_value, record_transitions
 from prefopt.rl.dynamics import sample_dirichlet_dynamics
 from prefopt.rl.envs import TabularMDP
 from prefopt.rl.feedback import PreferenceNoise, parse_noise
 from prefopt.rl.planning import policy_value, value_iteration
-from prefopt.rl.rng import make_run_generators
 from prefopt.rl.rollouts import (
     Trajectories,
     rollout,

@@ -42,10 +42,8 @@ variance :math:`s^2 \approx 8`. Matching the variance of the logistic-plus-
 Gaussian noise with a single logistic gives the effective scale
 :math:`c \approx \sqrt{1/\beta^2 + 3 s^2 / \pi^2} \approx 1.8` for slope
 :math:`\beta = 1` (1.5 for slope 1000, 2.5 for slope 0.5), so :math:`c = 2` is
-the (approximately) well specified scale and :math:`c = 1` is overconfident.
-Measured in RiverSwim (100 runs, seeds 0-99, cumulative regret over 400
-trajectories, :math:`c = 2` vs :math:`c = 1`): 494 ± 13 vs 501 ± 11 for slope 1,
-563 ± 15 vs 572 ± 13 for slope 0.5, and 803 ± 43 vs 1061 ± 79 for slope 1000.
+the (approximately) well specified scale and :math:`c = 1` is overconfident
+(the RiverSwim regrets of both are in ``benchmarks/bench_dps.py``).
 
 **Imitating the reference.** The reference code fits the default's likelihood
 and prior (so the same posterior mean) but with the Hessian of labels
@@ -53,12 +51,12 @@ and prior (so the same posterior mean) but with the Hessian of labels
 its covariance :math:`(\Sigma_0^{-1} + 4 X^\top W X / c^2)^{-1}` exactly (and
 its posterior to the tolerance of its L-BFGS-B); ``cov_scale=0.25`` (the whole
 covariance divided by 4) is the cruder version (docs/algorithms.md §5.3). Both
-sample from an overconfident posterior, which in RiverSwim exploits sooner:
-with ``curvature_scale=4`` (100 runs) the regret is 353 ± 9 for slope 1, 405 ±
-16 for slope 0.5 and 898 ± 85 for slope 1000 (reference table, 20 runs: 411,
-413, 816; the reference code rerun over seeds 0-59: 377 ± 17 for slope 1),
-against 494 ± 13, 563 ± 15 and 803 ± 43 for the Laplace posterior. Neither is a
+sample from an overconfident posterior, which in RiverSwim exploits sooner and,
+for moderate noise, has less regret (``benchmarks/bench_dps.py``). Neither is a
 default: the narrower spread is a bug, not a model of the user.
+
+The defaults are the reference presets of :mod:`prefopt.models.presets`
+(``DPS_BLR``, ``DPS_LOGISTIC``, ``DPS_GPR``, ``DPS_GP_PREFERENCE``), read from there.
 """
 
 from __future__ import annotations
@@ -78,6 +76,7 @@ from prefopt.models.linear import (
     bayesian_logistic_regression,
     gp_regression_credit,
 )
+from prefopt.models.presets import DPS_BLR, DPS_GP_PREFERENCE, DPS_GPR, DPS_LOGISTIC
 
 __all__ = ["CREDIT_MODELS", "CreditModel", "make_credit"]
 
@@ -108,14 +107,14 @@ class CreditModel:
     """
 
     name: str = "blr"
-    noise_std: float = 0.5
-    prior_precision: float = 0.1
-    logistic_prior_cov: float = 1.0
-    logistic_noise: float = 2.0
-    gpr_prior_cov: float = 0.1 + 1e-3
-    gpr_noise_var: float = 1e-5
-    gp_prior_cov: float = 1.0 + 1e-3
-    gp_noise: float = 2.0
+    noise_std: float = DPS_BLR.params["noise_std"]
+    prior_precision: float = DPS_BLR.params["prior_precision"]
+    logistic_prior_cov: float = DPS_LOGISTIC.params["prior_cov"]
+    logistic_noise: float = 2.0  # the reference's labels ±0.5 (as DPS_GP_PREFERENCE's noise)
+    gpr_prior_cov: float = DPS_GPR.params["kernel_variance"] + DPS_GPR.params["kernel_noise"]
+    gpr_noise_var: float = DPS_GPR.params["noise_var"]
+    gp_prior_cov: float = DPS_GP_PREFERENCE.outputscale + DPS_GP_PREFERENCE.nugget
+    gp_noise: float = DPS_GP_PREFERENCE.noise
     cov_scale: float = 1.0
     curvature_scale: float = 1.0
 

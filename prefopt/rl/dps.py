@@ -11,7 +11,7 @@ Per iteration and run (docs/algorithms.md §5.2, [Novoseller2020dps]_):
 4. ask the simulated user which trajectory it prefers (ties skip the update);
 5. refit the credit-assignment posterior on all preferences so far.
 
-Each run draws from its own generator (:mod:`prefopt.rl.rng`), so run ``r`` of a
+Each run draws from its own generator (:mod:`prefopt.random`), so run ``r`` of a
 batch equals a single run with the same generator.
 
 .. [Novoseller2020dps] E. Novoseller, Y. Wei, Y. Sui, Y. Yue, J. Burdick.
@@ -27,12 +27,12 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
+from prefopt.random import RunGenerators, make_run_generators
 from prefopt.rl.credit import CreditModel, make_credit
 from prefopt.rl.dynamics import add_transition_counts, sample_dirichlet_dynamics
 from prefopt.rl.envs import TabularMDP
 from prefopt.rl.feedback import PreferenceNoise, parse_noise
 from prefopt.rl.planning import policy_value, value_iteration
-from prefopt.rl.rng import RunGenerators, make_run_generators
 from prefopt.rl.rollouts import (
     Trajectories,
     rollout,

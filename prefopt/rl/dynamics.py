@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
-from prefopt.rl.rng import RunGenerators
+from prefopt.random import RunGenerators
 
 __all__ = ["add_transition_counts", "sample_dirichlet_dynamics"]
 

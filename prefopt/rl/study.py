@@ -34,12 +34,12 @@ import pandas as pd
 import torch
 
 from prefopt.exceptions import InputDataError
+from prefopt.random import RunGenerators
 from prefopt.rl.baselines import run_epmc, run_psrl
 from prefopt.rl.credit import CreditModel, make_credit
 from prefopt.rl.dps import run_dps
 from prefopt.rl.envs import ENVIRONMENTS, TabularMDP, make_env
 from prefopt.rl.feedback import parse_noise
-from prefopt.rl.rng import RunGenerators
 from prefopt.rl.trace import RLTrace
 
 __all__ = [
