@@ -67,10 +67,10 @@ def demo(
     """A simulated exoskeleton gait-tuning session (LineCoSpar, n = 1, b = 1, coactive)."""
     _threads()
     try:
-        from prefopt.experiments.demo import run_exoskeleton_demo
+        from prefopt.experiments.demos import run_exoskeleton_demo
     except ImportError as err:  # the robots extra is missing
         console.print(f"[yellow]exoskeleton demo unavailable ({err}); running the GP demo")
-        from prefopt.experiments.demo import run_gp_demo
+        from prefopt.experiments.demos import run_gp_demo
 
         console.print(run_gp_demo(out, seed=seed))
         return
@@ -86,7 +86,7 @@ def demo_gp(
 ) -> None:
     """Fit a PreferenceGP to noisy simulated preferences on Branin; plot the posterior."""
     _threads()
-    from prefopt.experiments.demo import run_gp_demo
+    from prefopt.experiments.demos import run_gp_demo
 
     console.print(run_gp_demo(out, seed=seed))
 

@@ -2,7 +2,7 @@ r"""Running simulated studies: tidy results, aggregation, reference tables, plot
 
 The batched preference-learning loop (:func:`run_preference_loop`) and the named
 studies (:func:`run_study`) are here too; the exoskeleton demo is in
-``prefopt.experiments.exo_demo`` (needs the ``robots`` extra).
+``prefopt.experiments.demos`` (needs the ``robots`` extra).
 """
 
 from __future__ import annotations

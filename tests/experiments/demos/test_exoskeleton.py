@@ -9,7 +9,7 @@ import torch
 
 from prefopt.acquisition import snap_to_grid
 from prefopt.exceptions import InputDataError
-from prefopt.experiments.exo_demo import AxisSuggestion
+from prefopt.experiments.demos import AxisSuggestion
 
 BOX = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64)
 
@@ -104,7 +104,7 @@ def test_gait_moves() -> None:
 def test_demo_writes_its_outputs(tmp_path) -> None:
     pytest.importorskip("pinocchio")
     pd = pytest.importorskip("pandas")
-    from prefopt.experiments.demo import run_exoskeleton_demo
+    from prefopt.experiments.demos import run_exoskeleton_demo
 
     calls: list[tuple[int, int]] = []
     summary = run_exoskeleton_demo(

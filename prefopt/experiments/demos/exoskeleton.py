@@ -1,4 +1,4 @@
-r"""The ``prefopt demo`` main job: a simulated exoskeleton gait-tuning session.
+r"""The ``prefopt demo`` session: a simulated exoskeleton gait-tuning session.
 
 Like the thesis' human study (Tucker et al., IROS 2020): LineCoSpar over the
 six gait parameters (normalized to ``[0, 1]^6``, line step = one gait-library
@@ -280,7 +280,7 @@ def run_exoskeleton_demo(
     frame["num_suggestions"] = history.num_suggestions[0].numpy()
     frame.to_csv(out / "trials.csv", index=False)
 
-    from prefopt.experiments.exo_demo_plots import (
+    from prefopt.experiments.demos.exoskeleton_plots import (
         plot_gait_trajectories,
         plot_parameter_slices,
         plot_trial_sequence,

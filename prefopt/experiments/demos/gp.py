@@ -1,4 +1,4 @@
-r"""The demos behind ``prefopt demo`` and ``prefopt demo-gp``."""
+r"""The GP demo behind ``prefopt demo-gp``: a PreferenceGP fitted to preferences on Branin."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ from pathlib import Path
 
 import torch
 
-from prefopt.experiments.exo_demo import run_exoskeleton_demo as run_exoskeleton_demo
 from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP
 
 __all__ = ["run_gp_demo"]
