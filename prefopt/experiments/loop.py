@@ -28,7 +28,9 @@ and LineCoSpar in a box; ``strategy=`` takes a name of
 (``batched = False``) are called run by run with unbatched models.
 
 The result is a :class:`History` of tensors; :func:`history_frame` turns it into
-the tidy table of :mod:`prefopt.experiments.results`.
+the tidy table of :mod:`prefopt.experiments.results`, and
+:meth:`History.preference_data` gives a run's feedback as the
+:class:`~prefopt.data.PreferenceData` a model or a session takes.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ from torch import Tensor
 from prefopt.acquisition import CoSpar, Query
 from prefopt.acquisition.protocol import QueryContext, Strategy, stack_queries
 from prefopt.acquisition.strategies import LineCoSparStrategy, make_strategy
-from prefopt.data import ComparisonKind
+from prefopt.data import ComparisonKind, PreferenceData
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.experiments.reference_numerics import apply_reference_numerics
 from prefopt.models import PreferenceGP
@@ -86,6 +88,29 @@ class History:
     model: PreferenceGP | None = None
     extra: dict[str, Tensor] = field(default_factory=dict)
     strategy: str | None = None
+
+    def preference_data(self, run: int) -> PreferenceData:
+        """Run ``run``'s feedback as a :class:`~prefopt.data.PreferenceData`.
+
+        The datapoints are the run's model datapoints (the grid, or the registry of
+        visited and suggested actions); the comparisons are the answered ones
+        (padding rows of weight 0 dropped), with their weights and kinds.
+
+        Raises:
+            InputDataError: If the history has no model or ``run`` is out of range.
+        """
+        if self.model is None:
+            raise InputDataError("this History has no model to read the data from")
+        R = self.values.shape[0]
+        if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < R:
+            raise InputDataError(f"run must be an int in [0, {R}), got {run!r}")
+        answered = self.model.weights[run] > 0  # m
+        return PreferenceData(
+            datapoints=self.model.datapoints[run],
+            comparisons=self.model.comparisons[run][answered],
+            weights=self.model.weights[run][answered],
+            kinds=self.model.kinds[run][answered],
+        )
 
 
 def history_frame(history: History, *, variant: str | None = None) -> pd.DataFrame:
@@ -357,7 +382,16 @@ class _LoopBase:
         self, T: int, generator: RunGenerators, progress: Callable[[int, int], None] | None
     ) -> History:
         iters = -(-T // self.n)
-        keys = ("x", "v", "vn", "iv", "ivn", "np", "ns", "collapsed")
+        keys = (
+            "points",
+            "values",
+            "normalized",
+            "incumbent_values",
+            "incumbent_normalized",
+            "num_preferences",
+            "num_suggestions",
+            "collapsed",
+        )
         rec: dict[str, list[Tensor]] = {k: [] for k in keys}
         self.collapsed = torch.zeros(self.R, dtype=torch.bool)
         self.data = _Data(self.R, self.likelihood, self.shared_K())
@@ -378,16 +412,16 @@ class _LoopBase:
             for j in range(self.n):
                 self.history_idx.append(new_idx[:, j : j + 1])
             v = values[:, : self.n]
-            rec["x"].append(query.points)
-            rec["v"].append(v)
-            rec["vn"].append(self.normalize(v))
-            rec["iv"].append(inc_v.unsqueeze(-1).expand(-1, self.n))
-            rec["ivn"].append(inc_vn.unsqueeze(-1).expand(-1, self.n))
+            rec["points"].append(query.points)
+            rec["values"].append(v)
+            rec["normalized"].append(self.normalize(v))
+            rec["incumbent_values"].append(inc_v.unsqueeze(-1).expand(-1, self.n))
+            rec["incumbent_normalized"].append(inc_vn.unsqueeze(-1).expand(-1, self.n))
             w, k = self.data.weights, self.data.kinds
             npref = ((w > 0) & (k == ComparisonKind.PREFERENCE)).sum(-1)
             nsug = ((w > 0) & (k == ComparisonKind.COACTIVE)).sum(-1)
-            rec["np"].append(npref.unsqueeze(-1).expand(-1, self.n))
-            rec["ns"].append(nsug.unsqueeze(-1).expand(-1, self.n))
+            rec["num_preferences"].append(npref.unsqueeze(-1).expand(-1, self.n))
+            rec["num_suggestions"].append(nsug.unsqueeze(-1).expand(-1, self.n))
             rec["collapsed"].append(self.collapsed.unsqueeze(-1).expand(-1, self.n))
             if self.model_version() != built:  # else: no new data, the model is current
                 model = self.make_model(self.warm(model))
@@ -397,15 +431,9 @@ class _LoopBase:
         out = {k: torch.cat(v, dim=1)[:, :T] for k, v in rec.items()}
         extra = {"collapsed": out["collapsed"]} if self.reference_numerics else {}
         return History(
-            out["x"],
-            out["v"],
-            out["vn"],
-            out["iv"],
-            out["ivn"],
-            out["np"],
-            out["ns"],
-            model,
-            extra,
+            **{k: v for k, v in out.items() if k != "collapsed"},
+            model=model,
+            extra=extra,
             strategy=getattr(self.strategy, "name", type(self.strategy).__name__),
         )
 

@@ -176,3 +176,29 @@ def test_bad_loop_input():
         run_preference_loop(_grid([0]), COSPAR_2D, USER, num_trials=5, num_samples=0)
     with pytest.raises(InputDataError):
         run_preference_loop(_box(1), LINECOSPAR, USER, num_trials=5, runs=None)
+
+
+def test_preference_data_of_a_run_rebuilds_its_model():
+    h = run_preference_loop(
+        _grid([0, 1]),
+        COSPAR_2D,
+        USER,
+        num_trials=8,
+        num_samples=2,
+        buffer_size=1,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+    )
+    for r in range(2):
+        data = h.preference_data(r)
+        assert (data.weights > 0).all() and data.num_points == 900
+        kinds = data.kinds.tolist()
+        assert kinds.count(ComparisonKind.PREFERENCE) == int(h.num_preferences[r, -1])
+        assert kinds.count(ComparisonKind.COACTIVE) == int(h.num_suggestions[r, -1])
+        alone = COSPAR_2D.make_model(
+            data.datapoints, data.comparisons, weights=data.weights, kinds=data.kinds
+        )
+        with torch.no_grad():
+            mean = alone.posterior(data.datapoints).mean.squeeze(-1)
+        assert torch.allclose(mean, h.model.candidate_mean()[r], atol=1e-8)
+    with pytest.raises(InputDataError, match="run must be"):
+        h.preference_data(2)
