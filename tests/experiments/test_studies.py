@@ -3,7 +3,7 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from prefopt.exceptions import InputDataError
+from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.experiments.studies import run_study
 
 
@@ -97,3 +97,30 @@ def test_a_run_does_not_depend_on_the_number_of_runs(name, options):
 def test_summaries_end_at_the_last_trial():
     result = run_study("exo-polynomials", runs=2, trials=8)
     assert "      8  " in result.summary  # fewer trials than the first mark (10)
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "default"),
+    [
+        ("cospar-2d", {"variant": "n1_b1"}, "cospar"),
+        ("compass-gait", {}, "cospar"),
+        ("linecospar-hartmann", {"function": "h3", "coactive": False}, "linecospar"),
+        ("exo-polynomials", {"coactive": False}, "linecospar"),
+    ],
+)
+def test_studies_compare_strategies_on_the_same_runs(name, options, default):
+    base = run_study(name, runs=2, trials=4, **options).frame
+    assert (base["strategy"] == default).all()
+    named = run_study(name, runs=2, trials=4, strategy=default, **options).frame
+    assert named.equals(base)  # the default is the named strategy
+    other = run_study(name, runs=2, trials=4, strategy="random", **options).frame
+    assert (other["strategy"] == "random").all() and len(other) == len(base)
+    assert not other["value"].equals(base["value"])
+
+
+def test_cospar_in_a_box_study_means_linecospar():
+    a = run_study("linecospar-hartmann", function="h3", runs=1, trials=4, strategy="cospar")
+    b = run_study("linecospar-hartmann", function="h3", runs=1, trials=4)
+    assert a.frame.equals(b.frame)
+    with pytest.raises(UnsupportedError, match="box"):
+        run_study("cospar-2d", runs=1, trials=2, strategy="qeubo")
