@@ -30,18 +30,22 @@ class GridDomain:
 
 @dataclass
 class BoxDomain:
-    r"""A box explored by lines (LineCoSpar).
+    r"""A box of actions; each run keeps a registry of the distinct actions it visited.
 
     Attributes:
         bounds: `2 x d` box.
-        step: `d` line step.
+        step: `d` step of the box's action grid (LineCoSpar's line step; with
+            ``snap``, every strategy's actions are rounded to it).
         utility: Batched true utility, `R x k x d -> R x k`.
         optimum: `R` true optimal values (for normalization ``v / optimum`` unless
             ``normalize`` is given).
         normalize: Optional map of values `R x k` to normalized values.
         coactive: Optional rule ``(X: R x k x d, generator) -> feedback`` on points.
-        coordinate_aligned, snap, max_redraws: Options of :class:`LineCoSpar`
-            (``max_redraws = 50``: POLAR's redraw of repeated actions).
+        coordinate_aligned, max_redraws: Options of the default strategy,
+            :class:`~prefopt.acquisition.LineCoSpar` (``max_redraws = 50``:
+            POLAR's redraw of repeated actions).
+        snap: Round actions to ``lb + k * step`` (LineCoSpar's lines and the
+            other strategies' box points).
     """
 
     bounds: Tensor
