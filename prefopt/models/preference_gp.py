@@ -242,9 +242,9 @@ class PreferenceGP(Model, GP, FantasizeMixin):
             expected = (*self.batch_shape, m, -1)
             if self._candidate_prior is None or candidate_rows.shape[:-1] != expected[:-1]:
                 raise InputDataError(
-                "candidate rows need a candidate prior and shape `batch_shape x m x N` "
-                f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
-            )
+                    "candidate rows need a candidate prior and shape `batch_shape x m x N` "
+                    f"= {expected[:-1]} x N, got {tuple(candidate_rows.shape)}"
+                )
             self._rows_cache = candidate_rows
         if cache.gram is not None or candidate_rows is not None or cache.prior is not None:
             self._fixed_key = self._key()  # the values those were given for
