@@ -9,22 +9,23 @@ next batched model from the cache of the last one.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
 from torch import Tensor
 
 from prefopt.acquisition import Query
+from prefopt.acquisition.candidates import check_in_box
 from prefopt.acquisition.protocol import QueryContext, Strategy, stack_queries
-from prefopt.data import ComparisonKind
+from prefopt.data import ComparisonKind, PreferenceData
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.domains import BoxDomain, GridDomain
 from prefopt.experiments.history import History
 from prefopt.experiments.reference_numerics import apply_reference_numerics
 from prefopt.experiments.slots import ComparisonSlots
 from prefopt.models import PreferenceGP
-from prefopt.models.candidates import CandidateCache, CandidatePrior
+from prefopt.models.candidates import CandidateCache, CandidatePrior, locate
 from prefopt.models.laplace import LaplaceState
 from prefopt.models.presets import GPPreset
 from prefopt.random import GeneratorLike, RunGenerators
@@ -49,7 +50,11 @@ class LockstepLoop:
         self.warm_state: LaplaceState | None = None  # the last model's mode (see warm)
 
     def run(
-        self, T: int, generator: RunGenerators, progress: Callable[[int, int], None] | None
+        self,
+        T: int,
+        generator: RunGenerators,
+        progress: Callable[[int, int], None] | None,
+        initial_data: Sequence[PreferenceData] | None = None,
     ) -> History:
         iters = -(-T // self.n)
         keys = (
@@ -66,6 +71,8 @@ class LockstepLoop:
         self.collapsed = torch.zeros(self.R, dtype=torch.bool)
         self.data = ComparisonSlots(self.R, self.likelihood, self.shared_K())
         self.history_idx: list[Tensor] = []  # executed actions (domain indices), R x 1 each
+        if initial_data is not None:
+            self.add_initial(initial_data)
         model = self.make_model(None)
         built = self.model_version()
         for it in range(iters):
@@ -106,6 +113,45 @@ class LockstepLoop:
             extra=extra,
             strategy=getattr(self.strategy, "name", type(self.strategy).__name__),
         )
+
+    def add_initial(self, data: Sequence[PreferenceData]) -> None:
+        """Write each run's earlier feedback (one :class:`PreferenceData` per run) into the slots.
+
+        Its datapoints are mapped to the domain's indices (grid rows, or new
+        registry entries in a box); they are not executed actions, so the buffer
+        starts empty.
+
+        Raises:
+            InputDataError: On a count other than ``R`` or points off the grid.
+        """
+        if len(data) != self.R or not all(isinstance(x, PreferenceData) for x in data):
+            raise InputDataError(
+                f"initial_data must be one PreferenceData per run ({self.R}), got "
+                f"{len(data)} item(s)"
+            )
+        n = max(x.num_points for x in data)
+        m = max(x.num_comparisons for x in data)
+        d = data[0].datapoints.shape[-1]
+        points = torch.zeros(self.R, n, d, dtype=torch.float64)
+        pmask = torch.zeros(self.R, n, dtype=torch.bool)
+        comps = torch.zeros(self.R, m, 2, dtype=torch.long)
+        weights = torch.zeros(self.R, m, dtype=torch.float64)
+        kinds = torch.zeros(self.R, m, dtype=torch.long)
+        for r, x in enumerate(data):
+            assert x.weights is not None and x.kinds is not None
+            points[r, : x.num_points] = x.datapoints
+            pmask[r, : x.num_points] = True
+            comps[r, : x.num_comparisons] = x.comparisons
+            weights[r, : x.num_comparisons] = x.weights
+            kinds[r, : x.num_comparisons] = x.kinds
+        idx = self.point_indices(points, pmask)  # R x n domain indices
+        mapped = idx.gather(1, comps.reshape(self.R, -1)).view(self.R, m, 2)
+        for kind in ComparisonKind:
+            self.data.add(mapped, weights * (kinds == kind), kind)
+
+    def point_indices(self, points: Tensor, mask: Tensor) -> Tensor:
+        """Domain indices of `R x n x d` points where ``mask`` (`R x n`) holds."""
+        raise NotImplementedError
 
     def propose(self, context: QueryContext) -> Query:
         """The strategy's query, run by run for strategies that cannot batch; validated."""
@@ -257,6 +303,16 @@ class GridLoop(LockstepLoop):
     def shared_K(self) -> Tensor | None:
         return self.prior.covariance
 
+    def point_indices(self, points: Tensor, mask: Tensor) -> Tensor:
+        """Grid rows of the points (they must be grid points)."""
+        idx = locate(points, self.domain.points)  # R x n
+        if bool(((idx < 0) & mask).any()):
+            raise InputDataError(
+                "on a grid, the datapoints of initial_data must be grid points; "
+                f"{int(((idx < 0) & mask).sum())} are not"
+            )
+        return idx.clamp_min(0)
+
     def make_model(self, warm: Tensor | None) -> PreferenceGP:
         X = self.domain.points.expand(self.R, *self.domain.points.shape)
         self.current = CandidateCache(
@@ -357,6 +413,11 @@ class BoxLoop(LockstepLoop):
 
     def executed_indices(self, query: Query) -> Tensor:
         return self.register(query.points)
+
+    def point_indices(self, points: Tensor, mask: Tensor) -> Tensor:
+        """Registry indices of the points (registered as visited actions)."""
+        check_in_box(points[mask], self.domain.bounds, "the datapoints of initial_data")
+        return self.register(points, mask)
 
     def register(self, points: Tensor, mask: Tensor | None = None) -> Tensor:
         """Registry indices of `R x k x d` points, appending new ones (one index space).

@@ -40,6 +40,7 @@ import torch
 from prefopt.acquisition import CoSpar
 from prefopt.acquisition.protocol import Strategy
 from prefopt.acquisition.strategies import LineCoSparStrategy, make_strategy
+from prefopt.data import PreferenceData
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.experiments.domains import BoxDomain, GridDomain
 from prefopt.experiments.history import History, history_frame
@@ -63,6 +64,7 @@ def run_preference_loop(
     progress: Callable[[int, int], None] | None = None,
     reference_numerics: bool = False,
     strategy: Strategy | str | None = None,
+    initial_data: Sequence[PreferenceData] | None = None,
 ) -> History:
     r"""Run ``R`` simulated studies of one query strategy in lockstep.
 
@@ -89,6 +91,10 @@ def run_preference_loop(
             box's options in a box, with ``n, b``), a name of
             :data:`~prefopt.acquisition.strategies.STRATEGY_NAMES`, or a
             :class:`~prefopt.acquisition.protocol.Strategy`.
+        initial_data: Earlier feedback of each run, one
+            :class:`~prefopt.data.PreferenceData` per run (e.g. a session's, or
+            :meth:`History.preference_data` of a previous loop): the first model
+            is built from it. On a grid its datapoints must be grid points.
 
     Returns:
         The :class:`History`.
@@ -112,7 +118,8 @@ def run_preference_loop(
         if runs is None or runs < 1:
             raise InputDataError(f"runs must be >= 1 for a BoxDomain, got {runs}")
         loop = BoxLoop(domain, preset, user, chosen, runs)
-    return loop.run(num_trials, make_run_generators(loop.R, generator), progress)
+    gens = make_run_generators(loop.R, generator)
+    return loop.run(num_trials, gens, progress, initial_data)
 
 
 def _choose_strategy(

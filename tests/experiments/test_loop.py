@@ -5,7 +5,7 @@ from collections import Counter
 import pytest
 import torch
 
-from prefopt.data import ComparisonKind
+from prefopt.data import ComparisonKind, PreferenceData
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.models.presets import COSPAR_2D, LINECOSPAR
@@ -202,3 +202,49 @@ def test_preference_data_of_a_run_rebuilds_its_model():
         assert torch.allclose(mean, h.model.candidate_mean()[r], atol=1e-8)
     with pytest.raises(InputDataError, match="run must be"):
         h.preference_data(2)
+
+
+@pytest.mark.parametrize("domain", ["grid", "box"])
+def test_initial_data_continues_earlier_runs(domain):
+    def make():
+        return _grid([0, 1]) if domain == "grid" else _box(2)
+
+    runs = None if domain == "grid" else 2
+    first = run_preference_loop(
+        make(),
+        COSPAR_2D if domain == "grid" else LINECOSPAR,
+        USER,
+        num_trials=6,
+        runs=runs,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+    )
+    earlier = [first.preference_data(r) for r in range(2)]
+    more = run_preference_loop(
+        make(),
+        COSPAR_2D if domain == "grid" else LINECOSPAR,
+        USER,
+        num_trials=4,
+        runs=runs,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+        initial_data=earlier,
+    )
+    for r in range(2):
+        after = more.preference_data(r)
+        assert after.num_comparisons >= earlier[r].num_comparisons
+        # the earlier comparisons are all there, between the same points
+        old = earlier[r].datapoints[earlier[r].comparisons]  # m x 2 x d
+        new = after.datapoints[after.comparisons]  # m' x 2 x d
+        hits = (old.unsqueeze(1) == new.unsqueeze(0)).all(-1).all(-1).any(1)
+        assert hits.all()
+        assert int(more.num_preferences[r, 0]) >= int(first.num_preferences[r, -1])
+
+
+def test_initial_data_is_checked():
+    grid = _grid([0])
+    off_grid = PreferenceData(
+        torch.full((2, 2), 0.123, dtype=torch.float64), torch.tensor([[0, 1]])
+    )
+    with pytest.raises(InputDataError, match="grid points"):
+        run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid])
+    with pytest.raises(InputDataError, match="one PreferenceData per run"):
+        run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid] * 2)
