@@ -2,10 +2,12 @@ r"""What a query strategy returns, and the base class of the strategies.
 
 A :class:`Query` says which actions to execute (``points``) and which pairs of
 actions to ask the person about (``pairs``, indices into ``items``: the new
-actions followed by the buffer of recently executed actions). Strategies follow
-BoTorch's ``generation`` style: the model is bound at construction, candidates
-go in, a :class:`Query` comes out, and every random draw takes a
-``torch.Generator``.
+actions followed by the buffer of recently executed actions). A
+:class:`QueryStrategy` follows BoTorch's ``generation`` style: the model is bound
+at construction, candidates go in, a :class:`Query` comes out, and every random
+draw takes a ``torch.Generator``. The preference loop runs strategies through
+the protocol of :mod:`prefopt.acquisition.protocol`, which builds these each
+iteration from the current model.
 """
 
 from __future__ import annotations
