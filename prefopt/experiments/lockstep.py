@@ -178,8 +178,10 @@ class LockstepLoop:
                 f"strategy {name!r} must return `R x p x 2` pairs and an `R x p` mask, got "
                 f"{tuple(p.shape)} and {tuple(query.pair_mask.shape)}"
             )
-        if p.numel() and (int(p.min()) < 0 or int(p.max()) >= items):
-            raise InputDataError(f"strategy {name!r} returned pairs outside its {items} items")
+        if p.numel():
+            lo, hi = torch.aminmax(p)
+            if int(lo) < 0 or int(hi) >= items:
+                raise InputDataError(f"strategy {name!r} returned pairs outside its {items} items")
         return query
 
     def run_model(self, model: Any, r: int) -> PreferenceGP:

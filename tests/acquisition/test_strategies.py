@@ -156,6 +156,14 @@ class _Broken(Strategy):
         return Query(q.points[..., :1, :], q.candidate_indices, q.items, q.pairs, q.pair_mask)
 
 
+class _OutOfRange(Strategy):
+    name, num_new = "out-of-range", 2
+
+    def propose(self, context: QueryContext) -> Query:
+        q = RandomStrategy().propose(context)
+        return Query(q.points, q.candidate_indices, q.items, q.pairs + 5, q.pair_mask)
+
+
 def test_a_user_written_strategy_runs_in_the_batched_loop():
     h = _loop(_grid([0, 1, 2], coactive=False), _Greedy(), trials=6)
     assert h.points.shape == (3, 6, 2) and (history_frame(h)["strategy"] == "greedy").all()
@@ -168,6 +176,8 @@ def test_a_user_written_strategy_runs_in_the_batched_loop():
 def test_a_query_that_breaks_the_protocol_is_refused():
     with pytest.raises(InputDataError, match="R x k x d"):
         _loop(_grid([0, 1]), _Broken(), seeds=SEEDS[:2])
+    with pytest.raises(InputDataError, match="outside its 2 items"):
+        _loop(_grid([0, 1]), _OutOfRange(), seeds=SEEDS[:2])
     with pytest.raises(InputDataError, match="num_new"):
         bad = _Greedy()
         bad.num_new = 0
