@@ -67,10 +67,10 @@ def demo(
     """A simulated exoskeleton gait-tuning session (LineCoSpar, n = 1, b = 1, coactive)."""
     _threads()
     try:
-        from prefopt.experiments.demo import run_exoskeleton_demo
+        from prefopt.experiments.demos import run_exoskeleton_demo
     except ImportError as err:  # the robots extra is missing
         console.print(f"[yellow]exoskeleton demo unavailable ({err}); running the GP demo")
-        from prefopt.experiments.demo import run_gp_demo
+        from prefopt.experiments.demos import run_gp_demo
 
         console.print(run_gp_demo(out, seed=seed))
         return
@@ -86,7 +86,7 @@ def demo_gp(
 ) -> None:
     """Fit a PreferenceGP to noisy simulated preferences on Branin; plot the posterior."""
     _threads()
-    from prefopt.experiments.demo import run_gp_demo
+    from prefopt.experiments.demos import run_gp_demo
 
     console.print(run_gp_demo(out, seed=seed))
 
@@ -100,6 +100,7 @@ _STUDY_OPTIONS: dict[str, tuple[str, ...]] = {
     "coactive": ("linecospar-hartmann", "exo-polynomials"),
     "redraws": ("linecospar-hartmann",),
     "reference_numerics": ("cospar-2d",),
+    "strategy": PREFERENCE_STUDIES,
     "credit": (*RL_STUDIES, "dps-bandit"),
     "noise": (*RL_STUDIES, "dps-bandit"),
     "method": RL_STUDIES,
@@ -151,6 +152,11 @@ def study(
         "--reference-numerics/--no-reference-numerics",
         help="cospar-2d: reproduce the reference code's silent MAP failure (not a fix).",
     ),
+    strategy: str = typer.Option(
+        None,
+        help="Preference studies: query strategy cospar (default; LineCoSpar in a box) | "
+        "linecospar (box) | dps | eubo | qeubo (box) | random.",
+    ),
 ) -> None:
     """Run a named study; writes results.csv, a plot and summary.txt to the output folder.
 
@@ -167,6 +173,7 @@ def study(
         coactive=coactive,
         redraws=redraws,
         reference_numerics=reference_numerics,
+        strategy=strategy,
         credit=credit,
         noise=noise,
         method=method,
@@ -209,6 +216,8 @@ def _study(
 
         if "trials" in given:
             options["trials"] = given["trials"]
+        if "strategy" in given:
+            options["strategy"] = given["strategy"]
         if name == "cospar-2d":
             options["variant"] = given.get("variant", "n1_b1_coactive")
             options["reference_numerics"] = bool(given.get("reference_numerics", False))

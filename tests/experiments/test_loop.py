@@ -5,7 +5,7 @@ from collections import Counter
 import pytest
 import torch
 
-from prefopt.data import ComparisonKind
+from prefopt.data import ComparisonKind, PreferenceData
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.models.presets import COSPAR_2D, LINECOSPAR
@@ -139,7 +139,15 @@ def test_history_bookkeeping_and_tidy_frame():
     assert (h.num_preferences[:, -1] <= 9).all()  # n = 1, b = 1: at most T - 1 questions
     assert (h.num_preferences.diff(dim=1) >= 0).all()
     frame = history_frame(h, variant="x")
-    assert list(frame.columns[:5]) == ["variant", "run", "trial", "value", "normalized_value"]
+    assert list(frame.columns[:6]) == [
+        "variant",
+        "strategy",
+        "run",
+        "trial",
+        "value",
+        "normalized_value",
+    ]
+    assert (frame["strategy"] == "cospar").all()
     assert frame["trial"].min() == 1 and len(frame) == 20
 
 
@@ -168,3 +176,75 @@ def test_bad_loop_input():
         run_preference_loop(_grid([0]), COSPAR_2D, USER, num_trials=5, num_samples=0)
     with pytest.raises(InputDataError):
         run_preference_loop(_box(1), LINECOSPAR, USER, num_trials=5, runs=None)
+
+
+def test_preference_data_of_a_run_rebuilds_its_model():
+    h = run_preference_loop(
+        _grid([0, 1]),
+        COSPAR_2D,
+        USER,
+        num_trials=8,
+        num_samples=2,
+        buffer_size=1,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+    )
+    for r in range(2):
+        data = h.preference_data(r)
+        assert (data.weights > 0).all() and data.num_points == 900
+        kinds = data.kinds.tolist()
+        assert kinds.count(ComparisonKind.PREFERENCE) == int(h.num_preferences[r, -1])
+        assert kinds.count(ComparisonKind.COACTIVE) == int(h.num_suggestions[r, -1])
+        alone = COSPAR_2D.make_model(
+            data.datapoints, data.comparisons, weights=data.weights, kinds=data.kinds
+        )
+        with torch.no_grad():
+            mean = alone.posterior(data.datapoints).mean.squeeze(-1)
+        assert torch.allclose(mean, h.model.candidate_mean()[r], atol=1e-8)
+    with pytest.raises(InputDataError, match="run must be"):
+        h.preference_data(2)
+
+
+@pytest.mark.parametrize("domain", ["grid", "box"])
+def test_initial_data_continues_earlier_runs(domain):
+    def make():
+        return _grid([0, 1]) if domain == "grid" else _box(2)
+
+    runs = None if domain == "grid" else 2
+    first = run_preference_loop(
+        make(),
+        COSPAR_2D if domain == "grid" else LINECOSPAR,
+        USER,
+        num_trials=6,
+        runs=runs,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+    )
+    earlier = [first.preference_data(r) for r in range(2)]
+    more = run_preference_loop(
+        make(),
+        COSPAR_2D if domain == "grid" else LINECOSPAR,
+        USER,
+        num_trials=4,
+        runs=runs,
+        generator=RunGenerators.from_seeds(SEEDS[:2]),
+        initial_data=earlier,
+    )
+    for r in range(2):
+        after = more.preference_data(r)
+        assert after.num_comparisons >= earlier[r].num_comparisons
+        # the earlier comparisons are all there, between the same points
+        old = earlier[r].datapoints[earlier[r].comparisons]  # m x 2 x d
+        new = after.datapoints[after.comparisons]  # m' x 2 x d
+        hits = (old.unsqueeze(1) == new.unsqueeze(0)).all(-1).all(-1).any(1)
+        assert hits.all()
+        assert int(more.num_preferences[r, 0]) >= int(first.num_preferences[r, -1])
+
+
+def test_initial_data_is_checked():
+    grid = _grid([0])
+    off_grid = PreferenceData(
+        torch.full((2, 2), 0.123, dtype=torch.float64), torch.tensor([[0, 1]])
+    )
+    with pytest.raises(InputDataError, match="grid points"):
+        run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid])
+    with pytest.raises(InputDataError, match="one PreferenceData per run"):
+        run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid] * 2)
