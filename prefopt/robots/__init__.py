@@ -34,10 +34,8 @@ if not hasattr(_pin, "rnea"):  # pragma: no cover - depends on the environment
     )
 
 from prefopt.robots.compass_gait import (
-    COSPAR_COT_FIT,
     CompassGait,
     CompassGaitStep,
-    cospar_cot,
 )
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
 from prefopt.robots.device import DEVICE_LIMITS, available_torque
@@ -80,7 +78,6 @@ def __getattr__(name: str) -> object:
 
 
 __all__ = [
-    "COSPAR_COT_FIT",
     "DEVICE_LIMITS",
     "GAIT_BOUNDS",
     "GAIT_GRID_SIZES",
@@ -106,7 +103,6 @@ __all__ = [
     "build_exoskeleton",
     "contact_jacobian",
     "contact_wrenches",
-    "cospar_cot",
     "cost_of_transport",
     "exoskeleton_urdf",
     "friction_pyramid",

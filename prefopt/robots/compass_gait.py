@@ -28,7 +28,8 @@ hip is ahead (downhill, ``+x``) of the foot: stance ``theta_st``, swing
   \dot\theta_{st})| dt` over :math:`(2m + m_h) g d` for a step of length ``d``.
 
 The CoSpar compass-gait study used only a fitted polynomial (fixed speed);
-:func:`cospar_cot` reproduces it for comparison (``ernovoseller/CoSpar``, MIT).
+:func:`prefopt.simulation.compass_gait_cot` holds it for comparison
+(``ernovoseller/CoSpar``, MIT).
 """
 
 from __future__ import annotations
@@ -43,20 +44,9 @@ from scipy.optimize import brentq, root
 from prefopt.exceptions import InputDataError, ModelFittingError
 
 __all__ = [
-    "COSPAR_COT_FIT",
     "CompassGait",
     "CompassGaitStep",
-    "cospar_cot",
 ]
-
-#: CoSpar's 5th-order fit of COT against step length (m), highest power first.
-COSPAR_COT_FIT = (-660.1898, 556.5202, -186.4672, 34.1877, -3.4090, 0.1602)
-
-
-def cospar_cot(step_length: np.ndarray | float) -> np.ndarray:
-    """CoSpar's fitted compass-gait COT at fixed speed, for step lengths in m."""
-    return np.polyval(COSPAR_COT_FIT, np.asarray(step_length, dtype=np.float64))
-
 
 @dataclass(frozen=True)
 class CompassGaitStep:

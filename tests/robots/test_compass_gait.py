@@ -4,11 +4,13 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("pinocchio")
 
 from prefopt.exceptions import InputDataError
-from prefopt.robots.compass_gait import CompassGait, cospar_cot
+from prefopt.robots.compass_gait import CompassGait
+from prefopt.simulation import compass_gait_cot
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +83,9 @@ def test_impact_stops_the_new_stance_foot_and_conserves_momentum() -> None:
 
 
 def test_cospar_polynomial() -> None:
-    assert cospar_cot(0.1322) == pytest.approx(0.01953, abs=1e-5)
-    grid = np.linspace(0.08, 0.18, 24)
-    assert int(np.argmin(cospar_cot(grid))) == 12
+    assert float(compass_gait_cot(torch.tensor(0.1322))) == pytest.approx(0.01953, abs=1e-5)
+    grid = torch.linspace(0.08, 0.18, 24, dtype=torch.float64)
+    assert int(compass_gait_cot(grid).argmin()) == 12
 
 
 def test_bad_parameters() -> None:
