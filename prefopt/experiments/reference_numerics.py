@@ -89,7 +89,7 @@ def apply_reference_numerics(model: PreferenceGP, num_items: int) -> Tensor:
         assert M is not None
         beta = torch.where(mask.unsqueeze(-1), torch.zeros_like(exact.beta), exact.beta)
         at = state_at(M, beta, model.likelihood, model.weights)
-        model._state = LaplaceState(
-            at.beta, at.z, at.sqrt_lam, at.chol, exact.num_iter, exact.converged, M
+        model.replace_laplace_state(
+            LaplaceState(at.beta, at.z, at.sqrt_lam, at.chol, exact.num_iter, exact.converged, M)
         )
     return mask

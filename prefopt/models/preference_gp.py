@@ -628,6 +628,28 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             return laplace.differentiable_state(M, self._state, self.likelihood, weights)
         return self._state
 
+    def replace_laplace_state(self, state: laplace.LaplaceState) -> None:
+        """Use ``state`` as the Laplace state of the current data and hyperparameters.
+
+        For reproducing another code's numerics (e.g. a solver that stopped early):
+        posteriors, samples and the evidence then read ``state`` until the data or
+        the hyperparameters change, when the mode is found again.
+
+        Raises:
+            InputDataError: If ``state``'s dual variable does not have the model's
+                `batch_shape x m` shape.
+        """
+        _, comparisons, _, _ = self._require_data("a Laplace state")
+        expected = (*self.batch_shape, comparisons.shape[-2])
+        if tuple(state.beta.shape) != expected:
+            raise InputDataError(
+                f"the state's dual variable must be `batch_shape x m` = {expected}, got "
+                f"{tuple(state.beta.shape)}"
+            )
+        self.laplace_state()  # computes the cache key of the current values
+        self._state = state
+        self._warm_beta = state.beta
+
     def log_marginal_likelihood(self) -> Tensor:
         """Laplace log evidence (`batch_shape`), differentiable in the hyperparameters.
 
