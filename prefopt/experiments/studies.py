@@ -37,6 +37,7 @@ from prefopt.experiments.results import (
     plot_learning_curves,
 )
 from prefopt.models.presets import COSPAR_2D, COSPAR_COMPASS_GAIT, LINECOSPAR
+from prefopt.random import make_run_generators
 from prefopt.simulation import (
     EXO_LOWER,
     EXO_STEPS,
@@ -44,6 +45,7 @@ from prefopt.simulation import (
     CoSparGradientFeedback,
     GradientFeedback,
     RandomStepFeedback,
+    SeparablePolynomialObjective,
     SimulatedUser,
     compass_gait_objective,
     hartmann,
@@ -121,6 +123,33 @@ def _write(
     return StudyResult(frame, summary, files)
 
 
+def _run_bounds(runs: int, run_range: tuple[int, int] | None) -> tuple[int, int]:
+    """``(a, b)`` of ``run_range`` (``(0, runs)`` if None), checked: ``0 <= a < b <= runs``."""
+    if run_range is None:
+        return 0, runs
+    a, b = (int(v) for v in run_range)
+    if not 0 <= a < b <= runs:
+        raise InputDataError(f"run_range must satisfy 0 <= a < b <= runs={runs}, got {run_range}")
+    return a, b
+
+
+def _run_subset(
+    runs: int, run_range: tuple[int, int] | None, generator: torch.Generator
+) -> tuple[int, int, torch.Generator | list[torch.Generator]]:
+    """Runs ``[a, b)`` of a ``runs``-run study and their generators.
+
+    The per-run generators are drawn from ``generator`` exactly as for the whole
+    study, so run ``r`` of a subset equals run ``r`` of the whole study.
+
+    Raises:
+        InputDataError: If the range is not ``0 <= a < b <= runs``.
+    """
+    a, b = _run_bounds(runs, run_range)
+    if run_range is None:
+        return a, b, generator
+    return a, b, make_run_generators(runs, generator).generators[a:b]
+
+
 def _marks(trials: int, base: tuple[int, ...] = DEFAULT_TRIALS) -> list[int]:
     """The trials a summary reports: the reference trials up to ``trials``, and the last."""
     return sorted({t for t in base if t <= trials} | {trials})
@@ -144,8 +173,13 @@ def cospar_2d(
     reference_numerics: bool = False,
     out: Path | None = None,
     progress: Progress | None = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """CoSpar on the 100 shipped 2-D functions; run ``r`` uses function ``r``.
+
+    ``run_range=(a, b)`` runs only runs ``[a, b)`` of the ``runs``-run study (the
+    same for every study): each run gets the seed and function it has in the
+    whole study, and the ``run`` column keeps its index there.
 
     ``reference_numerics=True`` reproduces the reference code's silent MAP
     failure (:mod:`prefopt.experiments.reference_numerics`), which is what makes
@@ -160,7 +194,8 @@ def cospar_2d(
         )
     if not 1 <= runs <= 100:
         raise InputDataError(f"cospar-2d has 100 functions: runs must be in [1, 100], got {runs}")
-    objectives = load_cospar_2d_objectives()[torch.arange(runs)]
+    first, stop = _run_bounds(runs, run_range)
+    objectives = load_cospar_2d_objectives()[torch.arange(first, stop)]
     marks = _marks(trials)
     ref_marks = [t for t in marks if t <= REFERENCE_TRIALS]
     # the reference over the same functions (run r used function r)
@@ -173,7 +208,7 @@ def cospar_2d(
             objectives.values,
             coactive=CoSparGradientFeedback(objectives) if coactive else None,
         )
-        gen = torch.Generator().manual_seed(seed)
+        gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))[2]
         hist = run_preference_loop(
             domain,
             COSPAR_2D,
@@ -186,6 +221,7 @@ def cospar_2d(
             reference_numerics=reference_numerics,
         )
         frame = history_frame(hist, variant=v)
+        frame["run"] += first
         which = "" if runs == 100 else f" on functions 0-{runs - 1}"
         title = f"cospar-2d {v} ({runs} runs; reference: shipped CoSpar results{which})"
         if reference_numerics:
@@ -207,12 +243,13 @@ def compass_gait(
     seed: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """Self-Sparring (``n = 2, b = 0``) over 24 step lengths, lower COT preferred."""
     obj = compass_gait_objective()
-    values = obj.values.expand(runs, -1)
+    first, stop, gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))
+    values = obj.values.expand(stop - first, -1)
     domain = GridDomain(obj.points, values)
-    gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
         domain,
         COSPAR_COMPASS_GAIT,
@@ -224,6 +261,7 @@ def compass_gait(
         progress=progress,
     )
     frame = history_frame(hist, variant="compass_gait_n2_b0")
+    frame["run"] += first
     idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
     frame["step_length_index"] = idx.reshape(-1).numpy()
     last = idx[:, -10:]
@@ -254,6 +292,7 @@ def linecospar_hartmann(
     max_redraws: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """LineCoSpar on negated Hartmann 3 or 6 (step 0.1, deterministic answers).
 
@@ -269,7 +308,8 @@ def linecospar_hartmann(
     n, b = nb[variant]
     H = hartmann(dims[function])
     assert H.optimal_value is not None
-    opt = torch.full((runs,), float(H.optimal_value), dtype=torch.float64)
+    first, stop, gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))
+    opt = torch.full((stop - first,), float(H.optimal_value), dtype=torch.float64)
     domain = BoxDomain(
         H.bounds,
         torch.full((H.dim,), 0.1, dtype=torch.float64),
@@ -278,7 +318,6 @@ def linecospar_hartmann(
         coactive=GradientFeedback(H, H.bounds) if coactive else None,
         max_redraws=max_redraws,
     )
-    gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
         domain,
         LINECOSPAR,
@@ -286,13 +325,14 @@ def linecospar_hartmann(
         num_trials=trials,
         num_samples=n,
         buffer_size=b,
-        runs=runs,
+        runs=stop - first,
         generator=gen,
         progress=progress,
     )
     name = f"{function}_{variant}" + ("_coactive" if coactive else "")
     label = name + (f"_redraws{max_redraws}" if max_redraws else "")
     frame = history_frame(hist, variant=label)
+    frame["run"] += first
     summary = _linecospar_summary(
         frame, name, f"linecospar-hartmann {label} ({runs} runs, seed {seed})", trials
     )
@@ -347,6 +387,7 @@ def exo_polynomials(
     seed: int = 0,
     out: Path | None = None,
     progress: Progress | None = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """LineCoSpar (``n = 1, b = 1``) on seeded random polynomials over the exoskeleton box.
 
@@ -359,6 +400,11 @@ def exo_polynomials(
     # answers) is the same whatever the number of runs
     loop_gen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
     polys = sample_exo_polynomials(runs, generator=gen)
+    first, stop, loop_gen = _run_subset(runs, run_range, loop_gen)  # type: ignore[assignment]
+    if run_range is not None:
+        polys = SeparablePolynomialObjective(
+            polys.coefficients[first:stop], polys.weights[first:stop], polys.bounds, name=polys.name
+        )
     lo = torch.tensor(EXO_LOWER, dtype=torch.float64)
     hi = torch.tensor(EXO_UPPER, dtype=torch.float64)
     span = hi - lo
@@ -384,12 +430,13 @@ def exo_polynomials(
         num_trials=trials,
         num_samples=1,
         buffer_size=1,
-        runs=runs,
+        runs=stop - first,
         generator=loop_gen,
         progress=progress,
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)
+    frame["run"] += first
     marks = _marks(trials, (10, 25, 50, 100, 150))
     cmp = compare_to_reference(frame, {t: float("nan") for t in marks})
     summary = _table(cmp, f"exo-polynomials {name} ({runs} runs; no published numbers)")

@@ -1,0 +1,273 @@
+r"""Sweep specifications: a ``SPEC.toml`` parsed and checked into chunk tasks.
+
+A spec names one ``prefopt study`` and a grid over its options and seeds::
+
+    study = "cospar-2d"
+    runs = 100            # per configuration
+    runs_per_task = 20    # one task is one batched study chunk of this many runs
+    trials = 30           # any other top-level key: a study option for every configuration
+    [grid]
+    variant = ["n1_b1", "n2_b0", "n1_b1_coactive"]
+    seed = [0, 1, 2]
+
+Option names are those of ``prefopt study`` (``trials``, ``iterations``,
+``variant``, ``function``, ``coactive``, ``redraws``, ``reference_numerics``,
+``credit``, ``noise``, ``method``) plus ``seed``. Everything is checked here,
+before any task starts: the study, every key, every value, the counts. A
+configuration is one point of the grid; its runs ``[0, runs)`` are cut into
+chunks ``[a, b)`` of ``runs_per_task`` runs, and every chunk is a
+:class:`ChunkTask` whose ``task_id`` hashes the study, the configuration (seed
+included) and the run range, so a finished chunk is recognised on a rerun.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from prefopt.exceptions import InputDataError
+from prefopt.experiments.studies import COSPAR_VARIANTS, STUDIES
+from prefopt.rl.study import METHODS as RL_METHODS
+from prefopt.rl.study import STUDIES as RL_STUDY_NAMES
+
+__all__ = ["ChunkTask", "SweepSpec", "load_spec", "parse_spec"]
+
+PREFERENCE_STUDIES = tuple(STUDIES)
+RL_STUDIES = tuple(RL_STUDY_NAMES)
+BANDIT_STUDY = "dps-bandit"
+ALL_STUDIES = (*PREFERENCE_STUDIES, *RL_STUDIES, BANDIT_STUDY)
+#: Runs of one configuration when the spec gives none (as ``prefopt study``).
+DEFAULT_RUNS = {**dict.fromkeys(PREFERENCE_STUDIES, 100), **dict.fromkeys(RL_STUDIES, 20)}
+DEFAULT_RUNS[BANDIT_STUDY] = 100
+_SPEC_KEYS = ("study", "runs", "runs_per_task", "grid")
+_FORMAT = 1  # bumped if the meaning of a task changes, so old outputs are not reused
+
+
+def _positive_int(key: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise InputDataError(f"{key} must be an integer >= 1, got {value!r}")
+
+
+def _nonnegative_int(key: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise InputDataError(f"{key} must be an integer >= 0, got {value!r}")
+
+
+def _boolean(key: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise InputDataError(f"{key} must be true or false, got {value!r}")
+
+
+def _choice(*choices: str) -> Callable[[str, object], None]:
+    def check(key: str, value: object) -> None:
+        if value not in choices:
+            raise InputDataError(f"{key} must be one of {list(choices)}, got {value!r}")
+
+    return check
+
+
+def _variant(study: str) -> Callable[[str, object], None]:
+    if study == "cospar-2d":
+        return _choice(*COSPAR_VARIANTS)  # ('all' would put several variants in one task)
+    return _choice("n1_b1", "n3_b0")
+
+
+def _credit(study: str) -> Callable[[str, object], None]:
+    if study == BANDIT_STUDY:
+        from prefopt.rl.bandits import BANDIT_CREDITS
+
+        return _choice(*BANDIT_CREDITS)
+    from prefopt.rl.credit import CREDIT_MODELS
+
+    return _choice(*CREDIT_MODELS)
+
+
+def _noise(study: str) -> Callable[[str, object], None]:
+    def check(key: str, value: object) -> None:
+        if not isinstance(value, str):
+            raise InputDataError(f"{key} must be a string such as 'logistic:1', got {value!r}")
+        try:
+            if study == BANDIT_STUDY:
+                from prefopt.rl.bandits import DuelingFeedback
+
+                DuelingFeedback.parse(value)
+            else:
+                from prefopt.rl.feedback import parse_noise
+
+                parse_noise(value)
+        except InputDataError as err:
+            raise InputDataError(f"{key} = {value!r} is not a noise model of {study}: {err}")
+
+    return check
+
+
+# spec option -> (the studies it applies to, a checker of one value given the study)
+_OPTIONS: dict[str, tuple[tuple[str, ...], Callable[[str], Callable[[str, object], None]]]] = {
+    "seed": (ALL_STUDIES, lambda s: _nonnegative_int),
+    "trials": (PREFERENCE_STUDIES, lambda s: _positive_int),
+    "iterations": ((*RL_STUDIES, BANDIT_STUDY), lambda s: _positive_int),
+    "variant": (("cospar-2d", "linecospar-hartmann"), _variant),
+    "function": (("linecospar-hartmann",), lambda s: _choice("h3", "h6")),
+    "coactive": (("linecospar-hartmann", "exo-polynomials"), lambda s: _boolean),
+    "redraws": (("linecospar-hartmann",), lambda s: _nonnegative_int),
+    "reference_numerics": (("cospar-2d",), lambda s: _boolean),
+    "credit": ((*RL_STUDIES, BANDIT_STUDY), _credit),
+    "noise": ((*RL_STUDIES, BANDIT_STUDY), _noise),
+    "method": (RL_STUDIES, lambda s: _choice(*RL_METHODS)),
+}
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """Runs ``[a, b)`` of one configuration of a study: one sweep task.
+
+    Attributes:
+        study: The study name (as ``prefopt study``).
+        runs: Runs of the whole configuration.
+        options: The configuration: ``(option, value)`` pairs, sorted, seed included.
+        run_range: ``(a, b)``.
+        config_id: Hash of the study, ``runs`` and the configuration.
+        task_id: Hash of the configuration and the run range (names the output file).
+    """
+
+    study: str
+    runs: int
+    options: tuple[tuple[str, object], ...]
+    run_range: tuple[int, int]
+    config_id: str
+    task_id: str
+
+    @property
+    def label(self) -> str:
+        """``key=value`` pairs of the configuration, e.g. ``seed=0 variant=n1_b1``."""
+        return " ".join(f"{k}={v}" for k, v in self.options)
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A checked sweep specification.
+
+    Attributes:
+        study: The study name.
+        runs: Runs per configuration.
+        runs_per_task: Runs per chunk task.
+        fixed: Options shared by every configuration.
+        grid: Swept options and their values (in spec order).
+    """
+
+    study: str
+    runs: int
+    runs_per_task: int
+    fixed: dict[str, object]
+    grid: dict[str, list[object]]
+
+    def configurations(self) -> list[dict[str, object]]:
+        """Every point of the grid merged with the fixed options (``seed`` default 0)."""
+        keys = list(self.grid)
+        out = []
+        for values in itertools.product(*(self.grid[k] for k in keys)):
+            config = {"seed": 0, **self.fixed, **dict(zip(keys, values, strict=True))}
+            out.append(dict(sorted(config.items())))
+        return out
+
+    def tasks(self) -> list[ChunkTask]:
+        """The chunk tasks of every configuration, configuration by configuration."""
+        tasks = []
+        for config in self.configurations():
+            options = tuple(config.items())
+            config_id = _digest({"study": self.study, "runs": self.runs, "options": options})
+            for a in range(0, self.runs, self.runs_per_task):
+                b = min(a + self.runs_per_task, self.runs)
+                task_id = _digest({"config": config_id, "run_range": [a, b], "format": _FORMAT})
+                tasks.append(ChunkTask(self.study, self.runs, options, (a, b), config_id, task_id))
+        return tasks
+
+
+def _digest(payload: dict[str, object]) -> str:
+    text = json.dumps(payload, sort_keys=True, default=list)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and check a ``SPEC.toml`` (see the module docstring).
+
+    Raises:
+        InputDataError: If the file is missing or not TOML, or on anything
+            :func:`parse_spec` refuses.
+    """
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as err:
+        raise InputDataError(f"cannot read the sweep spec {str(path)!r}: {err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise InputDataError(f"the sweep spec {str(path)!r} is not valid TOML: {err}") from err
+    return parse_spec(raw)
+
+
+def parse_spec(raw: dict[str, object]) -> SweepSpec:
+    """Check a parsed spec and build the :class:`SweepSpec`.
+
+    Raises:
+        InputDataError: On an unknown study, an unknown key or one that does not
+            apply to the study, a bad value (in the grid too), an empty grid or
+            an empty value list, a key both fixed and swept, a repeated grid
+            value, ``runs`` or ``runs_per_task`` below 1, or chunks that the
+            study cannot run (``dps-bandit`` runs all its runs in one task).
+    """
+    study = raw.get("study")
+    if study not in ALL_STUDIES:
+        raise InputDataError(f"unknown study {study!r}; expected one of {', '.join(ALL_STUDIES)}")
+    assert isinstance(study, str)
+    runs = raw.get("runs", DEFAULT_RUNS[study])
+    _positive_int("runs", runs)
+    assert isinstance(runs, int)
+    if study == "cospar-2d" and runs > 100:
+        raise InputDataError(f"cospar-2d has 100 functions: runs must be in [1, 100], got {runs}")
+    per_task = raw.get("runs_per_task", runs)
+    _positive_int("runs_per_task", per_task)
+    assert isinstance(per_task, int)
+    per_task = min(per_task, runs)
+    if study == BANDIT_STUDY and per_task < runs:
+        raise InputDataError(
+            f"dps-bandit runs all of a configuration's runs in one task: runs_per_task must "
+            f"be >= runs={runs}, got {per_task}"
+        )
+    grid = raw.get("grid")
+    if not isinstance(grid, dict) or not grid:
+        raise InputDataError(
+            "the sweep spec needs a non-empty [grid] table of option = [values] "
+            f"(e.g. seed = [0]), got {grid!r}"
+        )
+    fixed = {k: v for k, v in raw.items() if k not in _SPEC_KEYS}
+    for key, value in fixed.items():
+        _check(study, key, value)
+    swept: dict[str, list[object]] = {}
+    for key, values in grid.items():
+        if key in fixed:
+            raise InputDataError(f"{key!r} is both a fixed option and a [grid] key")
+        if not isinstance(values, list) or not values:
+            raise InputDataError(f"[grid] {key} must be a non-empty list of values, got {values!r}")
+        for value in values:
+            _check(study, key, value)
+        if len({json.dumps(v) for v in values}) != len(values):
+            raise InputDataError(f"[grid] {key} repeats a value: {values!r}")
+        swept[key] = list(values)
+    return SweepSpec(study, runs, per_task, fixed, swept)
+
+
+def _check(study: str, key: str, value: object) -> None:
+    if key not in _OPTIONS:
+        known = ", ".join([*_SPEC_KEYS, *_OPTIONS])
+        raise InputDataError(f"unknown sweep spec key {key!r}; expected one of: {known}")
+    studies, checker = _OPTIONS[key]
+    if study not in studies:
+        raise InputDataError(
+            f"option {key!r} does not apply to study {study!r}; it applies to: {', '.join(studies)}"
+        )
+    checker(study)(key, value)
