@@ -249,6 +249,20 @@ def _study(
     console.print(f"[green]wrote {out}")
 
 
+@app.command()
+def sweep(
+    spec: Path = typer.Argument(..., help="SPEC.toml: a study and a [grid] of its options."),
+    out: Path = typer.Option(..., help="Output folder (results.parquet/, summary.txt, plots/)."),
+    workers: int = typer.Option(None, help="Local worker processes (default: all cores)."),
+    scheduler: str = typer.Option(None, help="Address of a running Dask scheduler."),
+    retries: int = typer.Option(2, help="Retries of a task that raises."),
+) -> None:
+    """Run a sweep of a study's options and seeds on a Dask cluster (resumable)."""
+    from prefopt.experiments.sweep_cli import sweep_main
+
+    raise typer.Exit(sweep_main(spec, out, workers, scheduler, retries, console))
+
+
 def _mount_robots() -> None:
     try:
         from prefopt.robots.cli import gait_app

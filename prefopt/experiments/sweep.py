@@ -40,7 +40,14 @@ from prefopt.exceptions import InputDataError
 from prefopt.experiments.sweep_spec import ChunkTask, SweepSpec
 from prefopt.experiments.sweep_tasks import CONFIG_PREFIX, run_chunk
 
-__all__ = ["SweepReport", "read_results", "run_sweep"]
+__all__ = [
+    "CONFIG_PREFIX",
+    "SweepReport",
+    "config_columns",
+    "part_path",
+    "read_results",
+    "run_sweep",
+]
 
 RESULTS = "results.parquet"
 FAILURES = "failures.csv"
@@ -174,7 +181,7 @@ def run_sweep(
                     report.failed.append(_failure(chunk, future))
                 future.release()
                 if bar is not None:
-                    bar(report, time.perf_counter() - start)
+                    bar(report)
     report.elapsed = time.perf_counter() - start
     if report.failed:
         pd.DataFrame(report.failed).to_csv(out / FAILURES, index=False)
@@ -198,7 +205,7 @@ def _failure(chunk: ChunkTask, future: object) -> dict[str, str]:
     }
 
 
-def _bar(stack: ExitStack, report: SweepReport) -> Callable[[SweepReport, float], None]:
+def _bar(stack: ExitStack, report: SweepReport) -> Callable[[SweepReport], None]:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     bar = stack.enter_context(
@@ -213,17 +220,8 @@ def _bar(stack: ExitStack, report: SweepReport) -> Callable[[SweepReport, float]
     done = report.skipped
     job = bar.add_task("sweep", total=report.total, completed=done, failures=0)
 
-    def update(rep: SweepReport, elapsed: float) -> None:
+    def update(rep: SweepReport) -> None:
         finished = rep.skipped + rep.completed + len(rep.failed)
         bar.update(job, completed=finished, failures=len(rep.failed))
 
     return update
-
-
-def config_columns(frame: pd.DataFrame, spec: SweepSpec) -> list[str]:
-    """The configuration's option columns of a results table (seed included)."""
-    keys = {"seed", *spec.fixed, *spec.grid}
-    return [c for c in frame.columns if c in keys]
-
-
-__all__ += ["CONFIG_PREFIX", "config_columns", "part_path"]

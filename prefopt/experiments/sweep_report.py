@@ -99,7 +99,9 @@ def write_summary(
         )
     if report.failed:
         lines += ["", f"failed tasks ({len(report.failed)}; see failures.csv):"]
-        lines += [f"  {f['task']} {f['configuration']} runs {f['run_range']}" for f in report.failed]
+        lines += [
+            f"  {f['task']} {f['configuration']} runs {f['run_range']}" for f in report.failed
+        ]
     summary = out / "summary.txt"
     summary.write_text("\n".join(lines) + "\n")
     return [summary, *files]

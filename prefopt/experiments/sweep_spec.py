@@ -101,7 +101,9 @@ def _noise(study: str) -> Callable[[str, object], None]:
 
                 parse_noise(value)
         except InputDataError as err:
-            raise InputDataError(f"{key} = {value!r} is not a noise model of {study}: {err}")
+            raise InputDataError(
+                f"{key} = {value!r} is not a noise model of {study}: {err}"
+            ) from err
 
     return check
 

@@ -98,7 +98,7 @@ def run_chunk(task: ChunkTask) -> pd.DataFrame:
     """
     torch.set_num_threads(1)
     frame = study_frame(task)
-    front = {
+    front: dict[str, object] = {
         f"{CONFIG_PREFIX}study": task.study,
         f"{CONFIG_PREFIX}config": task.config_id,
         f"{CONFIG_PREFIX}task": task.task_id,
