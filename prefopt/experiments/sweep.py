@@ -43,7 +43,6 @@ from prefopt.experiments.sweep_tasks import CONFIG_PREFIX, run_chunk
 __all__ = [
     "CONFIG_PREFIX",
     "SweepReport",
-    "config_columns",
     "part_path",
     "read_results",
     "run_sweep",
