@@ -102,3 +102,19 @@ def evaluate(
 def _finite(values: dict[str, float]) -> dict[str, float | str]:
     """Non-finite floats as strings, so the output is strict JSON."""
     return {k: v if math.isfinite(v) else str(v) for k, v in values.items()}
+
+
+@gait_app.command("lattice")
+def lattice(
+    out: str = typer.Option(..., help="Parquet file to write."),
+    workers: int = typer.Option(None, help="Local worker processes (default: all cores)."),
+    scheduler: str = typer.Option(None, help="Address of a running Dask scheduler."),
+    levels: str = typer.Option(
+        None, help="A coarse sub-lattice: 6 comma-separated counts, e.g. 3,3,2,2,2,2."
+    ),
+    block_size: int = typer.Option(1000, help="Gaits per task."),
+) -> None:
+    """Evaluate every gait of the 162,000-gait grid (metrics, margins) into one Parquet file."""
+    from prefopt.robots.lattice import lattice_main
+
+    raise typer.Exit(lattice_main(out, workers, scheduler, levels, block_size))

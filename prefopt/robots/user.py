@@ -32,6 +32,7 @@ it costs a few hundred gait evaluations (about a second).
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -85,6 +86,8 @@ class ExoskeletonUtility:
 
     name = "exoskeleton_user"
     dim = 6
+    #: How the last :meth:`optimum` was found (None before the first call).
+    optimum_source: str | None = None
 
     def __init__(
         self,
@@ -168,16 +171,27 @@ class ExoskeletonUtility:
         *,
         coarse_levels: tuple[int, ...] = (3, 3, 2, 2, 2, 2),
         top_k: int = 20,
+        lattice_file: str | Path | None = None,
     ) -> tuple[Tensor, float]:
         """The subject's best gait on the study grid (see the module docstring).
+
+        :attr:`optimum_source` says which way it was found.
 
         Args:
             coarse_levels: Lattice points per parameter for the surrogate.
             top_k: Surrogate-best grid points evaluated exactly.
+            lattice_file: A file of ``prefopt gait lattice``: the exact optimum over
+                its gaits (of the whole grid: the global optimum), instead of
+                the surrogate and the hill climb.
 
         Returns:
             ``(x_star, u_star)``: ``6`` normalized grid point and its utility.
         """
+        if lattice_file is not None:
+            from prefopt.robots.lattice import lattice_optimum
+
+            x_lattice, u_lattice, self.optimum_source = lattice_optimum(self, lattice_file)
+            return x_lattice, u_lattice
         if len(coarse_levels) != 6 or min(coarse_levels) < 1:
             raise InputDataError(
                 f"Expected 6 positive coarse_levels, got {tuple(coarse_levels)}."
@@ -226,6 +240,7 @@ class ExoskeletonUtility:
                 if u > best_u + 1e-12:
                     best_key, best_u, improved = tuple(moved), u, True
         x_star = indices_to_normalized(torch.tensor(best_key))
+        self.optimum_source = "coarse lattice surrogate + hill climb (a local optimum)"
         return x_star, best_u
 
     def _exact(self, key: tuple[int, ...]) -> float:
