@@ -161,6 +161,50 @@ def test_a_worker_killed_during_a_task_loses_and_duplicates_nothing(client, tmp_
     client.wait_for_workers(2, timeout=60)  # the nanny restarted the killed worker
 
 
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [
+        ("cospar-2d", {"variant": "n1_b1_coactive", "trials": 8}),
+        ("compass-gait", {"trials": 6}),
+        ("linecospar-hartmann", {"function": "h3", "variant": "n1_b1", "trials": 6}),
+        ("exo-polynomials", {"trials": 6}),
+    ],
+)
+def test_run_range_chunks_equal_the_whole_study_bit_for_bit(name, options):
+    whole = run_study(name, runs=5, seed=3, **options).frame
+    chunks = [run_study(name, runs=5, seed=3, run_range=r, **options).frame for r in CHUNKS]
+    pd.testing.assert_frame_equal(pd.concat(chunks, ignore_index=True), whole, check_exact=True)
+
+
+CHUNKS = [(0, 2), (2, 3), (3, 5)]
+
+
+@pytest.mark.parametrize("run_range", [(0, 0), (3, 2), (-1, 2), (0, 6)])
+def test_bad_run_range_is_refused(run_range):
+    with pytest.raises(InputDataError, match="run_range must satisfy"):
+        run_study("compass-gait", runs=5, trials=2, run_range=run_range)
+
+
+def test_cli_exits_1_naming_the_failed_tasks(tmp_path, monkeypatch):
+    import prefopt.experiments.sweep as sweep_module
+
+    def fake_run_sweep(spec, out, **kwargs):
+        report = sweep_module.SweepReport(3, 0, 2, out=Path(out))
+        report.failed = [
+            {"task": "abc", "configuration": "seed=1", "run_range": "[2, 4)", "error": "boom"}
+        ]
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "summary.txt").write_text("summary\n")
+        return report
+
+    monkeypatch.setattr(sweep_module, "run_sweep", fake_run_sweep)
+    spec = tmp_path / "spec.toml"
+    spec.write_text('study = "compass-gait"\nruns = 4\n[grid]\nseed = [0, 1]\n')
+    result = CliRunner().invoke(app, ["sweep", str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 1
+    assert "1 of 3 tasks failed" in result.output and "seed=1 runs [2, 4): boom" in result.output
+
+
 def test_rl_chunks_equal_the_whole_study():
     spec = parse_spec(
         {
