@@ -33,6 +33,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
@@ -99,17 +100,13 @@ def read_results(out: str | Path) -> pd.DataFrame:
     return pd.read_parquet(folder)
 
 
-def _client(
-    stack: ExitStack, client: object | None, workers: int | None, scheduler: str | None
-) -> object:
+def _client(stack: ExitStack, client: Any, workers: int | None, scheduler: str | None) -> Any:
     from distributed import Client, LocalCluster
 
     if client is not None:
         return client
     if scheduler is not None:
         return stack.enter_context(Client(scheduler))
-    if workers is not None and workers < 1:
-        raise InputDataError(f"workers must be >= 1, got {workers}")
     n = workers or os.cpu_count() or 1
     cluster = stack.enter_context(
         LocalCluster(n_workers=n, processes=True, threads_per_worker=1, dashboard_address=None)
@@ -123,7 +120,7 @@ def run_sweep(
     *,
     workers: int | None = None,
     scheduler: str | None = None,
-    client: object | None = None,
+    client: Any = None,
     retries: int = 2,
     task: Callable[[ChunkTask], pd.DataFrame] = run_chunk,
     progress: bool = True,
@@ -151,6 +148,8 @@ def run_sweep(
 
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise InputDataError(f"retries must be an integer >= 0, got {retries!r}")
+    if workers is not None and workers < 1:
+        raise InputDataError(f"workers must be >= 1, got {workers}")
     start = time.perf_counter()
     out = Path(out)
     (out / RESULTS).mkdir(parents=True, exist_ok=True)
@@ -163,7 +162,7 @@ def run_sweep(
         if todo:
             cl = _client(stack, client, workers, scheduler)
             token = uuid.uuid4().hex[:8]  # this sweep's keys: never another's futures
-            futures = cl.map(  # type: ignore[attr-defined]
+            futures = cl.map(
                 task,
                 todo,
                 key=[f"prefopt-sweep-{t.task_id}-{token}" for t in todo],
@@ -190,9 +189,9 @@ def run_sweep(
     return report
 
 
-def _failure(chunk: ChunkTask, future: object) -> dict[str, str]:
+def _failure(chunk: ChunkTask, future: Any) -> dict[str, str]:
     try:
-        exc = future.exception()  # type: ignore[attr-defined]
+        exc = future.exception()
         error = "".join(traceback.format_exception_only(type(exc), exc)).strip()
     except Exception as err:  # a cancelled future has no exception to give
         error = f"{type(err).__name__}: {err}"
