@@ -11,7 +11,10 @@ Run ``r`` of a chunk is run ``r`` of the whole study with that seed:
 - preference studies take ``run_range=(a, b)``, which draws every run's seed
   and function as the whole study does;
 - RL studies seed run ``r`` with ``seed + r`` (environments too), so a chunk is
-  the ``b - a``-run study of seed ``seed + a``, its runs renumbered from ``a``;
+  the ``b - a``-run study of seed ``seed + a``, its runs renumbered from ``a``
+  (in ``random-mdp``, whose MDPs differ by run, the exact policy values, and so
+  ``expected_return`` and ``regret``, agree to rounding, about 1e-14, because
+  the batched policy evaluation sums in an order that depends on the batch);
 - ``dps-bandit`` draws its instances from one stream of all runs and is run
   whole (the spec refuses smaller chunks).
 """
