@@ -10,10 +10,13 @@ import threading
 import time
 from pathlib import Path
 
-import cloudpickle
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
+
+pytest.importorskip("distributed")  # the sweep extra
+pytest.importorskip("pyarrow")
+import cloudpickle  # comes with distributed
 
 from prefopt.cli import app
 from prefopt.exceptions import InputDataError, PrefoptError

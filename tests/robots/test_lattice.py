@@ -8,6 +8,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+pytest.importorskip("distributed")  # the sweep extra
+pytest.importorskip("pyarrow")
+
 from prefopt.cli import app
 from prefopt.exceptions import InputDataError
 from prefopt.robots import ExoskeletonUtility, GaitParameters
