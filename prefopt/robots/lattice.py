@@ -264,6 +264,11 @@ def _exact_utility(
         cache[key] = _LatticeGait(row, metrics)  # type: ignore[assignment]
     try:
         return utility._exact(key)
+    except (KeyError, AttributeError) as err:  # the file predates the utility's terms
+        raise InputDataError(
+            f"the lattice file lacks what the subject's utility reads ({err!r}); "
+            "write it again with prefopt gait lattice"
+        ) from err
     finally:
         if injected:
             del cache[key]

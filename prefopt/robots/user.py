@@ -27,6 +27,9 @@ and a greedy hill-climb over grid neighbours (``+-1`` index per parameter,
 exact evaluations) refines the best. The result is a local optimum of the exact
 utility that the coarse surrogate ranks near the top; with the default lattice
 it costs a few hundred gait evaluations (about a second).
+Given a file of ``prefopt gait lattice`` (every gait of the grid evaluated
+once), ``optimum(lattice_file=...)`` is instead the exact global optimum;
+:attr:`ExoskeletonUtility.optimum_source` says which was used.
 """
 
 from __future__ import annotations

@@ -122,3 +122,11 @@ def test_subject_optimum_without_a_lattice_says_it_is_a_hill_climb():
     _, u_star = subject.optimum(coarse_levels=(2, 2, 1, 1, 1, 1), top_k=2)
     assert subject.optimum_source.startswith("coarse lattice surrogate + hill climb")
     assert np.isfinite(u_star)
+
+
+def test_a_lattice_file_without_a_margin_the_subject_reads_is_refused(coarse, tmp_path):
+    path, _ = coarse
+    stale = tmp_path / "stale.parquet"
+    pd.read_parquet(path).drop(columns="margin_foot_gap").to_parquet(stale)
+    with pytest.raises(InputDataError, match="write it again"):
+        lattice_optimum(ExoskeletonUtility(seed=0), stale)
