@@ -271,9 +271,9 @@ def _exact_utility(
         ) from err
     finally:
         if injected:
-            del cache[key]
+            cache.pop(key, None)
             if not known:
-                del physics[key]
+                physics.pop(key, None)
 
 
 def _screen(utility: ExoskeletonUtility, table: pd.DataFrame) -> np.ndarray:
@@ -344,7 +344,7 @@ def lattice_optimum(
             screened = None
         if screened is not None:
             rows = np.argsort(-screened, kind="stable")[:top_k]
-    keys = table[list(INDEX_COLUMNS)].to_numpy()
+    keys = table[list(INDEX_COLUMNS)].to_numpy(copy=True)
     records = table.iloc[rows].to_dict("records")
     exact = np.array(
         [
