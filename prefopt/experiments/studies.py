@@ -400,7 +400,7 @@ def exo_polynomials(
     # answers) is the same whatever the number of runs
     loop_gen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
     polys = sample_exo_polynomials(runs, generator=gen)
-    first, stop, loop_gen = _run_subset(runs, run_range, loop_gen)  # type: ignore[assignment]
+    first, stop, run_gens = _run_subset(runs, run_range, loop_gen)
     if run_range is not None:
         polys = SeparablePolynomialObjective(
             polys.coefficients[first:stop], polys.weights[first:stop], polys.bounds, name=polys.name
@@ -431,7 +431,7 @@ def exo_polynomials(
         num_samples=1,
         buffer_size=1,
         runs=stop - first,
-        generator=loop_gen,
+        generator=run_gens,
         progress=progress,
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
