@@ -47,6 +47,7 @@ from prefopt.experiments.results import (
     plot_learning_curves,
 )
 from prefopt.models.presets import COSPAR_2D, COSPAR_COMPASS_GAIT, LINECOSPAR
+from prefopt.random import make_run_generators
 from prefopt.simulation import (
     EXO_LOWER,
     EXO_STEPS,
@@ -54,6 +55,7 @@ from prefopt.simulation import (
     CoSparGradientFeedback,
     GradientFeedback,
     RandomStepFeedback,
+    SeparablePolynomialObjective,
     SimulatedUser,
     compass_gait_objective,
     hartmann,
@@ -145,6 +147,33 @@ def _label(strategy: StrategyLike) -> str:
     return f", strategy {name}"
 
 
+def _run_bounds(runs: int, run_range: tuple[int, int] | None) -> tuple[int, int]:
+    """``(a, b)`` of ``run_range`` (``(0, runs)`` if None), checked: ``0 <= a < b <= runs``."""
+    if run_range is None:
+        return 0, runs
+    a, b = (int(v) for v in run_range)
+    if not 0 <= a < b <= runs:
+        raise InputDataError(f"run_range must satisfy 0 <= a < b <= runs={runs}, got {run_range}")
+    return a, b
+
+
+def _run_subset(
+    runs: int, run_range: tuple[int, int] | None, generator: torch.Generator
+) -> tuple[int, int, torch.Generator | list[torch.Generator]]:
+    """Runs ``[a, b)`` of a ``runs``-run study and their generators.
+
+    The per-run generators are drawn from ``generator`` exactly as for the whole
+    study, so run ``r`` of a subset equals run ``r`` of the whole study.
+
+    Raises:
+        InputDataError: If the range is not ``0 <= a < b <= runs``.
+    """
+    a, b = _run_bounds(runs, run_range)
+    if run_range is None:
+        return a, b, generator
+    return a, b, make_run_generators(runs, generator).generators[a:b]
+
+
 def _marks(trials: int, base: tuple[int, ...] = DEFAULT_TRIALS) -> list[int]:
     """The trials a summary reports: the reference trials up to ``trials``, and the last."""
     return sorted({t for t in base if t <= trials} | {trials})
@@ -169,8 +198,13 @@ def cospar_2d(
     out: Path | None = None,
     progress: Progress | None = None,
     strategy: StrategyLike = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """CoSpar (or ``strategy``) on the 100 shipped 2-D functions; run ``r`` uses function ``r``.
+
+    ``run_range=(a, b)`` runs only runs ``[a, b)`` of the ``runs``-run study (the
+    same for every study): each run gets the seed and function it has in the
+    whole study, and the ``run`` column keeps its index there.
 
     ``reference_numerics=True`` reproduces the reference code's silent MAP
     failure (:mod:`prefopt.experiments.reference_numerics`), which is what makes
@@ -185,7 +219,8 @@ def cospar_2d(
         )
     if not 1 <= runs <= 100:
         raise InputDataError(f"cospar-2d has 100 functions: runs must be in [1, 100], got {runs}")
-    objectives = load_cospar_2d_objectives()[torch.arange(runs)]
+    first, stop = _run_bounds(runs, run_range)
+    objectives = load_cospar_2d_objectives()[torch.arange(first, stop)]
     marks = _marks(trials)
     ref_marks = [t for t in marks if t <= REFERENCE_TRIALS]
     # the reference over the same functions (run r used function r)
@@ -198,7 +233,7 @@ def cospar_2d(
             objectives.values,
             coactive=CoSparGradientFeedback(objectives) if coactive else None,
         )
-        gen = torch.Generator().manual_seed(seed)
+        gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))[2]
         hist = run_preference_loop(
             domain,
             COSPAR_2D,
@@ -212,6 +247,7 @@ def cospar_2d(
             strategy=strategy,
         )
         frame = history_frame(hist, variant=v)
+        frame["run"] += first
         which = "" if runs == 100 else f" on functions 0-{runs - 1}"
         title = (
             f"cospar-2d {v} ({runs} runs{_label(strategy)}; "
@@ -238,6 +274,7 @@ def compass_gait(
     progress: Progress | None = None,
     objective: str = "polynomial",
     strategy: StrategyLike = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """Self-Sparring (``n = 2, b = 0``; or ``strategy``) over 24 step lengths, lower COT better.
 
@@ -255,9 +292,9 @@ def compass_gait(
         obj = simulated_compass_gait_objective()
     else:
         obj = compass_gait_objective()
-    values = obj.values.expand(runs, -1)
+    first, stop, gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))
+    values = obj.values.expand(stop - first, -1)
     domain = GridDomain(obj.points, values)
-    gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
         domain,
         COSPAR_COMPASS_GAIT,
@@ -271,6 +308,7 @@ def compass_gait(
     )
     suffix = "_simulated" if objective == "simulated" else ""
     frame = history_frame(hist, variant="compass_gait_n2_b0" + suffix)
+    frame["run"] += first
     idx = (hist.points[..., 0].unsqueeze(-1) - obj.points[:, 0]).abs().argmin(-1)  # R x T
     frame["step_length_index"] = idx.reshape(-1).numpy()
     last = idx[:, -10:]
@@ -303,6 +341,7 @@ def linecospar_hartmann(
     out: Path | None = None,
     progress: Progress | None = None,
     strategy: StrategyLike = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """LineCoSpar (or ``strategy``) on negated Hartmann 3 or 6 (step 0.1, deterministic answers).
 
@@ -318,7 +357,8 @@ def linecospar_hartmann(
     n, b = nb[variant]
     H = hartmann(dims[function])
     assert H.optimal_value is not None
-    opt = torch.full((runs,), float(H.optimal_value), dtype=torch.float64)
+    first, stop, gen = _run_subset(runs, run_range, torch.Generator().manual_seed(seed))
+    opt = torch.full((stop - first,), float(H.optimal_value), dtype=torch.float64)
     domain = BoxDomain(
         H.bounds,
         torch.full((H.dim,), 0.1, dtype=torch.float64),
@@ -327,7 +367,6 @@ def linecospar_hartmann(
         coactive=GradientFeedback(H, H.bounds) if coactive else None,
         max_redraws=max_redraws,
     )
-    gen = torch.Generator().manual_seed(seed)
     hist = run_preference_loop(
         domain,
         LINECOSPAR,
@@ -335,7 +374,7 @@ def linecospar_hartmann(
         num_trials=trials,
         num_samples=n,
         buffer_size=b,
-        runs=runs,
+        runs=stop - first,
         generator=gen,
         progress=progress,
         strategy=_box_strategy(strategy),
@@ -343,6 +382,7 @@ def linecospar_hartmann(
     name = f"{function}_{variant}" + ("_coactive" if coactive else "")
     label = name + (f"_redraws{max_redraws}" if max_redraws else "")
     frame = history_frame(hist, variant=label)
+    frame["run"] += first
     summary = _linecospar_summary(
         frame,
         name,
@@ -401,6 +441,7 @@ def exo_polynomials(
     out: Path | None = None,
     progress: Progress | None = None,
     strategy: StrategyLike = None,
+    run_range: tuple[int, int] | None = None,
 ) -> StudyResult:
     """LineCoSpar (``n = 1, b = 1``; or ``strategy``) on random polynomials over the exo box.
 
@@ -413,6 +454,11 @@ def exo_polynomials(
     # answers) is the same whatever the number of runs
     loop_gen = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,), generator=gen)))
     polys = sample_exo_polynomials(runs, generator=gen)
+    first, stop, run_gens = _run_subset(runs, run_range, loop_gen)
+    if run_range is not None:
+        polys = SeparablePolynomialObjective(
+            polys.coefficients[first:stop], polys.weights[first:stop], polys.bounds, name=polys.name
+        )
     lo = torch.tensor(EXO_LOWER, dtype=torch.float64)
     hi = torch.tensor(EXO_UPPER, dtype=torch.float64)
     span = hi - lo
@@ -438,13 +484,14 @@ def exo_polynomials(
         num_trials=trials,
         num_samples=1,
         buffer_size=1,
-        runs=runs,
-        generator=loop_gen,
+        runs=stop - first,
+        generator=run_gens,
         progress=progress,
         strategy=_box_strategy(strategy),
     )
     name = "exo_poly_n1_b1" + ("_coactive" if coactive else "")
     frame = history_frame(hist, variant=name)
+    frame["run"] += first
     marks = _marks(trials, (10, 25, 50, 100, 150))
     cmp = compare_to_reference(frame, {t: float("nan") for t in marks})
     summary = _table(

@@ -39,13 +39,18 @@ multilinearly (a cheap surrogate; the preference term is exact and separable),
 evaluates the surrogate's ``top_k`` grid points exactly and climbs over grid
 neighbours (``+-1`` index per parameter). It returns a local optimum of the
 exact utility, not necessarily the best of the 162,000 grid points; an optimum
-taken from an exhaustive evaluation of the grid says so in its ``source``.
+taken from an exhaustive evaluation of the grid says so in its ``source``:
+given a file of ``prefopt gait lattice`` (every gait of the grid evaluated
+once), ``optimum(lattice_file=...)`` is the exact global optimum (``source``
+starts with ``"lattice"``); :attr:`ExoskeletonUtility.optimum_source` repeats
+the source of the last optimum found.
 """
 
 from __future__ import annotations
 
 import itertools
 from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -125,6 +130,8 @@ class ExoskeletonUtility:
 
     name = "exoskeleton_user"
     dim = 6
+    #: How the last :meth:`optimum` was found (None before the first call).
+    optimum_source: str | None = None
 
     def __init__(
         self,
@@ -233,20 +240,31 @@ class ExoskeletonUtility:
         *,
         coarse_levels: tuple[int, ...] = (3, 3, 2, 2, 2, 2),
         top_k: int = 20,
+        lattice_file: str | Path | None = None,
     ) -> SubjectOptimum:
-        """The subject's best gait found by the surrogate hill-climb.
+        """The subject's best gait: the surrogate hill-climb, or a lattice file's best.
 
-        See the module docstring: the result is a local optimum of the exact
-        utility on the study grid, and says so (``source == "hill_climb"``).
+        See the module docstring: the hill-climb's result is a local optimum of
+        the exact utility on the study grid and says so
+        (``source == "hill_climb"``); a lattice file gives the exact best of its
+        gaits. :attr:`optimum_source` repeats the source.
 
         Args:
             coarse_levels: Lattice points per parameter for the surrogate.
             top_k: Surrogate-best grid points evaluated exactly.
+            lattice_file: A file of ``prefopt gait lattice``: the exact optimum over
+                its gaits (of the whole grid: the global optimum), instead of
+                the surrogate and the hill climb.
 
         Returns:
             A :class:`SubjectOptimum`; it unpacks as ``(x_star, u_star)``: ``6``
             normalized grid point and its utility.
         """
+        if lattice_file is not None:
+            from prefopt.robots.lattice import lattice_optimum
+
+            x_lattice, u_lattice, self.optimum_source = lattice_optimum(self, lattice_file)
+            return SubjectOptimum(x_lattice, u_lattice, self.optimum_source)
         if len(coarse_levels) != 6 or min(coarse_levels) < 1:
             raise InputDataError(
                 f"Expected 6 positive coarse_levels, got {tuple(coarse_levels)}."
@@ -295,6 +313,7 @@ class ExoskeletonUtility:
                 if u > best_u + 1e-12:
                     best_key, best_u, improved = tuple(moved), u, True
         x_star = indices_to_normalized(torch.tensor(best_key))
+        self.optimum_source = "hill_climb"
         return SubjectOptimum(x_star, best_u, "hill_climb")
 
     def _exact(self, key: tuple[int, ...]) -> float:
