@@ -277,22 +277,15 @@ def _exact_utility(
 
 
 def _screen(utility: ExoskeletonUtility, table: pd.DataFrame) -> np.ndarray:
-    """Every row's utility at once, by the formula of the module docstring of ``user``."""
-    from prefopt.robots.user import _MARGIN_SCALES
+    """Every row's utility at once (:meth:`ExoskeletonUtility.physics_terms`)."""
+    from prefopt.robots.user import MARGIN_SCALES
 
-    penalty = sum(
-        np.maximum(0.0, -table[f"margin_{name}"].to_numpy() / scale)
-        for name, scale in _MARGIN_SCALES.items()
+    margins = {name: table[f"margin_{name}"].to_numpy() for name in MARGIN_SCALES}
+    physics = utility.physics_terms(
+        table["cost_of_transport"].to_numpy(), table["collision_energy"].to_numpy(), margins
     )
-    cot = table["cost_of_transport"].to_numpy()
-    physics = (
-        -utility.cot_weight * (cot - utility.cot_nominal) / utility.cot_nominal
-        + utility.zmp_weight * np.maximum(table["margin_zmp"].to_numpy(), 0.0) / 0.05
-        - 5.0 * penalty
-    )
-    physics = np.where(np.isfinite(physics), physics, -1e3)
     k = torch.as_tensor(table[list(INDEX_COLUMNS)].to_numpy(copy=True))
-    return utility._preference(indices_to_normalized(k)).numpy() + physics
+    return utility.preference(indices_to_normalized(k)).numpy() + physics
 
 
 def lattice_optimum(

@@ -67,10 +67,10 @@ from prefopt.robots.gait_parameters import (
 )
 from prefopt.robots.model import build_exoskeleton
 
-__all__ = ["ExoskeletonUtility", "SubjectOptimum"]
+__all__ = ["MARGIN_SCALES", "ExoskeletonUtility", "SubjectOptimum"]
 
-# scales of the margins in the infeasibility penalty (evaluation.MARGIN_NAMES)
-_MARGIN_SCALES = {
+#: Scale of each feasibility margin (evaluation.MARGIN_NAMES) in the infeasibility penalty.
+MARGIN_SCALES = {
     "zmp": 0.01,
     "normal_force": 0.1,
     "friction": 0.1,
@@ -190,17 +190,42 @@ class ExoskeletonUtility:
             The effort, impact, stability, reserve and infeasibility terms
             (module docstring); ``-1e3`` where they are not finite.
         """
-        penalty = sum(max(0.0, -margins[n] / s) for n, s in _MARGIN_SCALES.items())
-        value = (
-            -self.cot_weight * (cot - self.cot_nominal) / self.cot_nominal
-            - self.impact_weight
-            * (collision_energy - self.collision_nominal)
-            / max(self.collision_nominal, 1e-9)
-            + self.zmp_weight * min(max(margins["zmp"], 0.0), 0.05) / 0.05
-            + self.torque_weight * min(max(margins["torque"], 0.0), 0.3) / 0.3
-            - 5.0 * penalty
+        arrays = {name: np.asarray([value], dtype=np.float64) for name, value in margins.items()}
+        value = self.physics_terms(np.asarray([cot]), np.asarray([collision_energy]), arrays)
+        return float(value[0])
+
+    def physics_terms(
+        self, cot: np.ndarray, collision_energy: np.ndarray, margins: Mapping[str, np.ndarray]
+    ) -> np.ndarray:
+        """:meth:`physics_term` of many gaits at once (e.g. a lattice file's rows).
+
+        Args:
+            cot: ``k`` costs of transport.
+            collision_energy: ``k`` heel-strike energy losses per step (J).
+            margins: ``k`` values of each feasibility margin, by name.
+
+        Returns:
+            ``k`` physics terms; ``-1e3`` where they are not finite.
+        """
+        cot = np.asarray(cot, dtype=np.float64)
+        energy = np.asarray(collision_energy, dtype=np.float64)
+        penalty = sum(
+            np.maximum(0.0, -np.asarray(margins[n], dtype=np.float64) / s)
+            for n, s in MARGIN_SCALES.items()
         )
-        return value if np.isfinite(value) else -1e3
+        zmp = np.clip(np.asarray(margins["zmp"], dtype=np.float64), 0.0, 0.05)
+        torque = np.clip(np.asarray(margins["torque"], dtype=np.float64), 0.0, 0.3)
+        with np.errstate(invalid="ignore", over="ignore"):
+            value = (
+                -self.cot_weight * (cot - self.cot_nominal) / self.cot_nominal
+                - self.impact_weight
+                * (energy - self.collision_nominal)
+                / max(self.collision_nominal, 1e-9)
+                + self.zmp_weight * zmp / 0.05
+                + self.torque_weight * torque / 0.3
+                - 5.0 * penalty
+            )
+        return np.where(np.isfinite(value), value, -1e3)
 
     def _physics(self, key: tuple[int, ...]) -> float:
         if key not in self._physics_cache:
@@ -211,7 +236,8 @@ class ExoskeletonUtility:
             )
         return self._physics_cache[key]
 
-    def _preference(self, x: Tensor) -> Tensor:
+    def preference(self, x: Tensor) -> Tensor:
+        """The personal-preference part of the utility at ``batch_shape x 6`` normalized gaits."""
         return -((x - self.preferred) ** 2 * self.weights).sum(-1)
 
     def __call__(self, X: Tensor) -> Tensor:
@@ -232,7 +258,7 @@ class ExoskeletonUtility:
             [self._physics(tuple(int(i) for i in row)) for row in flat],
             dtype=torch.float64,
         )
-        pref = self._preference(indices_to_normalized(flat))
+        pref = self.preference(indices_to_normalized(flat))
         return (pref + physics).reshape(k.shape[:-1])
 
     def optimum(
@@ -318,7 +344,7 @@ class ExoskeletonUtility:
 
     def _exact(self, key: tuple[int, ...]) -> float:
         x = indices_to_normalized(torch.tensor(key))
-        return float(self._preference(x)) + self._physics(key)
+        return float(self.preference(x)) + self._physics(key)
 
 
 def _axis_values(d: int) -> Tensor:

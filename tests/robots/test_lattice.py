@@ -130,3 +130,14 @@ def test_a_lattice_file_without_a_margin_the_subject_reads_is_refused(coarse, tm
     pd.read_parquet(path).drop(columns="margin_foot_gap").to_parquet(stale)
     with pytest.raises(InputDataError, match="write it again"):
         lattice_optimum(ExoskeletonUtility(seed=0), stale)
+
+
+def test_screened_utilities_of_a_lattice_file_equal_the_subject_utility(coarse):
+    from prefopt.robots.lattice import _screen
+
+    path, _ = coarse
+    table = pd.read_parquet(path)
+    subject = ExoskeletonUtility(seed=3)
+    k = torch.as_tensor(table[list(INDEX_COLUMNS)].to_numpy(copy=True))
+    exact = subject(indices_to_normalized(k)).numpy()
+    np.testing.assert_allclose(_screen(subject, table), exact, rtol=1e-10, atol=1e-10)
