@@ -22,6 +22,18 @@ each block,
 :func:`fused_pair_gram` uses it for the exact kernel type
 ``ScaleKernel(RBFKernel)`` (the default) and returns ``None`` for any other
 kernel, which then goes through GPyTorch and autograd.
+
+Precision at any scale: the products above form
+:math:`z_a^\top z_b - \tfrac12|z_a|^2 - \tfrac12|z_b|^2`, whose rounding error is
+:math:`O(\epsilon\,|z|^2)`: harmless on the unit cube, but for inputs far from
+their mean in lengthscales (points scaled by :math:`10^7` and more with unit
+lengthscales) it reaches the exponent's own size, and duplicated points lose
+their covariance. Inputs are centred first (as GPyTorch does); where the
+centred, scaled inputs still exceed :data:`EXACT_NORM2` in squared norm, every
+exponent is formed from the differences :math:`z_a - z_b` instead
+(``torch.cdist`` without the matrix-product expansion, and the lengthscale
+gradients from the differences too), so that the fused path keeps the relative
+accuracy of a direct evaluation at every float64 scale, only slower.
 """
 
 from __future__ import annotations
@@ -62,6 +74,26 @@ __all__ = [
 # errors of the same order, O(|E| eps), as with ``exp``.
 _LOG2E = 1.4426950408889634
 
+# Above this squared norm of a centred, scaled input, the product expansion of
+# the exponent (error about 4 eps |z|^2, here below 1e-10) gives way to
+# differences (see the module docstring)
+EXACT_NORM2 = 2.0**16
+
+
+def _far(*Zs: Tensor) -> bool:
+    """Whether any of the scaled inputs lies beyond :data:`EXACT_NORM2` (exact path)."""
+    return any(
+        Z.numel() > 0 and float((Z.detach() ** 2).sum(-1).amax()) > EXACT_NORM2 for Z in Zs
+    )
+
+
+def _half_sq_dist(Za: Tensor, Zb: Tensor) -> Tensor:
+    r""":math:`\tfrac12\|z_{a,k} - z_{b,l}\|^2` from the differences (`batch x m x q`)."""
+    batch = torch.broadcast_shapes(Za.shape[:-2], Zb.shape[:-2])
+    Za, Zb = Za.expand(*batch, *Za.shape[-2:]), Zb.expand(*batch, *Zb.shape[-2:])
+    D = torch.cdist(Za, Zb, compute_mode="donot_use_mm_for_euclid_dist")  # batch x m x q
+    return 0.5 * D * D
+
 
 def _left(Za: Tensor, log_row: Tensor | None) -> Tensor:
     r""":math:`\log_2 e\,[z_a, \log c - \tfrac12|z_a|^2, 1]` (`batch x m x (d + 2)`)."""
@@ -92,7 +124,13 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     is not clamped at 0: where :math:`z_a = z_b` its rounding error is
     :math:`O(|z|^2 \epsilon)` either way.
     """
-    E = _left(Za, log_row) @ _right(Zb).transpose(-1, -2)  # base 2 (see _LOG2E)
+    if _far(Za, Zb):  # differences, not the expansion (see the module docstring)
+        E = -_half_sq_dist(Za, Zb)  # batch x m x q
+        if log_row is not None:
+            E = E + log_row.unsqueeze(-1)
+        E = E * _LOG2E
+    else:
+        E = _left(Za, log_row) @ _right(Zb).transpose(-1, -2)  # base 2 (see _LOG2E)
     if E.requires_grad:  # e.g. posterior at test points that need gradients
         return E.exp2()
     return E.exp2_()
@@ -151,7 +189,7 @@ def _rbf_block_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -
     needed (by default for a model's hyperparameters) the backward pass
     recomputes the blocks.
     """
-    if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1:
+    if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1 or _far(Zw, Zl, Zb):
         return _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (Zw, Zl, Zb, log_row))
     if needs_grad:
@@ -195,8 +233,14 @@ def _scaled_blocks(
     al = log_c - 0.5 * (Zl * Zl).sum(-1, keepdim=True)
     left_w, left_l = torch.cat([Zw, aw, ones], -1), torch.cat([Zl, al, ones], -1)
     right_w, right_l = torch.cat([Zw, ones, aw], -1), torch.cat([Zl, ones, al], -1)
-    left = torch.stack([left_w, left_w, left_l]).mul_(_LOG2E)  # base-2 exponents
-    E = left @ torch.stack([right_w, right_l, right_l]).mT
+    if _far(Zw, Zl):  # differences, not the expansion (see the module docstring)
+        logs = log_c + log_c.mT  # batch x m x m
+        E = torch.stack(
+            [logs - _half_sq_dist(a, b) for a, b in ((Zw, Zw), (Zw, Zl), (Zl, Zl))]
+        ).mul_(_LOG2E)  # 3 x batch x m x m, base-2 exponents
+    else:
+        left = torch.stack([left_w, left_w, left_l]).mul_(_LOG2E)  # base-2 exponents
+        E = left @ torch.stack([right_w, right_l, right_l]).mT
     # an item with itself: the exact exponent (no cancellation in |z|^2 terms)
     diag = (2.0 * _LOG2E) * log_c.squeeze(-1)
     E[0].diagonal(dim1=-2, dim2=-1).copy_(diag)
@@ -308,7 +352,12 @@ def _block_gradients(
     # one block at a time: an m x m temporary, reused, instead of three at once
     P = torch.stack([(aug[b] @ (E[b] * W).mT).mT for b in range(3)])  # 3 x batch x m x (2d+1)
     Bz, Bz2, B1 = P[..., :d], P[..., d : 2 * d], P[..., 2 * d :]
-    quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
+    if _far(Zw, Zl):  # sum_kl B_kl (z_a,kj - z_b,lj)^2 from the differences, dim by dim
+        B = E * W  # 3 x batch x m x m
+        diffs = [Za[..., :, None, j] - Zb[..., None, :, j] for j in range(d)]
+        quad = torch.stack([(B * D * D).sum((-2, -1)) for D in diffs], -1)  # 3 x batch x d
+    else:
+        quad = (B1 * Za * Za).sum(-2) + Bz2.sum(-2) - 2.0 * (Za * Bz).sum(-2)  # 3 x batch x d
     total = B1.sum((-2, -1))  # 3 x batch
     c = torch.tensor(coef, dtype=E.dtype, device=E.device)
     quad = (c.view(3, *([1] * (quad.dim() - 1))) * quad).sum(0)  # batch x d

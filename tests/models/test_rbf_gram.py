@@ -228,3 +228,81 @@ def test_base_2_exponents_match_gpytorch_at_extreme_hyperparameters(lengthscale,
     C_ref = obs.cross(k(X, Xt).to_dense())
     assert torch.isfinite(C).all()
     assert torch.allclose(C, C_ref, rtol=rtol, atol=tol)
+
+
+def _exact_kernel(X1, X2, lengthscale, outputscale):
+    """``s exp(-|x - x'|^2 / (2 l^2))`` from the differences (no expansion)."""
+    D = (X1.unsqueeze(-2) - X2.unsqueeze(-3)) / lengthscale  # n1 x n2 x d
+    return outputscale * torch.exp(-0.5 * (D * D).sum(-1))
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e4, 1e7, 1e8, 1e12, 1e15])
+def test_fused_gram_and_cross_keep_their_accuracy_at_every_input_scale(scale):
+    """Points scaled by up to 1e15 with lengthscales of the unit problem (duplicates
+    then carry all the covariance) and with lengthscales scaled alike (the same
+    problem): the fused blocks equal a direct evaluation and GPyTorch's kernel of
+    the unit problem."""
+    from prefopt.models.rbf_gram import fused_pair_cross
+
+    X, comps, scale_k, g = _data(n=20, m=30, d=2, duplicates=True)
+    obs = laplace.PairObservations(comps, scale_k)
+    Xt = torch.cat([X[:4], torch.rand(3, 2, dtype=torch.float64, generator=g)])  # 7 x 2
+    k_unit = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
+    f64 = torch.float64  # (a Python float would be set through float32)
+    k_unit.base_kernel.lengthscale = torch.tensor(0.3, dtype=f64)
+    k_unit.outputscale = torch.tensor(2.0, dtype=f64)
+    M_unit = obs.gram(k_unit(X, X).to_dense())
+    C_unit = obs.cross(k_unit(X, Xt).to_dense())
+    # the same problem at another scale
+    k_scaled = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
+    k_scaled.base_kernel.lengthscale = torch.tensor(0.3 * scale, dtype=f64)
+    k_scaled.outputscale = torch.tensor(2.0, dtype=f64)
+    M = fused_pair_gram(k_scaled, X * scale, obs, 0.0)
+    C = fused_pair_cross(k_scaled, X * scale, Xt * scale, obs, 0.0)
+    assert torch.allclose(M, M_unit, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(C, C_unit, rtol=1e-10, atol=1e-12)
+    # unit lengthscales at this scale: far apart but for the duplicates
+    M_far = fused_pair_gram(k_unit, X * scale, obs, 0.0)
+    C_far = fused_pair_cross(k_unit, X * scale, Xt * scale, obs, 0.0)
+    ls, s = k_unit.base_kernel.lengthscale, k_unit.outputscale
+    K = _exact_kernel(X * scale, X * scale, ls, s)
+    assert torch.allclose(M_far, obs.gram(K), rtol=1e-10, atol=1e-12)
+    K_t = _exact_kernel(X * scale, Xt * scale, ls, s)
+    assert torch.allclose(C_far, obs.cross(K_t), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e8, 1e12])
+def test_fused_gradients_at_huge_input_scales_equal_autograd_of_a_direct_kernel(scale):
+    X, comps, scale_k, g = _data(n=15, m=20, d=2, duplicates=True)
+    obs = laplace.PairObservations(comps, scale_k)
+    k = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
+    k.base_kernel.lengthscale = torch.tensor([[0.3 * scale, 0.5 * scale]], dtype=torch.float64)
+    W = torch.randn(20, 20, dtype=torch.float64, generator=g)
+    params = [k.raw_outputscale, k.base_kernel.raw_lengthscale]
+    grads = torch.autograd.grad((fused_pair_gram(k, X * scale, obs, 0.0) * W).sum(), params)
+    K = _exact_kernel(X * scale, X * scale, k.base_kernel.lengthscale, k.outputscale)
+    expect = torch.autograd.grad((obs.gram(K) * W).sum(), params)
+    for a, b in zip(grads, expect):
+        assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_posterior_of_points_scaled_by_1e8_equals_the_unit_problem():
+    """Variance at training points keeps the prior's share (it was 0 where the
+    exponent's rounding error reached its size), and fitting succeeds."""
+    from botorch.fit import fit_gpytorch_mll
+
+    from prefopt.models import LaplaceMarginalLogLikelihood
+
+    X, comps, _, _ = _data(n=12, m=10, d=2, duplicates=True)
+    unit = PreferenceGP(X, comps)
+    k = default_covar_module(2)
+    k.base_kernel.lengthscale = unit.covar_module.base_kernel.lengthscale * 1e8
+    big = PreferenceGP(X * 1e8, comps, covar_module=k, nugget=0.0)
+    unit.nugget = 0.0
+    p_unit, p_big = unit.posterior(X[:5]), big.posterior(X[:5] * 1e8)
+    assert torch.allclose(p_big.mean, p_unit.mean, rtol=1e-8, atol=1e-10)
+    assert torch.allclose(p_big.variance, p_unit.variance, rtol=1e-8, atol=1e-10)
+    far = PreferenceGP(X * 1e8, comps)  # default lengthscale: independent points
+    fit_gpytorch_mll(LaplaceMarginalLogLikelihood(far))
+    var = far.posterior(X[:5] * 1e8).variance
+    assert torch.isfinite(var).all() and bool((var > 0.1).all())
