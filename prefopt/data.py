@@ -12,18 +12,26 @@ Appending re-indexes in exactly one place (:meth:`PreferenceData.append`).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, field
 from enum import IntEnum
 
 import torch
 from torch import Tensor
 
-from prefopt.exceptions import InputDataError, InputDataWarning
+from prefopt.exceptions import InputDataError
+from prefopt.validation import (  # re-exported: the generic checks live there
+    as_index_tensor,
+    as_tensor,
+    check_count,
+    check_step,
+    validate_points,
+)
 
 __all__ = [
     "ComparisonKind",
     "PreferenceData",
+    "check_count",
+    "check_step",
     "equal_points",
     "validate_comparisons",
     "validate_points",
@@ -66,44 +74,6 @@ def equal_points(A: Tensor, B: Tensor) -> Tensor:
     return first.index_put_(idx, (A_rows == B_rows).all(-1))
 
 
-def validate_points(X: Tensor, name: str = "datapoints", *, min_points: int = 1) -> Tensor:
-    """Check that ``X`` is a finite floating ``batch_shape x n x d`` tensor.
-
-    Args:
-        X: The points.
-        name: Name used in error messages.
-        min_points: Smallest accepted ``n``.
-
-    Returns:
-        ``X`` itself (float32 input is kept but warned about).
-
-    Raises:
-        InputDataError: On a non-tensor, a non-floating dtype, fewer than two
-            dimensions, fewer than ``min_points`` rows, or non-finite values.
-    """
-    if not isinstance(X, Tensor):
-        raise InputDataError(f"{name} must be a torch.Tensor, got {type(X).__name__}")
-    if not X.is_floating_point():
-        raise InputDataError(f"{name} must be a floating tensor (float64), got {X.dtype}")
-    if X.dim() < 2:
-        raise InputDataError(f"{name} must be `batch_shape x n x d`, got shape {tuple(X.shape)}")
-    if X.shape[-2] < min_points or X.shape[-1] < 1:
-        raise InputDataError(
-            f"{name} must have at least {min_points} point(s) of dimension >= 1, "
-            f"got shape {tuple(X.shape)}"
-        )
-    if not torch.isfinite(X).all():
-        raise InputDataError(f"{name} contains NaN or inf values")
-    if X.dtype != torch.float64:
-        warnings.warn(
-            f"{name} has dtype {X.dtype}; prefopt computes in float64 and results in "
-            "lower precision may be inaccurate.",
-            InputDataWarning,
-            stacklevel=3,
-        )
-    return X
-
-
 def validate_comparisons(
     comparisons: Tensor,
     num_points: int,
@@ -119,8 +89,8 @@ def validate_comparisons(
         InputDataError: On the wrong dtype or shape, indices out of range, or an
             item compared with itself.
     """
-    if not isinstance(comparisons, Tensor):
-        raise InputDataError(f"{name} must be a torch.Tensor, got {type(comparisons).__name__}")
+    if not isinstance(comparisons, Tensor):  # (array-likes of integers are converted)
+        comparisons = as_index_tensor(comparisons, name)
     if comparisons.dtype not in (torch.int64, torch.int32):
         raise InputDataError(
             f"{name} must be `batch_shape x m x 2` long (int64) indices, got "
@@ -247,24 +217,6 @@ class PreferenceData:
         return int(hit[0]) if hit.numel() else None
 
 
-def check_count(value: object, name: str, low: int = 1) -> int:
-    """Validate an integer count ``>= low`` (not a bool, not a float); returns it."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise InputDataError(f"{name} must be an int >= {low}, got {value!r}")
-    return value
-
-
-def check_step(step: float | Tensor, dim: int) -> Tensor:
-    """Validate a per-dimension step: a scalar or `d` values, finite and positive (`d`)."""
-    t = torch.as_tensor(step, dtype=torch.float64)
-    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, dim)):
-        raise InputDataError(f"step must be a scalar or `{dim}` values, got shape {tuple(t.shape)}")
-    t = t.expand(dim).clone()
-    if not (torch.isfinite(t).all() and (t > 0).all()):
-        raise InputDataError(f"step must be positive and finite in every dimension, got {step}")
-    return t
-
-
 def check_new_observations(X: Tensor, Y: Tensor, dim: int) -> None:
     """Validate ``condition_on_observations`` input: `... x q x d` points, `... x m x 2` indices.
 
@@ -289,6 +241,7 @@ def per_comparison(t: Tensor, shape: torch.Size | tuple[int, ...], name: str) ->
     Kinds must be integers (a float kind would be truncated), weights numbers
     (not bool); either may broadcast (e.g. one value for all comparisons).
     """
+    t = as_tensor(t, name, dtype=torch.long if name == "kinds" else torch.float64)
     if not isinstance(t, Tensor) or t.dtype == torch.bool:
         got = t.dtype if isinstance(t, Tensor) else type(t).__name__
         raise InputDataError(f"{name} must be a numeric tensor of shape {tuple(shape)}, got {got}")

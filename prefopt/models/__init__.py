@@ -22,16 +22,14 @@ from prefopt.models.likelihoods import (
     ProbitLikelihood,
 )
 from prefopt.models.linear import (
-    LinearPosterior,
-    bayesian_linear_regression,
-    bayesian_logistic_regression,
-    gp_regression_credit,
-)
-from prefopt.models.linear_models import (
     BayesianLinearRegressionUtility,
     BayesianLinearUtility,
     BayesianLogisticUtility,
     GPRegressionCreditUtility,
+    LinearPosterior,
+    bayesian_linear_regression,
+    bayesian_logistic_regression,
+    gp_regression_credit,
 )
 from prefopt.models.mll import LaplaceMarginalLogLikelihood
 from prefopt.models.preference_gp import PreferenceGP, default_covar_module

@@ -52,6 +52,7 @@ from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
+from prefopt.validation import as_index_tensor, check_model_options
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -205,6 +206,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         """
         super().__init__()
         datapoints = validate_points(datapoints)
+        comparisons = as_index_tensor(comparisons, "comparisons")
+        check_model_options(datapoints, covar_module, newton_tol, max_newton_iter)
         if comparisons.dim() < 2:
             raise InputDataError(
                 f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"

@@ -547,6 +547,9 @@ def fused_posterior_root(
         return None
     s, beta = state.sqrt_lam, state.beta
     lead = torch.broadcast_shapes(Xt.shape[:-2], inputs[0].shape[:-2], s.shape[:-1])
+    if s.shape[-1] == 0:  # no comparisons: the prior (mean 0, nothing to whiten)
+        zeros = Xt.new_zeros(*lead, 0, Xt.shape[-2])  # lead x 0 x q
+        return zeros.sum(-2), zeros
     rows = curved_rows(state, Xt.shape[-2] * lead.numel())
     if rows is not None:
         s, beta = s.index_select(-1, rows), beta.index_select(-1, rows)

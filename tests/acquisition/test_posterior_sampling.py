@@ -101,7 +101,7 @@ def test_batched_samples_with_run_generators_equal_single_runs():
 def test_dps_works_with_the_gp_and_linear_models():
     q = DuelingPosteriorSampling(_model())(GRID, generator=torch.Generator().manual_seed(0))
     assert q.points.shape == (2, 2) and q.pairs.tolist() == [[0, 1]]
-    from prefopt.models.linear_models import BayesianLinearRegressionUtility
+    from prefopt.models.linear.utility import BayesianLinearRegressionUtility
 
     X = torch.randn(8, 3, dtype=DT, generator=torch.Generator().manual_seed(0))
     comps = torch.tensor([[0, 1], [2, 3], [4, 5]])

@@ -7,7 +7,7 @@ import torch
 
 from prefopt.exceptions import InputDataError, InputDataWarning
 from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
-from prefopt.models.linear import (
+from prefopt.models.linear.posterior import (
     LinearPosterior,
     _root_of_inverse,
     bayesian_linear_regression,
@@ -210,7 +210,7 @@ def test_utility_mean_and_root():
     ("kwargs", "match"),
     [
         ({"X": torch.full((3, 2), float("nan"), dtype=D)}, "NaN"),
-        ({"X": torch.ones(3, dtype=D)}, "batch_shape x m x p"),
+        ({"X": torch.ones(3, dtype=D)}, "batch_shape x"),
         ({"X": torch.ones(3, 2, dtype=torch.long)}, "floating"),
         ({"y": torch.ones(4, dtype=D)}, "shape"),
         ({"y": torch.tensor([1.0, float("inf"), 0.0], dtype=D)}, "NaN or inf"),

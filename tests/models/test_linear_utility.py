@@ -16,12 +16,12 @@ from linear_operator.operators import RootLinearOperator
 
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
-from prefopt.models.linear import (
+from prefopt.models.linear.posterior import (
     bayesian_linear_regression,
     bayesian_logistic_regression,
     gp_regression_credit,
 )
-from prefopt.models.linear_models import (
+from prefopt.models.linear.utility import (
     BayesianLinearRegressionUtility,
     BayesianLogisticUtility,
     GPRegressionCreditUtility,
@@ -235,7 +235,7 @@ def test_fantasize_with_pairwise_sampler(cls):
         ((torch.rand(4, 3, dtype=D), torch.tensor([[0, 4]])), r"\[0, 4\)"),
         ((torch.rand(4, 3, dtype=D), torch.tensor([[1, 1]])), "itself"),
         ((torch.rand(4, 3, dtype=D), torch.tensor([[0.0, 1.0]])), "long"),
-        ((torch.rand(4, 3, dtype=D), [[0, 1]]), "torch.Tensor"),
+        ((torch.rand(4, 3, dtype=D), "[[0, 1]]"), "array-like"),
         (
             (
                 torch.rand(4, 3, dtype=D),

@@ -40,8 +40,10 @@ from prefopt.exceptions import (
     InputDataError,
     InputDataWarning,
     ModelFittingError,
+    NumericsWarning,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
+from prefopt.validation import as_tensor, check_count, check_number, validate_points
 
 __all__ = [
     "LinearPosterior",
@@ -115,33 +117,17 @@ class LinearPosterior:
 
 
 def _check_features(X: Tensor, name: str = "X") -> Tensor:
-    """Validate ``batch_shape x m x p`` finite floating rows; return float64."""
-    if not isinstance(X, Tensor):
-        raise InputDataError(f"{name} must be a torch.Tensor, got {type(X).__name__}")
-    if not X.is_floating_point():
-        raise InputDataError(f"{name} must be a floating tensor (float64), got {X.dtype}")
-    if X.dim() < 2 or X.shape[-1] < 1:
-        raise InputDataError(
-            f"{name} must be `batch_shape x m x p` with p >= 1, got shape {tuple(X.shape)}"
-        )
-    if not torch.isfinite(X).all():
-        raise InputDataError(f"{name} contains NaN or inf values")
-    if X.dtype != torch.float64:
-        warnings.warn(
-            f"{name} has dtype {X.dtype}; prefopt computes in float64 (converted).",
-            InputDataWarning,
-            stacklevel=3,
-        )
-    return X.to(torch.float64)
+    """Validate ``batch_shape x m x p`` finite floating rows (array-likes converted); float64."""
+    return validate_points(X, name, min_points=0).to(torch.float64)
 
 
 def _check_rows(v: Tensor | None, shape: torch.Size, name: str, default: float) -> Tensor:
     """Validate a per-row tensor (targets or weights) of the given shape."""
     if v is None:
         return torch.full(shape, default, dtype=torch.float64)
-    if not isinstance(v, Tensor) or not v.is_floating_point():
-        got = v.dtype if isinstance(v, Tensor) else type(v).__name__
-        raise InputDataError(f"{name} must be a floating tensor, got {got}")
+    v = as_tensor(v, name)
+    if not v.is_floating_point():
+        raise InputDataError(f"{name} must be a floating tensor, got {v.dtype}")
     if v.shape != shape:
         raise InputDataError(
             f"{name} must have shape {tuple(shape)} (one per row of X), got {tuple(v.shape)}"
@@ -160,9 +146,7 @@ def _check_rows(v: Tensor | None, shape: torch.Size, name: str, default: float) 
 
 
 def _positive(value: float, name: str) -> float:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-        raise InputDataError(f"{name} must be a positive finite float, got {value!r}")
-    return float(value)
+    return check_number(value, name, low=0.0, low_inclusive=False)
 
 
 def _prior_root(prior_cov: float | Tensor, p: int, X: Tensor) -> Tensor:
@@ -184,6 +168,47 @@ def _prior_root(prior_cov: float | Tensor, p: int, X: Tensor) -> Tensor:
     return L
 
 
+# jitter tried, relative to the mean diagonal, when a Cholesky factorization fails
+_JITTERS = (1e-12, 1e-10, 1e-8, 1e-6)
+
+
+def _safe_cholesky(H: Tensor, what: str) -> Tensor:
+    r"""Lower Cholesky factor of a symmetric positive definite ``H`` (`batch x p x p`).
+
+    Where the factorization fails in floating point (a precision whose
+    eigenvalues span more than about :math:`10^{16}`, e.g. hundreds of repeated
+    comparisons at tiny noise), jitter :math:`\delta \bar h I` is added, with
+    :math:`\bar h` the mean diagonal and :math:`\delta` from 1e-12 to 1e-6 in
+    steps of 100 (as BoTorch's ``psd_safe_cholesky``), and a
+    :class:`~prefopt.exceptions.NumericsWarning` says which.
+
+    Raises:
+        ModelFittingError: If ``H`` is not finite or every jitter fails.
+    """
+    C, info = torch.linalg.cholesky_ex(H)
+    if not bool((info != 0).any()):
+        return C
+    if not torch.isfinite(H).all():
+        raise ModelFittingError(f"Cholesky of {what} failed: it has NaN or inf entries")
+    scale = H.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1.0)[..., None, None]
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+    for jitter in _JITTERS:
+        C, info = torch.linalg.cholesky_ex(H + jitter * scale * eye)
+        if not bool((info != 0).any()):
+            warnings.warn(
+                f"Cholesky of {what} needed a jitter of {jitter:.0e} times its mean "
+                "diagonal (numerically singular: e.g. many repeated comparisons at tiny noise)",
+                NumericsWarning,
+                stacklevel=3,
+            )
+            return C
+    raise ModelFittingError(
+        f"Cholesky of {what} failed even with a jitter of {_JITTERS[-1]:.0e} times its mean "
+        "diagonal; the data or prior are numerically degenerate (raise the noise or the "
+        "prior precision)"
+    )
+
+
 def _root_of_inverse(H: Tensor) -> Tensor:
     r"""Lower-triangular :math:`R` with :math:`R R^\top = H^{-1}`, no inverse formed.
 
@@ -200,12 +225,7 @@ def _root_of_inverse(H: Tensor) -> Tensor:
         ModelFittingError: If the Cholesky factorization fails.
     """
     flipped = H.flip(-1, -2)
-    C, info = torch.linalg.cholesky_ex(flipped)
-    if (info != 0).any():
-        raise ModelFittingError(
-            "Cholesky of the posterior precision failed; the data or prior are "
-            "numerically degenerate"
-        )
+    C = _safe_cholesky(flipped, "the posterior precision")
     eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device).expand_as(H)
     C_inv_T = torch.linalg.solve_triangular(C.transpose(-1, -2), eye, upper=True)
     return C_inv_T.flip(-1, -2)
@@ -357,8 +377,7 @@ def bayesian_logistic_regression(
         raise InputDataError(f"kinds must have shape {tuple(rows)}, got {tuple(kinds.shape)}")
     if kinds.numel() and (int(kinds.min()) < 0 or int(kinds.max()) >= NUM_KINDS):
         raise InputDataError(f"kinds must be ComparisonKind values in [0, {NUM_KINDS})")
-    if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise InputDataError(f"max_iter must be a positive int, got {max_iter!r}")
+    max_iter = check_count(max_iter, "max_iter")
     tol = _positive(tol, "tol")
     p = X.shape[-1]
     L0 = _prior_root(prior_cov, p, X)
@@ -394,9 +413,7 @@ def bayesian_logistic_regression(
             converged = True
             break
         H = eye + Xs.transpose(-1, -2) @ (curv.unsqueeze(-1) * Xs)  # batch x p x p
-        L, info = torch.linalg.cholesky_ex(H)
-        if (info != 0).any():
-            raise ModelFittingError("Cholesky of the Newton Hessian failed")
+        L = _safe_cholesky(H, "the Newton Hessian")
         step = torch.cholesky_solve(grad.unsqueeze(-1), L).squeeze(-1)  # batch x p
         t = torch.ones(batch, dtype=torch.float64, device=X.device)
         slack = 64 * torch.finfo(torch.float64).eps * (1.0 + f.abs())

@@ -1,7 +1,7 @@
 r"""Bayesian linear utility models behind BoTorch's ``Model`` API.
 
 The utility is :math:`u(x) = \phi(x)^\top r` with a Gaussian posterior over the
-``p`` weights :math:`r` from :mod:`prefopt.models.linear`. ``posterior(X)``
+``p`` weights :math:`r` from :mod:`prefopt.models.linear.posterior`. ``posterior(X)``
 returns a ``GPyTorchPosterior`` whose covariance is
 ``RootLinearOperator(Phi(X) @ scale_tril)``: its ``base_sample_shape`` ends in
 ``p``, so one base sample is one weight draw and gives one consistent linear
@@ -48,12 +48,13 @@ from prefopt.data import (
 )
 from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
-from prefopt.models.linear import (
+from prefopt.models.linear.posterior import (
     LinearPosterior,
     bayesian_linear_regression,
     bayesian_logistic_regression,
     gp_regression_credit,
 )
+from prefopt.validation import as_index_tensor, as_tensor
 
 __all__ = [
     "BayesianLinearRegressionUtility",
@@ -112,10 +113,8 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         X = validate_points(datapoints, min_points=0).to(torch.float64)
         if comparisons is None:
             comparisons = torch.zeros(*X.shape[:-2], 0, 2, dtype=torch.long)
-        if not isinstance(comparisons, Tensor):
-            raise InputDataError(
-                f"comparisons must be a torch.Tensor, got {type(comparisons).__name__}"
-            )
+        comparisons = as_index_tensor(comparisons, "comparisons")
+        weights = None if weights is None else as_tensor(weights, "weights")
         comparisons = comparisons.to(X.device)
         shape = comparisons.shape[:-1] if comparisons.dim() >= 2 else comparisons.shape
         if weights is None:
@@ -310,7 +309,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
 class BayesianLinearRegressionUtility(BayesianLinearUtility):
     r"""DPS "BLR" credit assignment: regression of :math:`+0.5` on
     :math:`\phi(x_w) - \phi(x_l)`
-    (:func:`~prefopt.models.linear.bayesian_linear_regression`).
+    (:func:`~prefopt.models.linear.posterior.bayesian_linear_regression`).
 
     ``kinds`` are stored but do not change the fit.
     """
@@ -343,7 +342,7 @@ class BayesianLinearRegressionUtility(BayesianLinearUtility):
 class BayesianLogisticUtility(BayesianLinearUtility):
     r"""Logistic or probit preference likelihood of :math:`\phi(x_w) - \phi(x_l)`,
     Laplace approximation in weight space
-    (:func:`~prefopt.models.linear.bayesian_logistic_regression`).
+    (:func:`~prefopt.models.linear.posterior.bayesian_logistic_regression`).
 
     Each comparison's noise comes from its kind through the likelihood.
     """
@@ -392,7 +391,7 @@ class BayesianLogisticUtility(BayesianLinearUtility):
 
 class GPRegressionCreditUtility(BayesianLinearUtility):
     r"""DPS "GP regression" credit assignment
-    (:func:`~prefopt.models.linear.gp_regression_credit`).
+    (:func:`~prefopt.models.linear.posterior.gp_regression_credit`).
 
     Label convention: every comparison ``[w, l]`` adds two regression rows,
     :math:`\phi(x_w)` with label :math:`+0.5` and :math:`\phi(x_l)` with label

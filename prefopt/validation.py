@@ -1,0 +1,348 @@
+r"""Shared checks of what users give prefopt's public functions.
+
+Every public entry point validates its arguments through these helpers, so that
+bad input raises an :class:`~prefopt.exceptions.InputDataError` (also a
+``ValueError``) whose message says what was expected and what came, with
+shapes, instead of a NaN, a hang or an error from deep inside torch.
+
+Conversions, where a user plainly means something:
+
+- array-likes (lists, tuples, numpy arrays) become tensors: points and other
+  real values as float64, indices as int64 (:func:`as_tensor`,
+  :func:`validate_points`, :func:`as_index_tensor`);
+- float16 and bfloat16 tensors are promoted to float64 (with an
+  :class:`~prefopt.exceptions.InputDataWarning`): torch implements few of the
+  kernels prefopt needs in half precision, and the results would be too coarse
+  anyway; float32 is kept (with the same warning), float64 is the default;
+- an integer seed given as a generator becomes a fresh ``torch.Generator``
+  seeded with it (:func:`as_generator`); nothing draws from torch's global
+  generator unless ``None`` is given.
+
+Refused with an :class:`~prefopt.exceptions.InputDataError`: strings and other
+objects where a number or a tensor is expected, booleans where a number is
+expected, NaN and infinity, floats where a count is expected, integers or
+floats where a mask (bool) is expected, and shapes that do not broadcast.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import warnings
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from prefopt.exceptions import InputDataError, InputDataWarning
+
+__all__ = [
+    "MAX_SEED",
+    "as_generator",
+    "as_index_tensor",
+    "as_tensor",
+    "broadcast_batch",
+    "check_count",
+    "check_kernel_dims",
+    "check_mask",
+    "check_model_options",
+    "check_number",
+    "check_step",
+    "validate_points",
+]
+
+MAX_SEED = 2**64 - 1
+"""Largest seed ``torch.Generator.manual_seed`` accepts (seeds are unsigned 64-bit)."""
+
+_HALF = (torch.float16, torch.bfloat16)
+
+
+def _describe(value: object) -> str:
+    """A short description of ``value`` for messages: a tensor's dtype and shape, else its type."""
+    if isinstance(value, Tensor):
+        return f"a {value.dtype} tensor of shape {tuple(value.shape)}"
+    if isinstance(value, np.ndarray):
+        return f"a numpy {value.dtype} array of shape {value.shape}"
+    if isinstance(value, str | bytes):
+        return f"the string {value!r}"
+    return f"{type(value).__name__} {value!r}"[:200]
+
+
+def as_tensor(value: object, name: str, *, dtype: torch.dtype = torch.float64) -> Tensor:
+    """``value`` as a tensor: tensors pass unchanged, array-likes are converted to ``dtype``.
+
+    Args:
+        value: A tensor, a (nested) list or tuple of numbers, a numpy array or a number.
+        name: The argument's name, for messages.
+        dtype: The dtype of converted array-likes (tensors keep theirs).
+
+    Returns:
+        A tensor.
+
+    Raises:
+        InputDataError: On strings, ragged lists, objects and booleans.
+    """
+    if isinstance(value, Tensor):
+        return value
+    if isinstance(value, str | bytes | bool | np.bool_) or value is None:
+        raise InputDataError(
+            f"{name} must be a tensor or an array-like of numbers, got {_describe(value)}"
+        )
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as err:  # (ragged lists)
+        raise InputDataError(
+            f"{name} must be a tensor or a rectangular array-like of numbers, got "
+            f"{_describe(value)} ({err})"
+        ) from None
+    if arr.dtype.kind not in "iuf":
+        raise InputDataError(f"{name} must hold numbers, got {_describe(value)}")
+    if not dtype.is_floating_point and arr.dtype.kind == "f":
+        raise InputDataError(f"{name} must hold integers, got {_describe(value)}")
+    t = torch.as_tensor(arr)
+    return t.to(dtype)
+
+
+def _promote_half(X: Tensor, name: str) -> Tensor:
+    if X.dtype in _HALF:
+        warnings.warn(
+            f"{name} has dtype {X.dtype}; prefopt computes in float64 (converted).",
+            InputDataWarning,
+            stacklevel=4,
+        )
+        return X.to(torch.float64)
+    return X
+
+
+def validate_points(X: object, name: str = "datapoints", *, min_points: int = 1) -> Tensor:
+    """Check that ``X`` is a finite floating ``batch_shape x n x d`` tensor.
+
+    Args:
+        X: The points: a floating tensor, or an array-like (converted to float64).
+        name: Name used in error messages.
+        min_points: Smallest accepted ``n``.
+
+    Returns:
+        ``X`` itself, or its float64 conversion (array-likes, float16, bfloat16);
+        float32 input is kept but warned about.
+
+    Raises:
+        InputDataError: On a non-numeric value, an integer or bool tensor, fewer
+            than two dimensions, fewer than ``min_points`` rows, or non-finite values.
+    """
+    X = as_tensor(X, name)
+    if not X.is_floating_point():
+        raise InputDataError(f"{name} must be a floating tensor (float64), got {_describe(X)}")
+    X = _promote_half(X, name)
+    if X.dim() < 2:
+        raise InputDataError(f"{name} must be `batch_shape x n x d`, got shape {tuple(X.shape)}")
+    if X.shape[-2] < min_points or X.shape[-1] < 1:
+        raise InputDataError(
+            f"{name} must have at least {min_points} point(s) of dimension >= 1, "
+            f"got shape {tuple(X.shape)}"
+        )
+    if not torch.isfinite(X).all():
+        raise InputDataError(
+            f"{name} contains NaN or inf values ({int((~torch.isfinite(X)).sum())} of "
+            f"{X.numel()} entries, shape {tuple(X.shape)})"
+        )
+    if X.dtype != torch.float64:
+        warnings.warn(
+            f"{name} has dtype {X.dtype}; prefopt computes in float64 and results in "
+            "lower precision may be inaccurate.",
+            InputDataWarning,
+            stacklevel=3,
+        )
+    return X
+
+
+def as_index_tensor(value: object, name: str) -> Tensor:
+    """Integer indices as an int64 tensor (array-likes of integers converted).
+
+    Raises:
+        InputDataError: On floating, bool or non-numeric values.
+    """
+    value = as_tensor(value, name, dtype=torch.long)
+    if value.is_floating_point() or value.is_complex() or value.dtype == torch.bool:
+        raise InputDataError(f"{name} must be integer (long) indices, got {_describe(value)}")
+    return value.long()
+
+
+def broadcast_batch(**shapes: torch.Size | tuple[int, ...]) -> torch.Size:
+    """The broadcast of named batch shapes, or an error naming every shape.
+
+    Example:
+        >>> broadcast_batch(datapoints=(3,), comparisons=(1,))
+        torch.Size([3])
+
+    Raises:
+        InputDataError: If the shapes do not broadcast.
+    """
+    try:
+        return torch.broadcast_shapes(*shapes.values())
+    except RuntimeError:
+        got = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
+        raise InputDataError(f"batch shapes must broadcast, got {got}") from None
+
+
+def check_number(
+    value: object,
+    name: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_inclusive: bool = True,
+    high_inclusive: bool = True,
+) -> float:
+    """A finite real number in the given range, as a float.
+
+    Accepts Python ints and floats, numpy scalars and one-element tensors.
+
+    Raises:
+        InputDataError: On strings, booleans, other objects, NaN, infinity, or a
+            value out of range.
+    """
+    if isinstance(value, Tensor) and value.numel() == 1 and value.dtype != torch.bool:
+        value = value.item()
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise InputDataError(f"{name} must be a real number, got {_describe(value)}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputDataError(f"{name} must be finite, got {v}")
+    if low is not None and (v < low or (v == low and not low_inclusive)):
+        raise InputDataError(f"{name} must be {'>=' if low_inclusive else '>'} {low}, got {v}")
+    if high is not None and (v > high or (v == high and not high_inclusive)):
+        raise InputDataError(f"{name} must be {'<=' if high_inclusive else '<'} {high}, got {v}")
+    return v
+
+
+def check_count(value: object, name: str, low: int = 1) -> int:
+    """Validate an integer count ``>= low`` (not a bool, not a float); returns it as an int.
+
+    Python and numpy integers are accepted.
+
+    Raises:
+        InputDataError: Otherwise.
+    """
+    if isinstance(value, np.integer):
+        value = int(value)
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise InputDataError(f"{name} must be an int >= {low}, got {_describe(value)}")
+    return value
+
+
+def check_step(step: object, dim: int) -> Tensor:
+    """Validate a per-dimension step: a scalar or `d` values, finite and positive (`d`).
+
+    Raises:
+        InputDataError: On other shapes, non-numbers, or values that are not
+            positive and finite.
+    """
+    if isinstance(step, bool) or (isinstance(step, Tensor) and step.dtype == torch.bool):
+        raise InputDataError(f"step must be positive numbers, got {_describe(step)}")
+    t = as_tensor(step, "step").to(torch.float64)
+    if t.dim() > 1 or (t.dim() == 1 and t.shape[0] not in (1, dim)):
+        raise InputDataError(f"step must be a scalar or `{dim}` values, got shape {tuple(t.shape)}")
+    t = t.expand(dim).clone()
+    if not (torch.isfinite(t).all() and (t > 0).all()):
+        raise InputDataError(f"step must be positive and finite in every dimension, got {step}")
+    return t
+
+
+def check_mask(mask: object, shape: torch.Size | tuple[int, ...], name: str) -> Tensor:
+    """A bool mask broadcastable to ``shape``, expanded to it.
+
+    Raises:
+        InputDataError: On a non-bool mask (``torch.ones(1)`` is a float tensor) or
+            a shape that does not broadcast to ``shape``.
+    """
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+        raise InputDataError(
+            f"{name} must be a bool tensor of shape {tuple(shape)}, got {_describe(mask)}"
+        )
+    try:
+        return mask.expand(*shape)
+    except RuntimeError:
+        raise InputDataError(
+            f"{name} must have shape {tuple(shape)} (or broadcast to it), got {tuple(mask.shape)}"
+        ) from None
+
+
+def check_kernel_dims(covar_module: Any, dim: int) -> None:
+    """Check that a kernel with ARD lengthscales has one per input dimension.
+
+    Walks the kernel's modules (a ``ScaleKernel``'s base kernel, sums and
+    products of kernels) and compares every ``ard_num_dims`` greater than one
+    with ``dim``.
+
+    Raises:
+        InputDataError: If a kernel is not a ``torch.nn.Module`` (e.g. a string)
+            or its ``ard_num_dims`` differs from ``dim``.
+    """
+    from gpytorch.kernels import Kernel
+
+    if not isinstance(covar_module, Kernel):
+        raise InputDataError(
+            f"covar_module must be a gpytorch Kernel, got {_describe(covar_module)}"
+        )
+    for module in covar_module.modules():
+        ard = getattr(module, "ard_num_dims", None)
+        if isinstance(module, Kernel) and ard is not None and ard > 1 and ard != dim:
+            active = getattr(module, "active_dims", None)
+            if active is not None and len(active) == ard:
+                continue  # a kernel on some of the dimensions
+            raise InputDataError(
+                f"{type(module).__name__} has ard_num_dims={ard} but the data have "
+                f"d = {dim} dimensions"
+            )
+
+
+def as_generator(generator: object, name: str = "generator") -> Any:
+    """A generator for prefopt's random draws.
+
+    Args:
+        generator: A ``torch.Generator``, a :class:`~prefopt.random.RunGenerators`
+            (one per run), ``None`` (torch's global generator), or an integer seed
+            in ``[0, 2^64)``, which becomes a new CPU ``torch.Generator`` seeded
+            with it (so that the same seed gives the same draws).
+        name: The argument's name, for messages.
+
+    Returns:
+        A ``torch.Generator``, a ``RunGenerators`` or ``None``.
+
+    Raises:
+        InputDataError: On any other type (floats, strings, booleans) or a seed
+            outside ``[0, 2^64)``.
+    """
+    from prefopt.random import RunGenerators
+
+    if generator is None or isinstance(generator, torch.Generator | RunGenerators):
+        return generator
+    if isinstance(generator, np.integer):
+        generator = int(generator)
+    if isinstance(generator, int) and not isinstance(generator, bool):
+        if not 0 <= generator <= MAX_SEED:
+            raise InputDataError(f"{name}: an integer seed must be in [0, 2^64), got {generator}")
+        return torch.Generator().manual_seed(generator)
+    raise InputDataError(
+        f"{name} must be a torch.Generator, a RunGenerators, an int seed or None, got "
+        f"{_describe(generator)}"
+    )
+
+
+def check_model_options(
+    datapoints: Tensor, covar_module: Any, newton_tol: object, max_newton_iter: object
+) -> None:
+    """The options of a Laplace model: its kernel's dimensions and Newton's settings.
+
+    Raises:
+        InputDataError: On a kernel that is not a GPyTorch ``Kernel`` or whose
+            ``ard_num_dims`` differs from the data's ``d``, a ``newton_tol`` that is
+            not a positive finite number, or a ``max_newton_iter`` that is not an
+            int ``>= 1``.
+    """
+    if covar_module is not None:
+        check_kernel_dims(covar_module, datapoints.shape[-1])
+    check_number(newton_tol, "newton_tol", low=0.0, low_inclusive=False)
+    check_count(max_newton_iter, "max_newton_iter")
