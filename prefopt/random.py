@@ -10,7 +10,10 @@ stays batched), so a run of a batch equals the same run alone.
 Every stochastic function of prefopt accepts ``generator: torch.Generator |
 RunGenerators | None`` and draws through :func:`randn`, :func:`rand` and
 :func:`randint`, naming which dimension is the run dimension. ``None`` uses
-torch's global generator.
+torch's global generator; anything else (an int seed) is refused here with an
+:class:`~prefopt.exceptions.InputDataError`: public entry points turn a seed into
+a generator once (:func:`prefopt.validation.as_generator`), since a seed turned
+into a generator at every draw would repeat the same numbers.
 """
 
 from __future__ import annotations
@@ -86,17 +89,38 @@ def make_run_generators(
     runs: int, generator: GeneratorLike | Sequence[torch.Generator] = None
 ) -> RunGenerators:
     """Per-run generators: given as a sequence, taken from a :class:`RunGenerators`,
-    or seeded from one generator (``runs`` seeds drawn from it; 0 if None)."""
-    if not isinstance(runs, int) or runs < 1:
+    or seeded from one generator or an int seed (``runs`` seeds drawn from it; 0 if None).
+
+    Raises:
+        InputDataError: On a bad ``runs``, a seed outside ``[0, 2^64)``, a sequence
+            of the wrong length, or another type of generator.
+    """
+    if not isinstance(runs, int) or isinstance(runs, bool) or runs < 1:
         raise InputDataError(f"runs must be a positive int, got {runs!r}")
+    if isinstance(generator, int) and not isinstance(generator, bool):  # a seed
+        from prefopt.validation import as_generator
+
+        generator = as_generator(generator)
     if isinstance(generator, RunGenerators | list | tuple):
         gens = RunGenerators(list(generator))  # type: ignore[arg-type]
         if len(gens) != runs:
             raise InputDataError(f"expected {runs} generators (one per run), got {len(gens)}")
         return gens
+    if generator is not None and not isinstance(generator, torch.Generator):
+        _check_generator(generator)
     base = generator if isinstance(generator, torch.Generator) else torch.Generator().manual_seed(0)
     seeds = torch.randint(0, 2**62, (runs,), generator=base).tolist()
     return RunGenerators.from_seeds(seeds)
+
+
+def _check_generator(generator: object) -> None:
+    """Refuse anything but a generator, per-run generators or ``None`` (e.g. an int seed)."""
+    if generator is not None and not isinstance(generator, torch.Generator | RunGenerators):
+        raise InputDataError(
+            "generator must be a torch.Generator, a RunGenerators or None, got "
+            f"{type(generator).__name__} {generator!r} (public functions turn an int seed "
+            "into a generator once: prefopt.validation.as_generator)"
+        )
 
 
 def _per_run(draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: int) -> Tensor:
@@ -113,6 +137,7 @@ def _per_run(draw, shape: tuple[int, ...], generator: RunGenerators, run_dim: in
 
 def _floats(fn, shape: Sequence[int], generator: GeneratorLike, run_dim: int, dtype) -> Tensor:
     shape = tuple(shape)
+    _check_generator(generator)
     if isinstance(generator, RunGenerators):
         return _per_run(lambda s, g: fn(s, generator=g, dtype=dtype), shape, generator, run_dim)
     return fn(shape, generator=generator, dtype=dtype)
@@ -145,6 +170,7 @@ def randint(
 ) -> Tensor:
     """Integers in ``[low, high)`` of ``shape`` (see :func:`randn`)."""
     shape = tuple(shape)
+    _check_generator(generator)
     if isinstance(generator, RunGenerators):
         return _per_run(
             lambda s, g: torch.randint(low, high, s, generator=g), shape, generator, run_dim
@@ -165,6 +191,7 @@ def randn_where(
         num_samples: ``s``.
         generator: One generator or per-run generators.
     """
+    _check_generator(generator)
     if bool(mask.all()):  # nothing to skip: one draw per run, in the same order
         return randn((num_samples, *mask.shape), generator, run_dim=1, dtype=dtype)
     out = torch.zeros(num_samples, *mask.shape, dtype=dtype)

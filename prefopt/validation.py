@@ -49,6 +49,7 @@ __all__ = [
     "check_model_options",
     "check_number",
     "check_step",
+    "check_strategy_call",
     "validate_points",
 ]
 
@@ -346,3 +347,36 @@ def check_model_options(
         check_kernel_dims(covar_module, datapoints.shape[-1])
     check_number(newton_tol, "newton_tol", low=0.0, low_inclusive=False)
     check_count(max_newton_iter, "max_newton_iter")
+
+
+def check_strategy_call(
+    generator: object,
+    buffer: object = None,
+    buffer_mask: object = None,
+    candidate_mask: object = None,
+    candidates: object = None,
+) -> Any:
+    """The common arguments of a query strategy's call; returns the generator.
+
+    Args:
+        generator: As :func:`as_generator` (an int seed becomes a generator).
+        buffer: `batch x b' x d` recently executed actions, or ``None``.
+        buffer_mask: `batch x b'` bool (requires ``buffer``), or ``None``.
+        candidate_mask: `batch x N` bool over ``candidates``, or ``None``.
+        candidates: `(batch) x N x d` candidates (for the shape of ``candidate_mask``).
+
+    Raises:
+        InputDataError: On a bad generator, or a mask that is not bool or does
+            not fit the buffer or the candidates.
+    """
+    generator = as_generator(generator)
+    if buffer_mask is not None:
+        if buffer is None:
+            raise InputDataError("buffer_mask was given without a buffer")
+        if isinstance(buffer, Tensor):  # (the buffer itself: the strategy's own check)
+            check_mask(buffer_mask, buffer.shape[:-1], "buffer_mask")
+    if candidate_mask is not None and isinstance(candidates, Tensor):
+        check_mask(
+            candidate_mask, candidate_mask.shape[:-1] + candidates.shape[-2:-1], "candidate_mask"
+        )
+    return generator

@@ -39,6 +39,7 @@ from prefopt.acquisition.candidates import check_bounds
 from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.random import GeneratorLike
+from prefopt.validation import check_strategy_call
 
 __all__ = ["ContinuousQEUBO", "DiscreteEUBO", "RandomQuery"]
 
@@ -63,6 +64,7 @@ class RandomQuery(QueryStrategy):
     ) -> Query:
         """Pick the pair (`batch` from the model, candidates `N x d` or `batch x N x d`)."""
         candidates = check_candidates(candidates, self.model)
+        generator = check_strategy_call(generator, buffer, buffer_mask)
         N = candidates.shape[-2]
         if N < 2:
             raise InputDataError(f"RandomQuery needs at least 2 candidates, got {N}")
@@ -126,6 +128,7 @@ class DiscreteEUBO(QueryStrategy):
     ) -> Query:
         """The pair of candidates with the largest EUBO (ties: the first)."""
         candidates = check_candidates(candidates, self.model)
+        check_strategy_call(generator, buffer, buffer_mask)
         N = candidates.shape[-2]
         if N < 2:
             raise InputDataError(f"DiscreteEUBO needs at least 2 candidates, got {N}")
@@ -187,6 +190,7 @@ class ContinuousQEUBO(QueryStrategy):
         generator: GeneratorLike = None,
     ) -> Query:
         """Optimize qEUBO; seeds for BoTorch are drawn from ``generator``."""
+        generator = check_strategy_call(generator, buffer, buffer_mask)
         if len(self.model.batch_shape) > 0:
             raise InputDataError("ContinuousQEUBO supports unbatched models only")
         seed = int(prandom.randint(0, 2**31 - 1, (2,), generator)[0])

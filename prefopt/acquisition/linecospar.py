@@ -45,6 +45,7 @@ from prefopt.acquisition.posterior_sampling import CoSpar, select_argmax
 from prefopt.data import check_step, validate_points
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import joint_samples
+from prefopt.validation import check_strategy_call
 
 __all__ = ["LineCoSpar", "LineQuery"]
 
@@ -224,6 +225,7 @@ class LineCoSpar(QueryStrategy):
             generator: Source of randomness (incumbent before data, line, samples).
             visited_mask: `batch x V` bool, False for padding rows.
         """
+        generator = check_strategy_call(generator, buffer, buffer_mask)
         d = self.bounds.shape[-1]
         visited = candidates
         if visited.shape[-1] != d:

@@ -38,6 +38,7 @@ from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import CandidatePrior, joint_samples
 from prefopt.random import GeneratorLike
+from prefopt.validation import check_strategy_call
 
 __all__ = ["CoSpar", "DuelingPosteriorSampling", "cospar_pairs", "select_argmax"]
 
@@ -184,6 +185,7 @@ class CoSpar(QueryStrategy):
     ) -> Query:
         """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
         candidates = check_candidates(candidates, self.model)
+        generator = check_strategy_call(generator, buffer, buffer_mask, candidate_mask, candidates)
         if buffer is not None:
             self.check_buffer(buffer, candidates.shape[-1])
         samples = joint_samples(
