@@ -179,6 +179,7 @@ def _study(
 ) -> None:
     """Run study ``name`` with the options the user ``given`` (validated against it)."""
     from prefopt.exceptions import InputDataError
+    from prefopt.validation import check_batch_memory, check_seed, loop_bytes_per_run
 
     if name not in ALL_STUDIES:
         raise InputDataError(f"unknown study {name!r}; expected one of {', '.join(ALL_STUDIES)}")
@@ -191,6 +192,11 @@ def _study(
             )
     if runs is not None and runs < 1:
         raise InputDataError(f"--runs must be >= 1, got {runs}")
+    check_seed(seed, "--seed")
+    if name not in PREFERENCE_STUDIES:  # run r seeds with seed + r and 10^6 + seed + r
+        check_seed(seed + 10**6 + (runs or 100), f"--seed + 10^6 + runs ({name!r})")
+    steps = int(given.get("trials") or given.get("iterations") or 200)  # type: ignore[call-overload]
+    check_batch_memory(runs or 100, loop_bytes_per_run(2 * steps, 1000), f"study {name!r}")
     for key in ("trials", "iterations"):
         value = given.get(key)
         if isinstance(value, int) and value < 1:

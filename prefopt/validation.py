@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import warnings
 from typing import Any
 
@@ -42,14 +43,18 @@ __all__ = [
     "as_generator",
     "as_index_tensor",
     "as_tensor",
+    "available_memory",
     "broadcast_batch",
+    "check_batch_memory",
     "check_count",
     "check_kernel_dims",
     "check_mask",
     "check_model_options",
     "check_number",
+    "check_seed",
     "check_step",
     "check_strategy_call",
+    "loop_bytes_per_run",
     "validate_points",
 ]
 
@@ -380,3 +385,64 @@ def check_strategy_call(
             candidate_mask, candidate_mask.shape[:-1] + candidates.shape[-2:-1], "candidate_mask"
         )
     return generator
+
+
+def check_seed(seed: object, name: str = "seed") -> int:
+    """An integer seed in ``[0, 2^64)`` (what ``torch.Generator.manual_seed`` takes).
+
+    Raises:
+        InputDataError: On another type or a seed outside that range.
+    """
+    if isinstance(seed, np.integer):
+        seed = int(seed)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise InputDataError(f"{name} must be an integer, got {_describe(seed)}")
+    if not 0 <= seed <= MAX_SEED:
+        raise InputDataError(f"{name} must be in [0, 2^64) (64-bit seeds), got {seed}")
+    return seed
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (``MemAvailable``; else physical)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 2**40  # unknown: do not refuse
+
+
+def loop_bytes_per_run(num_comparisons: int, num_candidates: int) -> int:
+    r"""A run's working memory in a batched preference loop, in bytes (an estimate).
+
+    The Laplace state holds about six `m x m` float64 matrices (the Gram matrix,
+    its factor, the dual covariance and temporaries), the cross-covariance rows
+    and samples on the candidates about three `m x N` and four `N`-vectors.
+    """
+    m, N = max(int(num_comparisons), 1), max(int(num_candidates), 1)
+    return 8 * (6 * m * m + 3 * m * N + 4 * N)
+
+
+def check_batch_memory(runs: int, bytes_per_run: int, what: str) -> None:
+    """Refuse a batched workload that cannot fit in the memory available now.
+
+    The estimate is checked before anything is allocated, so that a request such
+    as a billion runs gets a clear message instead of dying in the allocator.
+
+    Raises:
+        InputDataError: If ``runs * bytes_per_run`` exceeds the available memory;
+            the message gives the estimate and the number of runs that fit.
+    """
+    need, have = runs * bytes_per_run, available_memory()
+    if need > have:
+        fit = max(have // max(bytes_per_run, 1), 0)
+        raise InputDataError(
+            f"{what}: {runs} runs need about {need / 2**30:.1f} GiB, but "
+            f"{have / 2**30:.1f} GiB are available; use at most {fit} runs per call "
+            "(or run the study in several chunks with different seeds)"
+        )
