@@ -40,6 +40,7 @@ from prefopt.exceptions import InputDataError, InputDataWarning
 
 __all__ = [
     "MAX_SEED",
+    "as_finite_tensor",
     "as_generator",
     "as_index_tensor",
     "as_tensor",
@@ -51,6 +52,8 @@ __all__ = [
     "check_mask",
     "check_model_options",
     "check_number",
+    "check_numbers",
+    "check_real",
     "check_seed",
     "check_step",
     "check_strategy_call",
@@ -446,3 +449,59 @@ def check_batch_memory(runs: int, bytes_per_run: int, what: str) -> None:
             f"{have / 2**30:.1f} GiB are available; use at most {fit} runs per call "
             "(or run the study in several chunks with different seeds)"
         )
+
+
+def check_numbers(**specs: tuple[object, float | None, float | None]) -> None:
+    """Check several optional numeric options at once.
+
+    Each keyword is ``name=(value, low, high)``: ``value`` is ``None`` (an
+    option left unset) or a finite real number in ``[low, high]`` (``None``
+    bounds are open).
+
+    Example:
+        >>> check_numbers(noise=(0.1, 0.0, None), skip_below=(None, None, None))
+
+    Raises:
+        InputDataError: On the first value that is not ``None`` and not such a number.
+    """
+    for name, (value, low, high) in specs.items():
+        if value is not None:
+            check_number(value, name, low=low, high=high)
+
+
+def as_finite_tensor(value: object, name: str) -> Tensor:
+    """``value`` as a float64 tensor of finite numbers (array-likes and numbers converted).
+
+    Raises:
+        InputDataError: On non-numbers, booleans, NaN or infinity.
+    """
+    if isinstance(value, bool) or (isinstance(value, Tensor) and value.dtype == torch.bool):
+        raise InputDataError(f"{name} must be real numbers, got {_describe(value)}")
+    if isinstance(value, numbers.Real):
+        value = float(value)
+    t = as_tensor(value, name)
+    if t.is_complex():
+        raise InputDataError(f"{name} must be real numbers, got {_describe(t)}")
+    t = t.to(torch.float64)
+    if not torch.isfinite(t).all():
+        raise InputDataError(
+            f"{name} must be finite, got {int((~torch.isfinite(t)).sum())} NaN or inf of "
+            f"{t.numel()} values (shape {tuple(t.shape)})"
+        )
+    return t
+
+
+def check_real(**values: object) -> None:
+    """Check that each keyword's value is a real number (not a string, bool or object).
+
+    For options whose range (finiteness included) the caller checks itself with
+    its own messages.
+
+    Raises:
+        InputDataError: Naming the first value that is not a real number.
+    """
+    for name, value in values.items():
+        if isinstance(value, Tensor) and value.numel() == 1 and value.dtype != torch.bool:
+            continue
+        if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+            raise InputDataError(f"{name} must be a real number, got {_describe(value)}")

@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from prefopt.exceptions import InputDataError
+from prefopt.validation import check_real
 
 __all__ = [
     "JOINT_SUFFIXES",
@@ -101,6 +102,8 @@ class ExoskeletonSpec:
     friction: float = 0.7
 
     def __post_init__(self) -> None:
+        names = ("height", "body_mass", "device_mass", "foot_length", "foot_width")
+        check_real(**{k: getattr(self, k) for k in (*names, "pelvis_share", "friction")})
         for name in ("height", "body_mass", "device_mass", "foot_length"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

@@ -33,6 +33,7 @@ from botorch.test_functions.synthetic import Hartmann, SyntheticTestFunction
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
+from prefopt.validation import as_finite_tensor, check_count
 
 __all__ = [
     "COMPASS_GAIT_COT_COEFFICIENTS",
@@ -425,7 +426,7 @@ COMPASS_GAIT_COT_COEFFICIENTS = (
 
 def compass_gait_cot(step_length: Tensor) -> Tensor:
     """The compass-gait cost of transport (J·s/m) at step lengths (m), elementwise."""
-    x = torch.as_tensor(step_length, dtype=_DTYPE)
+    x = as_finite_tensor(step_length, "step_length").to(_DTYPE)
     out = torch.zeros_like(x)
     for c in COMPASS_GAIT_COT_COEFFICIENTS:
         out = out * x + c
@@ -437,6 +438,7 @@ def compass_gait_objective(num_points: int = 24) -> GridObjective:
 
     The grid optimum is index 12 (0.1322 m, COT 0.01953).
     """
+    num_points = check_count(num_points, "num_points", 2)
     x = torch.linspace(0.08, 0.18, num_points, dtype=_DTYPE).unsqueeze(-1)  # N x 1
     return GridObjective(
         x, -compass_gait_cot(x[:, 0]), grid_shape=(num_points,), name="compass_gait"

@@ -45,6 +45,7 @@ from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.random import GeneratorLike
 from prefopt.random import rand as prand
+from prefopt.validation import check_number, check_numbers
 
 if TYPE_CHECKING:
     from prefopt.simulation.coactive import CoactiveFeedback
@@ -150,6 +151,13 @@ class SimulatedUser:
         skip_below: float | None = None,
         coactive: CoactiveRule | None = None,
     ) -> None:
+        check_number(noise, "noise", low=0.0, low_inclusive=False)
+        check_numbers(
+            mistake_probability=(mistake_probability, 0.0, 1.0),
+            skip_probability=(skip_probability, 0.0, 1.0),
+            tie_tolerance=(tie_tolerance, 0.0, None),
+            skip_below=(skip_below, None, None),
+        )
         if not callable(utility):
             raise InputDataError(
                 f"utility must be callable, got {type(utility).__name__}"
