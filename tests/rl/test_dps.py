@@ -72,15 +72,38 @@ def test_dps_beats_random_policies_in_riverswim():
     assert len(frame) == 4 * 40
 
 
-def test_deterministic_ties_skip_update():
+def test_deterministic_ties_skip_update(monkeypatch):
+    """A tie enters the fit with weight 0 and leaves the posterior as it was."""
+    from prefopt.rl import credit as credit_module
+
+    calls = []
+    fit = credit_module.CreditModel.fit
+
+    def recording_fit(self, winners, losers, weights, **kwargs):
+        post, warm = fit(self, winners, losers, weights, **kwargs)
+        calls.append((weights[:, -1].clone(), post.mean.clone(), post.scale_tril.clone()))
+        return post, warm
+
+    monkeypatch.setattr(credit_module.CreditModel, "fit", recording_fit)
     # with horizon 1 from state 0 both trajectories often earn the same reward
     tr = run_dps(
         riverswim(horizon=1),
         noise="deterministic",
-        iterations=5,
+        iterations=8,
         runs=2,
         generator=torch.Generator().manual_seed(0),
     )
+    ties = tr.returns[..., 0] == tr.returns[..., 1]  # runs x T
+    assert len(calls) == 8 and bool(ties.any()) and bool((~ties).any())
+    prior = credit_module.CreditModel().prior(2, calls[0][1].shape[-1])
+    previous = (prior.mean, prior.scale_tril)
+    for t, (w, mean, root) in enumerate(calls):
+        assert torch.equal(w, (~ties[:, t]).to(torch.float64))
+        for r in range(2):
+            if ties[r, t]:  # the update is skipped: the posterior is unchanged
+                assert torch.allclose(mean[r], previous[0][r], atol=1e-12)
+                assert torch.allclose(root[r], previous[1][r], atol=1e-12)
+        previous = (mean, root)
     assert torch.isfinite(tr.returns).all()
 
 
