@@ -185,6 +185,8 @@ class PreferenceData:
             A new :class:`PreferenceData`; ``self`` is unchanged.
         """
         new_points = validate_points(new_points, "new_points", min_points=0)
+        new_comparisons = as_index_tensor(new_comparisons, "new_comparisons")
+        weights = None if weights is None else as_tensor(weights, "weights")
         if new_points.shape[-1] != self.datapoints.shape[-1]:
             raise InputDataError(
                 f"new_points must be `k x {self.datapoints.shape[-1]}`, got "

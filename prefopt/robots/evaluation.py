@@ -42,6 +42,7 @@ from prefopt.exceptions import InputDataError
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
 from prefopt.robots.gait_parameters import GaitParameters
 from prefopt.robots.model import ExoskeletonModel
+from prefopt.validation import check_numbers
 
 __all__ = [
     "MARGIN_NAMES",
@@ -200,6 +201,8 @@ class GaitEvaluator:
         ik_tol: float = 1e-4,
         com_height: float | None = None,
     ) -> None:
+        finite = dict(min_clearance=min_clearance, min_foot_gap=min_foot_gap, com_height=com_height)
+        check_numbers(ik_tol=(ik_tol, 0.0, None), **{k: (v, None, None) for k, v in finite.items()})
         self.exo = exo
         self.generator = GaitGenerator(exo, num_knots=num_knots, com_height=com_height)
         self.data = exo.model.createData()
