@@ -363,6 +363,7 @@ def check_strategy_call(
     buffer_mask: object = None,
     candidate_mask: object = None,
     candidates: object = None,
+    model: Any = None,
 ) -> Any:
     """The common arguments of a query strategy's call; returns the generator.
 
@@ -372,6 +373,8 @@ def check_strategy_call(
         buffer_mask: `batch x b'` bool (requires ``buffer``), or ``None``.
         candidate_mask: `batch x N` bool over ``candidates``, or ``None``.
         candidates: `(batch) x N x d` candidates (for the shape of ``candidate_mask``).
+        model: The strategy's model: the buffer's batch shape must broadcast to
+            the batch of the model and the candidates.
 
     Raises:
         InputDataError: On a bad generator, or a mask that is not bool or does
@@ -383,6 +386,18 @@ def check_strategy_call(
             raise InputDataError("buffer_mask was given without a buffer")
         if isinstance(buffer, Tensor):  # (the buffer itself: the strategy's own check)
             check_mask(buffer_mask, buffer.shape[:-1], "buffer_mask")
+    if isinstance(buffer, Tensor) and buffer.dim() >= 2 and model is not None:
+        lead = getattr(candidates, "shape", (0, 0))[:-2]
+        batch = broadcast_batch(model=model.batch_shape, candidates=lead)
+        if (
+            len(buffer.shape[:-2]) > len(batch)
+            or broadcast_batch(buffer=buffer.shape[:-2], model=batch) != batch
+        ):
+            raise InputDataError(
+                f"buffer must be `batch x b' x d` with a batch shape that broadcasts to "
+                f"{tuple(batch)} (the model's and the candidates'), got shape "
+                f"{tuple(buffer.shape)}"
+            )
     if candidate_mask is not None and isinstance(candidates, Tensor):
         check_mask(
             candidate_mask, candidate_mask.shape[:-1] + candidates.shape[-2:-1], "candidate_mask"

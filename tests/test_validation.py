@@ -230,11 +230,13 @@ def test_strategies_take_an_int_seed_as_its_generator_and_refuse_float_masks():
     assert torch.equal(seeded.points, same.points)
     with pytest.raises(InputDataError, match=r"torch\.Generator"):
         strategy(cands, generator="3")
-    buffer = cands[:1].unsqueeze(0)  # 1 x 1 x d
+    buffer = cands[:1]  # 1 x d (the model is not batched)
     with pytest.raises(InputDataError, match="buffer_mask must be a bool tensor"):
         strategy(cands, buffer=buffer, buffer_mask=torch.ones(1))
     with pytest.raises(InputDataError, match="buffer_mask must have shape"):
         strategy(cands, buffer=buffer, buffer_mask=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(InputDataError, match=r"broadcasts to \(\)"):
+        strategy(cands, buffer=buffer.expand(3, 1, 2))
 
 
 @pytest.mark.timeout(30)

@@ -185,7 +185,9 @@ class CoSpar(QueryStrategy):
     ) -> Query:
         """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
         candidates = check_candidates(candidates, self.model)
-        generator = check_strategy_call(generator, buffer, buffer_mask, candidate_mask, candidates)
+        generator = check_strategy_call(
+            generator, buffer, buffer_mask, candidate_mask, candidates, self.model
+        )
         if buffer is not None:
             self.check_buffer(buffer, candidates.shape[-1])
         samples = joint_samples(
