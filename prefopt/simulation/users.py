@@ -45,7 +45,7 @@ from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.random import GeneratorLike
 from prefopt.random import rand as prand
-from prefopt.validation import check_number, check_numbers
+from prefopt.validation import as_generator, check_number, check_numbers
 
 if TYPE_CHECKING:
     from prefopt.simulation.coactive import CoactiveFeedback
@@ -276,6 +276,7 @@ class SimulatedUser:
         Returns:
             The :class:`ComparisonResult`, `batch_shape x p` rows.
         """
+        generator = as_generator(generator)
         values = self._check_values(values)
         pairs = self._check_pairs(pairs, values)
         batch = values.shape[:-1]
