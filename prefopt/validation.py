@@ -341,16 +341,23 @@ def as_generator(generator: object, name: str = "generator") -> Any:
 
 
 def check_model_options(
-    datapoints: Tensor, covar_module: Any, newton_tol: object, max_newton_iter: object
+    datapoints: Tensor,
+    comparisons: Tensor,
+    covar_module: Any,
+    newton_tol: object,
+    max_newton_iter: object,
 ) -> None:
-    """The options of a Laplace model: its kernel's dimensions and Newton's settings.
+    """The options of a Laplace model: batch shapes, its kernel's dimensions, Newton's settings.
 
     Raises:
-        InputDataError: On a kernel that is not a GPyTorch ``Kernel`` or whose
+        InputDataError: On batch shapes of the datapoints and comparisons that do
+            not broadcast, a kernel that is not a GPyTorch ``Kernel`` or whose
             ``ard_num_dims`` differs from the data's ``d``, a ``newton_tol`` that is
             not a positive finite number, or a ``max_newton_iter`` that is not an
             int ``>= 1``.
     """
+    if comparisons.dim() >= 2:
+        broadcast_batch(datapoints=datapoints.shape[:-2], comparisons=comparisons.shape[:-2])
     if covar_module is not None:
         check_kernel_dims(covar_module, datapoints.shape[-1])
     check_number(newton_tol, "newton_tol", low=0.0, low_inclusive=False)
@@ -399,9 +406,8 @@ def check_strategy_call(
                 f"{tuple(buffer.shape)}"
             )
     if candidate_mask is not None and isinstance(candidates, Tensor):
-        check_mask(
-            candidate_mask, candidate_mask.shape[:-1] + candidates.shape[-2:-1], "candidate_mask"
-        )
+        lead = getattr(candidate_mask, "shape", (0,))[:-1]
+        check_mask(candidate_mask, (*lead, candidates.shape[-2]), "candidate_mask")
     return generator
 
 

@@ -31,6 +31,7 @@ from botorch.optim import optimize_acqf
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from botorch.sampling.normal import SobolQMCNormalSampler
 from gpytorch.distributions import MultivariateNormal
+from linear_operator import to_linear_operator
 from torch import Tensor
 
 from prefopt import random as prandom
@@ -102,7 +103,8 @@ class _LookupModel(Model):
         N = cov.shape[-1]
         rows = cov.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, N))  # t x batch x q x N
         sub = rows.gather(-1, idx.unsqueeze(-2).expand(*idx.shape[:-1], q, q))
-        return GPyTorchPosterior(MultivariateNormal(mean, sub))
+        # lazy: a rank-deficient block (a linear utility) needs no Cholesky for EUBO
+        return GPyTorchPosterior(MultivariateNormal(mean, to_linear_operator(sub)))
 
 
 class DiscreteEUBO(QueryStrategy):

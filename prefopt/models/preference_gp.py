@@ -207,7 +207,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         super().__init__()
         datapoints = validate_points(datapoints)
         comparisons = as_index_tensor(comparisons, "comparisons")
-        check_model_options(datapoints, covar_module, newton_tol, max_newton_iter)
+        check_model_options(datapoints, comparisons, covar_module, newton_tol, max_newton_iter)
         if comparisons.dim() < 2:
             raise InputDataError(
                 f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"

@@ -1,11 +1,11 @@
 """Hypothesis profiles and a per-call time limit for the property-based tests.
 
-Profiles (``PREFOPT_HYPOTHESIS_PROFILE``): ``ci`` (the default: a few dozen
-inputs per test, derandomized, about a minute for the folder) and ``long``
-(1,000 inputs per test, over 10,000 in all; run by hand). Every call under
-test runs inside :func:`time_limit`, so a hang fails the test instead of
-stalling the suite, and every generated input is counted (the count is
-printed at the end of the session).
+Profiles (``PREFOPT_HYPOTHESIS_PROFILE``): ``ci`` (the default: 25 inputs per
+test and 5 per kind of invalid input, derandomized, under a minute for the
+folder) and ``long`` (500 and 100: over 10,000 inputs in all; run by hand).
+Every call under test runs inside :func:`time_limit`, so a hang fails the test
+instead of stalling the suite, and every generated input is counted (the count
+is printed at the end of the session).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ _COMMON = dict(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 settings.register_profile("ci", max_examples=25, derandomize=True, **_COMMON)  # type: ignore[arg-type]
-settings.register_profile("long", max_examples=1000, **_COMMON)  # type: ignore[arg-type]
+settings.register_profile("long", max_examples=500, **_COMMON)  # type: ignore[arg-type]
 PROFILE = os.environ.get("PREFOPT_HYPOTHESIS_PROFILE", "ci")
 settings.load_profile(PROFILE)
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import warnings
 
+import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from prefopt.exceptions import PrefoptError
@@ -65,35 +66,35 @@ def test_a_batched_model_equals_its_members_one_by_one(bounded, data):
         assert torch.allclose(batched.variance[b], post.variance, rtol=1e-6, atol=1e-8)
 
 
-BAD = st.sampled_from(
-    [
-        "nan_point",
-        "inf_point",
-        "string_comparisons",
-        "float_comparisons",
-        "index_out_of_range",
-        "self_comparison",
-        "batch_mismatch",
-        "one_dim_points",
-        "nugget_nan",
-        "nugget_negative",
-        "newton_tol_nan",
-        "max_iter_float",
-        "kernel_string",
-        "kernel_dims",
-        "weights_shape",
-        "weights_negative",
-        "kinds_float",
-        "ragged_list",
-        "test_points_dim",
-        "test_points_nan",
-        "nan_lengthscale",
-    ]
-)
+BAD = [
+    "nan_point",
+    "inf_point",
+    "string_comparisons",
+    "float_comparisons",
+    "index_out_of_range",
+    "self_comparison",
+    "batch_mismatch",
+    "one_dim_points",
+    "nugget_nan",
+    "nugget_negative",
+    "newton_tol_nan",
+    "max_iter_float",
+    "kernel_string",
+    "kernel_dims",
+    "weights_shape",
+    "weights_negative",
+    "kinds_float",
+    "ragged_list",
+    "test_points_dim",
+    "test_points_nan",
+    "nan_lengthscale",
+]
 
 
-@given(preference_data(), BAD)
-def test_invalid_input_raises_a_prefopt_error_with_a_message(bounded, data, kind):
+@pytest.mark.parametrize("kind", BAD)
+@settings(max_examples=max(5, settings().max_examples // 5))
+@given(data=preference_data())
+def test_invalid_input_raises_a_prefopt_error_with_a_message(bounded, kind, data):
     X, C, _g, _scale = data
     n, d = X.shape[-2:]
     args: list = [X, C]

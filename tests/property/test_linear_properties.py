@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import warnings
 
+import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from prefopt.exceptions import PrefoptError
@@ -80,13 +81,13 @@ def test_a_batched_model_equals_its_members_one_by_one(bounded, cls, data):
         assert torch.allclose(batched.variance[b], post.variance, rtol=1e-6, atol=1e-8)
 
 
-BAD = st.sampled_from(
-    ["nan", "string", "floats", "out_of_range", "self", "weights", "noise", "test_dim", "ragged"]
-)
+BAD = ["nan", "string", "floats", "out_of_range", "self", "weights", "noise", "test_dim", "ragged"]
 
 
-@given(CLASSES, linear_data(), BAD)
-def test_invalid_input_raises_a_prefopt_error_with_a_message(bounded, cls, data, kind):
+@pytest.mark.parametrize("kind", BAD)
+@settings(max_examples=max(5, settings().max_examples // 5))
+@given(cls=CLASSES, data=linear_data())
+def test_invalid_input_raises_a_prefopt_error_with_a_message(bounded, kind, cls, data):
     X, _C, g = data
     X = torch.cat([X, torch.randn(2, X.shape[-1], dtype=D, generator=g)])  # n >= 2
     n, d = X.shape

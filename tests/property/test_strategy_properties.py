@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import warnings
 
+import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from prefopt.acquisition import CoSpar, DiscreteEUBO, DuelingPosteriorSampling, RandomQuery
@@ -61,27 +62,27 @@ def test_queries_come_from_the_candidates_and_follow_the_seed(bounded, name, pro
     assert int(q.pairs.min()) >= 0 and int(q.pairs.max()) < q.items.shape[-2]
 
 
-BAD = st.sampled_from(
-    [
-        "generator_float",
-        "generator_string",
-        "generator_bool",
-        "generator_negative",
-        "generator_huge",
-        "float_mask",
-        "mask_shape",
-        "buffer_batch",
-        "nan_candidates",
-        "candidates_dim",
-        "empty_candidates",
-        "string_candidates",
-        "nan_lengthscale",
-    ]
-)
+BAD = [
+    "generator_float",
+    "generator_string",
+    "generator_bool",
+    "generator_negative",
+    "generator_huge",
+    "float_mask",
+    "mask_shape",
+    "buffer_batch",
+    "nan_candidates",
+    "candidates_dim",
+    "empty_candidates",
+    "string_candidates",
+    "nan_lengthscale",
+]
 
 
-@given(STRATEGIES, problem(), BAD)
-def test_invalid_calls_raise_a_prefopt_error_with_a_message(bounded, name, prob, kind):
+@pytest.mark.parametrize("kind", BAD)
+@settings(max_examples=max(5, settings().max_examples // 5))
+@given(name=STRATEGIES, prob=problem())
+def test_invalid_calls_raise_a_prefopt_error_with_a_message(bounded, kind, name, prob):
     model, cands, g = prob
     d = cands.shape[-1]
     kwargs: dict = {"generator": 0}

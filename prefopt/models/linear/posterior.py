@@ -43,7 +43,13 @@ from prefopt.exceptions import (
     NumericsWarning,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
-from prefopt.validation import as_tensor, check_count, check_number, validate_points
+from prefopt.validation import (
+    as_tensor,
+    broadcast_batch,
+    check_count,
+    check_number,
+    validate_points,
+)
 
 __all__ = [
     "LinearPosterior",
@@ -383,7 +389,7 @@ def bayesian_logistic_regression(
     L0 = _prior_root(prior_cov, p, X)
     scale = likelihood.scale(kinds.long()).to(X)  # batch x m
     Xs = (X @ L0) / scale.unsqueeze(-1)  # batch x m x p, whitened and scaled rows
-    batch = torch.broadcast_shapes(Xs.shape[:-2], L0.shape[:-2])
+    batch = broadcast_batch(X=Xs.shape[:-2], prior_cov=L0.shape[:-2])
     if init is None:
         v = torch.zeros((*batch, p), dtype=torch.float64, device=X.device)
     else:

@@ -54,7 +54,7 @@ from prefopt.models.linear.posterior import (
     bayesian_logistic_regression,
     gp_regression_credit,
 )
-from prefopt.validation import as_index_tensor, as_tensor
+from prefopt.validation import as_index_tensor, as_tensor, broadcast_batch
 
 __all__ = [
     "BayesianLinearRegressionUtility",
@@ -128,7 +128,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         kinds = per_comparison(kinds, comparisons.shape[:-1], "kinds")
         check_weights_and_kinds(weights, kinds, comparisons.shape[:-1])
         comparisons = validate_comparisons(comparisons, X.shape[-2], weights)
-        batch = torch.broadcast_shapes(X.shape[:-2], comparisons.shape[:-2])
+        batch = broadcast_batch(datapoints=X.shape[:-2], comparisons=comparisons.shape[:-2])
         self.feature_map = _identity if feature_map is None else feature_map
         self.register_buffer("datapoints", X.expand(*batch, *X.shape[-2:]))
         self.register_buffer("comparisons", comparisons.expand(*batch, *shape[-1:], 2))
@@ -273,7 +273,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
             )
         check_new_observations(X, Y, self.datapoints.shape[-1])
         X = X.to(self.datapoints)
-        batch = torch.broadcast_shapes(self.batch_shape, X.shape[:-2], Y.shape[:-2])
+        batch = broadcast_batch(model=self.batch_shape, X=X.shape[:-2], Y=Y.shape[:-2])
         n, m_new = self.datapoints.shape[-2], Y.shape[-2]
         data = torch.cat(
             [self.datapoints.expand(*batch, n, -1), X.expand(*batch, *X.shape[-2:])], -2
