@@ -12,8 +12,18 @@ sample. :class:`LaplacePosteriorCovariance` keeps the two factors:
 - matrix products are :math:`K_{**} r - V^\top (V r)`;
 - everything else (``to_dense``, indexing, batch reshapes) materializes the
   exact dense matrix, and root decompositions always use its Cholesky
-  factorization (with GPyTorch's jitter fallback) instead of switching to
-  Lanczos above ``max_cholesky_size``: samples stay exact for any `q`.
+  factorization instead of switching to Lanczos above ``max_cholesky_size``:
+  samples stay exact for any `q`.
+
+Jitter: the dense matrix can be numerically singular where the data allow it
+(test points closer than the lengthscales resolve, e.g. lengthscales far
+beyond the inputs' spread with no nugget, or repeated test points). Its
+Cholesky factor then comes from ``linear_operator``'s ``psd_safe_cholesky``:
+a jitter of ``linear_operator.settings.cholesky_jitter`` (1e-8 in float64,
+1e-6 in float32) times 1, 10, 100 on the diagonal, each try announced by its
+``NumericalWarning`` ("A not p.d., added jitter ..."). If that fails too, or
+the matrix has NaN entries, a :class:`~prefopt.exceptions.ModelFittingError`
+says so.
 """
 
 from __future__ import annotations
@@ -24,9 +34,11 @@ import torch
 from linear_operator import to_linear_operator
 from linear_operator.operators import LinearOperator, TriangularLinearOperator
 from linear_operator.utils.cholesky import psd_safe_cholesky
+from linear_operator.utils.errors import NanError, NotPSDError
 from torch import Tensor
 
 from prefopt.data import equal_points
+from prefopt.exceptions import ModelFittingError
 
 __all__ = ["LaplacePosteriorCovariance", "column_squares"]
 
@@ -140,7 +152,15 @@ class LaplacePosteriorCovariance(LinearOperator):
         dense = self.to_dense()
         if dense.shape[-1] == 1:
             return TriangularLinearOperator(dense.clamp_min(0.0).sqrt())
-        return TriangularLinearOperator(psd_safe_cholesky(dense, upper=upper).contiguous(), upper)
+        try:
+            factor = psd_safe_cholesky(dense, upper=upper)
+        except (NotPSDError, NanError) as err:
+            raise ModelFittingError(
+                f"the posterior covariance of {dense.shape[-1]} test points (batch "
+                f"{tuple(dense.shape[:-2])}) has no Cholesky factor even with jitter: {err}; "
+                "use fewer or more distinct test points, or a nugget > 0"
+            ) from err
+        return TriangularLinearOperator(factor.contiguous(), upper)
 
     def evaluate_kernel(self) -> LinearOperator:
         return self

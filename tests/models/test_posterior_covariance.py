@@ -297,3 +297,29 @@ def test_known_prior_diagonal_gives_the_dense_variance_over_batches():
         assert torch.allclose(post.variance.squeeze(-1), dense, rtol=1e-12, atol=1e-13)
         _, ref_cov = _dense_reference(model, Xt)
         assert torch.allclose(dense, ref_cov.diagonal(dim1=-2, dim2=-1), rtol=1e-9, atol=1e-10)
+
+
+def test_samples_of_a_numerically_singular_covariance_take_jitter_with_a_warning():
+    """Lengthscale 1000 on a batched 6-D model and no nugget: test points that the
+    kernel cannot tell apart; the factor takes jitter and warns, samples are finite."""
+    from linear_operator.utils.warnings import NumericalWarning
+
+    kernel = default_covar_module(6, torch.Size([3]))
+    kernel.base_kernel.lengthscale = torch.tensor(1000.0, dtype=torch.float64)
+    model, _, g = _model(n=20, m=10, d=6, nugget=0.0, covar_module=kernel, batch=(3,))
+    Xt = torch.rand(3, 50, 6, dtype=torch.float64, generator=g)
+    with torch.no_grad(), pytest.warns(NumericalWarning, match="jitter"):
+        samples = model.posterior(Xt).rsample(torch.Size([4]))
+    assert samples.shape == (4, 3, 50, 1) and torch.isfinite(samples).all()
+
+
+def test_a_covariance_without_any_factor_raises_a_model_fitting_error():
+    from prefopt.exceptions import ModelFittingError
+
+    prior = torch.tensor([[1.0, 2.0], [2.0, 1.0]], dtype=torch.float64)  # indefinite
+    cov = LaplacePosteriorCovariance(prior, torch.zeros(1, 2, dtype=torch.float64))
+    with pytest.raises(ModelFittingError, match="2 test points"):
+        cov.cholesky()
+    nan = LaplacePosteriorCovariance(prior, torch.full((1, 2), float("nan"), dtype=torch.float64))
+    with pytest.raises(ModelFittingError, match="no Cholesky factor"):
+        nan.cholesky()
