@@ -42,3 +42,26 @@ def test_make_run_generators():
         make_run_generators(3, [torch.Generator()])
     with pytest.raises(InputDataError, match="positive"):
         make_run_generators(0)
+
+
+def test_draws_refuse_generators_of_other_types_with_a_clear_error():
+    import pytest
+
+    from prefopt import random as prandom
+    from prefopt.exceptions import InputDataError
+
+    for bad in (0, 0.5, "0", [torch.Generator()]):
+        with pytest.raises(InputDataError, match="Generator, a RunGenerators or None"):
+            prandom.rand((2,), bad)  # type: ignore[arg-type]
+        with pytest.raises(InputDataError, match="Generator, a RunGenerators or None"):
+            prandom.randint(0, 3, (2,), bad)  # type: ignore[arg-type]
+    with pytest.raises(InputDataError, match="Generator, a RunGenerators or None"):
+        prandom.randn_where(torch.ones(2, dtype=torch.bool), 1, 3)  # type: ignore[arg-type]
+
+
+def test_run_generators_from_an_int_seed_equal_those_from_its_generator():
+    from prefopt import random as prandom
+
+    a = prandom.make_run_generators(3, 11)
+    b = prandom.make_run_generators(3, torch.Generator().manual_seed(11))
+    assert torch.equal(a.rand(4), b.rand(4))

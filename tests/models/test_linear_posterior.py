@@ -278,3 +278,19 @@ def test_logistic_newton_converges_at_extreme_scales(scale, lik):
     post = bayesian_logistic_regression(X, likelihood=lik)
     assert torch.isfinite(post.mean).all() and torch.isfinite(post.scale_tril).all()
     assert (post.scale_tril.diagonal() > 0).all()
+
+
+def test_a_numerically_singular_precision_takes_jitter_with_a_warning():
+    """[[1, 1], [1, 1 + 1e-17]] (positive definite) rounds to a singular matrix: the
+    factor takes 1e-12 of the mean diagonal, says so, and reproduces the matrix to
+    that jitter; NaN raises."""
+    from prefopt.exceptions import ModelFittingError, NumericsWarning
+    from prefopt.models.linear.posterior import _safe_cholesky
+
+    H = torch.tensor([[1.0, 1.0], [1.0, 1.0 + 1e-17]], dtype=D)
+    assert int(torch.linalg.cholesky_ex(H).info) != 0
+    with pytest.warns(NumericsWarning, match="jitter of 1e-12"):
+        L = _safe_cholesky(H, "the test matrix")
+    assert torch.allclose(L @ L.T, H, rtol=0.0, atol=2e-12)
+    with pytest.raises(ModelFittingError, match="NaN"):
+        _safe_cholesky(torch.full((2, 2), float("nan"), dtype=D), "the test matrix")
