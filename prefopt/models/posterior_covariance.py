@@ -52,8 +52,7 @@ def column_squares(V: Tensor) -> Tensor:
 
     On the CPU squared slab by slab of rows: ``vecdot`` (and autograd's ``V * V``)
     squares all of ``V`` into a new `m x q` tensor first, whose page faults cost
-    up to 4 ms at 1000 x 1000 against 0.6-0.7 ms here. Elsewhere (CUDA), one
-    ``vecdot``.
+    more than the squares themselves. Elsewhere (CUDA), one ``vecdot``.
     """
     if V.device.type != "cpu":
         return torch.linalg.vecdot(V, V, dim=-2)

@@ -82,9 +82,7 @@ EXACT_NORM2 = 2.0**16
 
 def _far(*Zs: Tensor) -> bool:
     """Whether any of the scaled inputs lies beyond :data:`EXACT_NORM2` (exact path)."""
-    return any(
-        Z.numel() > 0 and float((Z.detach() ** 2).sum(-1).amax()) > EXACT_NORM2 for Z in Zs
-    )
+    return any(Z.numel() > 0 and float((Z.detach() ** 2).sum(-1).amax()) > EXACT_NORM2 for Z in Zs)
 
 
 def _half_sq_dist(Za: Tensor, Zb: Tensor) -> Tensor:
@@ -183,11 +181,8 @@ def _rbf_block_difference(Zw: Tensor, Zl: Tensor, Zb: Tensor, log_row: Tensor) -
 
     Unbatched, it is computed in slabs of rows, each slab's two blocks in a reused
     buffer: the product, ``exp2`` and difference of a slab run in cache, and no
-    `m x q` temporaries are allocated (at m = q = 1000, d = 6, the products, exps
-    and difference of the posterior's right-hand side took about 5.8 ms instead of
-    8.4 ms with ``exp``, and take 3.0-3.2 ms with ``exp2``). Where gradients are
-    needed (by default for a model's hyperparameters) the backward pass
-    recomputes the blocks.
+    `m x q` temporaries are allocated. Where gradients are needed (by default for
+    a model's hyperparameters) the backward pass recomputes the blocks.
     """
     if Zw.dim() != 2 or Zl.dim() != 2 or Zb.dim() != 2 or log_row.dim() != 1 or _far(Zw, Zl, Zb):
         return _rbf_block(Zw, Zb, log_row) - _rbf_block(Zl, Zb, log_row)

@@ -8,8 +8,8 @@ right-hand sides costs :math:`m^2 q` flops, and so does a triangular matrix
 product with :math:`W = U^{-1}` formed once (LAPACK ``trtri``, :math:`m^3 / 3`
 flops). On one thread the product (OpenBLAS's ``trmm``, shipped with scipy) runs
 near matrix-product speed, and the solve (MKL's ``trsm`` in torch, or
-OpenBLAS's) does not: at m = q = 1000 on the 2-core AMD EPYC (Zen 4) of the
-project's benchmarks, 19.9 ms against 25.4 ms. With more than one thread torch's
+OpenBLAS's) does not (``benchmarks/`` and the README give the figures). With
+more than one thread torch's
 solve parallelizes better, and a second BLAS thread pool beside torch's competes
 for the same cores, so the path is taken only where torch runs on one thread
 (``OMP_NUM_THREADS=1`` or ``torch.set_num_threads(1)``, the setting for parallel
@@ -58,7 +58,7 @@ _BLAS: Any = None  # threadpoolctl's controller of the loaded BLAS libraries, ma
 
 @contextlib.contextmanager
 def _one_blas_thread() -> Iterator[None]:
-    """Holds scipy's BLAS (OpenBLAS) to one thread (about 13 us)."""
+    """Holds scipy's BLAS (OpenBLAS) to one thread."""
     global _BLAS
     if _BLAS is None:
         from threadpoolctl import ThreadpoolController
