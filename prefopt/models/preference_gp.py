@@ -52,7 +52,7 @@ from prefopt.models import laplace
 from prefopt.models.likelihoods import ComparisonLikelihood, ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
-from prefopt.validation import as_index_tensor, check_model_options
+from prefopt.validation import as_index_tensor, as_tensor, broadcast_batch, check_model_options
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -608,6 +608,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
                 dimension, or ``weights``/``kinds`` (keyword arguments) do not
                 give one value per new comparison.
         """
+        X, Y = validate_points(X, "X", min_points=0), as_tensor(Y, "Y", dtype=torch.long)
         if Y.is_floating_point() or Y.dtype == torch.bool or Y.shape[-1] != 2:
             raise UnsupportedError(
                 "PreferenceGP.condition_on_observations expects `... x m x 2` long "
@@ -617,7 +618,7 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         weights = kwargs.get("weights")
         kinds = kwargs.get("kinds")
         n = self._datapoints.shape[-2]
-        batch = torch.broadcast_shapes(Y.shape[:-2], X.shape[:-2], self.batch_shape)
+        batch = broadcast_batch(Y=Y.shape[:-2], X=X.shape[:-2], model=self.batch_shape)
         X_all = torch.cat(
             [
                 self._datapoints.expand(*batch, *self._datapoints.shape[-2:]),

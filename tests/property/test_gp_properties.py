@@ -179,3 +179,35 @@ def test_conditioning_equals_a_model_of_all_the_data(bounded, data, q, m_new):
         a, b = new.posterior(Xn), full.posterior(Xn)
     assert torch.allclose(a.mean, b.mean, rtol=1e-6, atol=1e-8)
     assert torch.allclose(a.variance, b.variance, rtol=1e-6, atol=1e-8)
+
+
+CONDITIONING_BAD = ["Y_batch", "Y_floats", "Y_out_of_range", "X_dim", "X_nan", "X_string"]
+
+
+@pytest.mark.parametrize("kind", CONDITIONING_BAD)
+@settings(max_examples=max(5, settings().max_examples // 5))
+@given(data=preference_data(batch=(2,)))
+def test_invalid_conditioning_raises_a_prefopt_error_with_a_message(bounded, kind, data):
+    X, C, _, _ = data
+    d = X.shape[-1]
+    Xn, Y = X[..., :2, :] + 0.5, torch.tensor([[0, 1]])
+    if kind == "Y_batch":
+        Y = Y.expand(3, 1, 2)
+    elif kind == "Y_floats":
+        Y = [[0.0, 1.0]]
+    elif kind == "Y_out_of_range":
+        Y = torch.tensor([[0, 2]])
+    elif kind == "X_dim":
+        Xn = torch.rand(2, 2, d + 1, dtype=D)
+    elif kind == "X_nan":
+        Xn = torch.full((2, 2, d), float("nan"), dtype=D)
+    elif kind == "X_string":
+        Xn = "x"
+    try:
+        with bounded(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            PreferenceGP(X, C).condition_on_observations(Xn, Y)
+    except PrefoptError as err:
+        assert str(err), kind
+    else:
+        raise AssertionError(f"{kind}: accepted")

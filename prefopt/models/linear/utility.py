@@ -265,6 +265,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         Raises:
             UnsupportedError: If ``Y`` is real-valued or not `... x 2`.
         """
+        X, Y = validate_points(X, "X", min_points=0), as_tensor(Y, "Y", dtype=torch.long)
         if Y.is_floating_point() or Y.dtype == torch.bool or Y.dim() < 2 or Y.shape[-1] != 2:
             raise UnsupportedError(
                 f"{type(self).__name__}.condition_on_observations expects "
