@@ -65,7 +65,9 @@ class RandomQuery(QueryStrategy):
     ) -> Query:
         """Pick the pair (`batch` from the model, candidates `N x d` or `batch x N x d`)."""
         candidates = check_candidates(candidates, self.model)
-        generator = check_strategy_call(generator, buffer, buffer_mask)
+        generator = check_strategy_call(
+            generator, buffer, buffer_mask, candidates=candidates, model=self.model
+        )
         N = candidates.shape[-2]
         if N < 2:
             raise InputDataError(f"RandomQuery needs at least 2 candidates, got {N}")
@@ -130,7 +132,7 @@ class DiscreteEUBO(QueryStrategy):
     ) -> Query:
         """The pair of candidates with the largest EUBO (ties: the first)."""
         candidates = check_candidates(candidates, self.model)
-        check_strategy_call(generator, buffer, buffer_mask)
+        check_strategy_call(generator, buffer, buffer_mask, candidates=candidates, model=self.model)
         N = candidates.shape[-2]
         if N < 2:
             raise InputDataError(f"DiscreteEUBO needs at least 2 candidates, got {N}")

@@ -50,6 +50,8 @@ GAIT = st.sampled_from(
 @given(GAIT, st.sampled_from(["nan", "inf", "-inf", "-1", "0", "1e308", "abc"]))
 def test_bad_gait_options_exit_2_with_a_message(bounded, flag, value):
     pytest.importorskip("pinocchio")
+    if flag == "--body-mass" and value == "1e308":
+        return  # (a finite positive mass: no upper bound is specified)
     with bounded():
         result = runner.invoke(app, ["gait", "evaluate", flag, value])
     assert result.exit_code == 2, (flag, value, result.output)
