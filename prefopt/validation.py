@@ -48,6 +48,7 @@ __all__ = [
     "broadcast_batch",
     "check_batch_memory",
     "check_count",
+    "check_finite_parameters",
     "check_kernel_dims",
     "check_mask",
     "check_model_options",
@@ -380,20 +381,34 @@ def check_strategy_call(
         buffer_mask: `batch x b'` bool (requires ``buffer``), or ``None``.
         candidate_mask: `batch x N` bool over ``candidates``, or ``None``.
         candidates: `(batch) x N x d` candidates (for the shape of ``candidate_mask``).
-        model: The strategy's model: the buffer's batch shape must broadcast to
-            the batch of the model and the candidates.
+        model: The strategy's model: its parameters must be finite
+            (:func:`check_finite_parameters`), and the buffer's batch shape must
+            broadcast to the batch of the model and the candidates.
 
     Raises:
-        InputDataError: On a bad generator, or a mask that is not bool or does
-            not fit the buffer or the candidates.
+        InputDataError: On a bad generator, a model with NaN or infinite
+            parameters, or a mask that is not bool or does not fit the buffer or
+            the candidates.
     """
     generator = as_generator(generator)
+    if isinstance(model, torch.nn.Module):
+        check_finite_parameters(model)
     if buffer_mask is not None:
         if buffer is None:
             raise InputDataError("buffer_mask was given without a buffer")
         if isinstance(buffer, Tensor):  # (the buffer itself: the strategy's own check)
             check_mask(buffer_mask, buffer.shape[:-1], "buffer_mask")
-    if isinstance(buffer, Tensor) and buffer.dim() >= 2 and model is not None:
+    data = getattr(model, "datapoints", None)
+    dim = (
+        candidates.shape[-1] if isinstance(candidates, Tensor) else getattr(data, "shape", [0])[-1]
+    )
+    if (
+        model is not None
+        and isinstance(buffer, Tensor)
+        and buffer.dim() >= 2
+        and buffer.shape[-1] == dim
+    ):
+        # (a buffer of another dimension: the strategy's own check says so)
         lead = getattr(candidates, "shape", (0, 0))[:-2]
         batch = broadcast_batch(model=model.batch_shape, candidates=lead)
         if (
@@ -526,3 +541,20 @@ def check_real(**values: object) -> None:
             continue
         if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
             raise InputDataError(f"{name} must be a real number, got {_describe(value)}")
+
+
+def check_finite_parameters(module: torch.nn.Module) -> None:
+    """Check that every parameter of a model (its raw hyperparameters) is finite.
+
+    A NaN lengthscale would otherwise propagate into every covariance, where
+    factorizations fail late or, retried with NaN jitter, never stop.
+
+    Raises:
+        InputDataError: Naming the first parameter with NaN or infinite entries.
+    """
+    for name, p in module.named_parameters():
+        if not bool(torch.isfinite(p.detach()).all()):
+            raise InputDataError(
+                f"the model's parameter {name} (shape {tuple(p.shape)}) has NaN or inf "
+                "entries; set finite hyperparameters (or refit) before asking for a query"
+            )

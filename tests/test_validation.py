@@ -254,6 +254,24 @@ def test_a_nan_lengthscale_raises_instead_of_hanging(strategy):
     assert str(info.value)
 
 
+@pytest.mark.timeout(30)
+def test_a_nan_lengthscale_with_a_candidate_prior_raises_instead_of_hanging():
+    """The candidate prior's jitter loop never ended on NaN entries."""
+    from prefopt.acquisition import CoSpar
+    from prefopt.models import PreferenceGP, default_covar_module
+    from prefopt.models.sampling import CandidatePrior
+
+    X, C = _data()
+    k = default_covar_module(2)
+    k.base_kernel.raw_lengthscale.data.fill_(float("nan"))
+    model = PreferenceGP(X, C, covar_module=k)
+    cands = torch.cat([X, torch.rand(20, 2, dtype=D, generator=torch.Generator().manual_seed(1))])
+    with pytest.raises(InputDataError, match="NaN or inf"):
+        CandidatePrior.compute(model, cands)
+    with pytest.raises(InputDataError, match="raw_lengthscale"):
+        CoSpar(model, num_samples=2, buffer_size=0)(cands, generator=0)
+
+
 def test_simulated_users_and_objectives_refuse_strings_and_nan():
     from prefopt.simulation.objectives import compass_gait_cot, compass_gait_objective
     from prefopt.simulation.users import SimulatedUser

@@ -194,7 +194,7 @@ class ContinuousQEUBO(QueryStrategy):
         generator: GeneratorLike = None,
     ) -> Query:
         """Optimize qEUBO; seeds for BoTorch are drawn from ``generator``."""
-        generator = check_strategy_call(generator, buffer, buffer_mask)
+        generator = check_strategy_call(generator, buffer, buffer_mask, model=self.model)
         if len(self.model.batch_shape) > 0:
             raise InputDataError("ContinuousQEUBO supports unbatched models only")
         seed = int(prandom.randint(0, 2**31 - 1, (2,), generator)[0])

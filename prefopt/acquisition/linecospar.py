@@ -225,7 +225,7 @@ class LineCoSpar(QueryStrategy):
             generator: Source of randomness (incumbent before data, line, samples).
             visited_mask: `batch x V` bool, False for padding rows.
         """
-        generator = check_strategy_call(generator, buffer, buffer_mask)
+        generator = check_strategy_call(generator, buffer, buffer_mask, model=self.model)
         d = self.bounds.shape[-1]
         visited = candidates
         if visited.shape[-1] != d:

@@ -89,6 +89,8 @@ def _hyper_key(model: PreferenceGP) -> tuple:
 
 
 def _psd_cholesky(K: Tensor) -> Tensor:
+    if not bool(torch.isfinite(K).all()):  # (NaN jitter would never stop growing)
+        raise InputDataError("prior covariance on the candidates has NaN or inf entries")
     L, info = torch.linalg.cholesky_ex(K)
     jitter = 1e-12 * K.diagonal(dim1=-2, dim2=-1).mean().clamp_min(1e-300).item()
     eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
