@@ -340,11 +340,15 @@ def test_eubo_on_a_linear_utility_with_no_data_is_finite():
         assert value.shape == (4,) and torch.isfinite(value).all()
 
 
-def test_no_comparisons_with_batched_test_points_give_the_prior():
+@pytest.mark.parametrize("kernel", ["rbf", "matern"])
+def test_no_comparisons_with_batched_test_points_give_the_prior(kernel):
+    from gpytorch.kernels import MaternKernel, ScaleKernel
+
     from prefopt.models import PreferenceGP
 
     X, _ = _data()
-    m = PreferenceGP(X, torch.zeros(0, 2, dtype=torch.long))
+    k = ScaleKernel(MaternKernel(nu=2.5)).double() if kernel == "matern" else None
+    m = PreferenceGP(X, torch.zeros(0, 2, dtype=torch.long), covar_module=k)
     Xt = torch.rand(4, 3, 2, dtype=D, generator=torch.Generator().manual_seed(1))
     post = m.posterior(Xt)
     assert post.mean.shape == (4, 3, 1) and bool((post.mean == 0).all())

@@ -547,7 +547,8 @@ class PreferenceGP(Model, GP, FantasizeMixin):
         prior_diag = None
         if root is None:  # any kernel: GPyTorch
             cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
-            root = laplace.posterior_root(state, cross)
+            empty = cross.shape[-2] == 0  # no comparisons: the prior, nothing to whiten
+            root = (cross.sum(-2), cross) if empty else laplace.posterior_root(state, cross)
         else:  # ScaleKernel(RBFKernel): k(x, x) is the outputscale
             prior_diag = self.covar_module.outputscale.unsqueeze(-1).expand(root[0].shape)
         mean, V = root
