@@ -378,3 +378,13 @@ def test_study_refuses_seeds_beyond_64_bits_and_workloads_beyond_memory(args, ma
 
     assert re.search(match, " ".join(result.output.split())), result.output
     assert not (tmp_path / "results.csv").exists()
+
+
+def test_run_study_refuses_a_seed_beyond_64_bits_and_a_batch_beyond_memory(tmp_path):
+    from prefopt.experiments.studies import run_study
+
+    with pytest.raises(InputDataError, match="64-bit"):
+        run_study("compass-gait", runs=2, trials=2, seed=2**64, out=tmp_path)
+    with pytest.raises(InputDataError, match="GiB"):
+        run_study("compass-gait", runs=10**9, trials=2, out=tmp_path)
+    assert not (tmp_path / "results.csv").exists()

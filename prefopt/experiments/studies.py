@@ -50,6 +50,7 @@ from prefopt.simulation import (
     load_cospar_2d_objectives,
     sample_exo_polynomials,
 )
+from prefopt.validation import check_batch_memory, check_seed, loop_bytes_per_run
 
 __all__ = ["STUDIES", "StudyResult", "run_study"]
 
@@ -411,4 +412,7 @@ def run_study(name: str, **options: object) -> StudyResult:
     for key in ("runs", "trials"):
         if options.get(key) is not None:
             check_count(options[key], key)
+    check_seed(options.get("seed", 0), "seed")
+    runs, steps = (int(options.get(k) or v) for k, v in (("runs", 100), ("trials", 150)))  # type: ignore[call-overload]
+    check_batch_memory(runs, loop_bytes_per_run(2 * steps, 1000), f"study {name!r}")
     return STUDIES[name](**options)
