@@ -56,8 +56,14 @@ def psd_cholesky(K: Tensor) -> Tensor:
     """Lower Cholesky factor of a PSD `batch x N x N` matrix, with the least jitter that works.
 
     Raises:
-        InputDataError: If even a jitter of 1e-3 of the largest variance fails.
+        InputDataError: On NaN or infinite entries (e.g. a NaN lengthscale), or if
+            even a jitter of 1e-3 of the largest variance fails.
     """
+    if not bool(torch.isfinite(K).all()):  # (NaN jitter would never stop growing)
+        raise InputDataError(
+            "prior covariance on the candidates has NaN or inf entries: check the kernel's "
+            "hyperparameters"
+        )
     L, info = torch.linalg.cholesky_ex(K)
     jitter = 1e-12 * K.diagonal(dim1=-2, dim2=-1).mean().clamp_min(1e-300).item()
     eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)

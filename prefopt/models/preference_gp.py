@@ -62,6 +62,14 @@ from prefopt.models.kernels import default_covar_module
 from prefopt.models.pairwise_contract import PairwiseGPContract
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.rbf_gram import fused_pair_gram, fused_posterior_root, rbf_laplace_evidence
+from prefopt.validation import (
+    as_index_tensor,
+    as_tensor,
+    broadcast_batch,
+    check_count,
+    check_kernel_dims,
+    check_number,
+)
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
@@ -244,6 +252,8 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         """
         super().__init__()
         nugget = _nonnegative("nugget", nugget)
+        check_number(newton_tol, "newton_tol", low=0.0, low_inclusive=False)
+        check_count(max_newton_iter, "max_newton_iter")
         # plain attributes (no parameters, buffers or modules) set in one go:
         # nn.Module.__setattr__ is slow, and loops build a model every iteration
         self.__dict__.update(
@@ -266,6 +276,8 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         like = self._datapoints
         self.likelihood = as_comparison_likelihood(likelihood)
         self.mean_module = _frozen_zero_mean(like)  # in the data's dtype and device
+        if covar_module is not None and like is not None:
+            check_kernel_dims(covar_module, like.shape[-1])
         if covar_module is None:
             d = None if like is None else like.shape[-1]
             covar_module = default_covar_module(d, self.batch_shape)
@@ -325,10 +337,14 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             )
             return
         datapoints = validate_points(datapoints)
-        if not isinstance(comparisons, Tensor) or comparisons.dim() < 2:
-            got = getattr(comparisons, "shape", type(comparisons).__name__)
-            raise InputDataError(f"comparisons must be `batch_shape x m x 2`, got {got}")
-        batch_shape = torch.broadcast_shapes(datapoints.shape[:-2], comparisons.shape[:-2])
+        comparisons = as_index_tensor(comparisons, "comparisons")
+        if comparisons.dim() < 2:
+            raise InputDataError(
+                f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"
+            )
+        batch_shape = broadcast_batch(
+            datapoints=datapoints.shape[:-2], comparisons=comparisons.shape[:-2]
+        )
         m = comparisons.shape[-2]
         if weights is None:
             weights = torch.ones(*batch_shape, m, dtype=datapoints.dtype, device=datapoints.device)
@@ -723,7 +739,8 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         prior_diag = None
         if root is None:  # any kernel: GPyTorch
             cross = obs.cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
-            root = laplace.posterior_root(state, cross)
+            empty = cross.shape[-2] == 0  # no comparisons: the prior, nothing to whiten
+            root = (cross.sum(-2), cross) if empty else laplace.posterior_root(state, cross)
         else:  # ScaleKernel(RBFKernel): k(x, x) is the outputscale
             prior_diag = self.covar_module.outputscale.unsqueeze(-1).expand(root[0].shape)
         mean, V = root
@@ -792,6 +809,7 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
                 dimension, or ``weights``/``kinds`` (keyword arguments) do not
                 give one value per new comparison.
         """
+        X, Y = validate_points(X, "X", min_points=0), as_tensor(Y, "Y", dtype=torch.long)
         if Y.is_floating_point() or Y.dtype == torch.bool or Y.shape[-1] != 2:
             raise UnsupportedError(
                 "PreferenceGP.condition_on_observations expects `... x m x 2` long "
@@ -813,7 +831,7 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         _, own_comps, own_weights, own_kinds = self._require_data("conditioning")
         check_new_observations(X, Y, self._datapoints.shape[-1])
         n = self._datapoints.shape[-2]
-        batch = torch.broadcast_shapes(Y.shape[:-2], X.shape[:-2], self.batch_shape)
+        batch = broadcast_batch(Y=Y.shape[:-2], X=X.shape[:-2], model=self.batch_shape)
         X_all = torch.cat(
             [
                 self._datapoints.expand(*batch, *self._datapoints.shape[-2:]),

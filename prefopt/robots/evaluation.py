@@ -72,6 +72,7 @@ from prefopt.robots.gait_parameters import GaitParameters
 from prefopt.robots.impact import HeelStrike, heel_strike
 from prefopt.robots.margins import gait_margins
 from prefopt.robots.model import ExoskeletonModel
+from prefopt.validation import check_numbers
 
 __all__ = [
     "MARGIN_NAMES",
@@ -263,6 +264,17 @@ class GaitEvaluator:
         negative_efficiency: float = 1.0,
         regeneration: float = 0.0,
     ) -> None:
+        finite = dict(min_clearance=min_clearance, min_foot_gap=min_foot_gap, com_height=com_height)
+        check_numbers(
+            ik_tol=(ik_tol, 0.0, None),
+            double_support=(double_support, 0.0, None),
+            touchdown_velocity=(touchdown_velocity, None, None),
+            push_off=(push_off, 0.0, None),
+            positive_efficiency=(positive_efficiency, None, None),
+            negative_efficiency=(negative_efficiency, None, None),
+            regeneration=(regeneration, None, None),
+            **{k: (v, None, None) for k, v in finite.items()},
+        )
         if not (math.isfinite(positive_efficiency) and 0 < positive_efficiency <= 1):
             raise InputDataError(
                 f"Expected positive_efficiency in (0, 1], got {positive_efficiency}."
