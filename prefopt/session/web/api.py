@@ -1,0 +1,266 @@
+r"""The JSON API under ``/api/``: the same calls serve the page's scripts and other programs.
+
+Routes (``ID`` is a session id)::
+
+    GET  /api/sessions                      every session of the store
+    GET  /api/sessions/ID/status            trials_answered, open_trial, ...
+    GET  /api/sessions/ID/trial             the open trial (proposed when there is none)
+    POST /api/sessions/ID/answers           {"trial", "answer": {...}, "token"}
+    POST /api/sessions/ID/undo              {"version"?}: undo the last answer
+    POST /api/sessions/ID/restore           {"event", "version"?}: restore an undone answer
+    GET  /api/sessions/ID/history           every answer, with time and undone flag
+    GET  /api/sessions/ID/recommendation    posterior-mean argmax with its uncertainty
+    GET  /api/sessions/ID/posterior         the posterior along each parameter
+
+Every answer carries a client ``token``: the service records an answer once
+per token, so a double click or a retried request records it once. Undo and
+restore may carry the history ``version`` the client saw; a request whose
+version is stale (the history changed since) is refused with 409, so a double
+click on undo undoes one answer. Bodies must be JSON (``Content-Type:
+application/json``); their schema is checked here before the service sees them,
+and the service checks the rest (open trial, parameter names, bounds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections.abc import Callable
+from typing import Annotated, Any, Literal, TypeVar
+
+from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel, ConfigDict, Field
+
+from prefopt.exceptions import InputDataError
+from prefopt.session.errors import SessionConflictError, SessionNotFoundError
+
+__all__ = ["AnswerRequest", "Gateway", "history_version", "router"]
+
+T = TypeVar("T")
+
+
+class Gateway:
+    """The service of one store behind a lock (one request at a time touches the store)."""
+
+    def __init__(self, service: Any, *, session_id: int | None = None) -> None:
+        """Wrap ``service``.
+
+        Args:
+            service: A :class:`~prefopt.session.service.SessionService`.
+            session_id: The session the server was started for (None: any).
+        """
+        self.service = service
+        self.session_id = session_id
+        self._lock = threading.RLock()
+
+    def call(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """Call ``fn(*args, **kwargs)`` while holding the lock."""
+        with self._lock:
+            return fn(*args, **kwargs)
+
+    def locked(self) -> threading.RLock:
+        """The lock, for a sequence of calls that must not interleave with others."""
+        return self._lock
+
+
+def history_version(history: list[dict[str, Any]]) -> str:
+    """A short fingerprint of a session's answer history (changes with every answer/undo/restore).
+
+    Args:
+        history: The entries of ``SessionService.history`` (``event`` and ``undone`` are used).
+
+    Returns:
+        16 hexadecimal characters.
+    """
+    text = ";".join(f"{e.get('event')}:{int(bool(e.get('undone')))}" for e in history)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def session_id(raw: str) -> int:
+    """Parse a session id from a path (a non-integer is an unknown session, 404).
+
+    Raises:
+        SessionNotFoundError: If ``raw`` is not a non-negative integer.
+    """
+    if not raw.isdigit() or len(raw) > 18:
+        raise SessionNotFoundError(f"unknown session {raw!r}: session ids are integers")
+    return int(raw)
+
+
+def gateway(request: Request) -> Gateway:
+    """The app's gateway (a FastAPI dependency)."""
+    return request.app.state.gateway  # type: ignore[no-any-return]
+
+
+def json_body(request: Request) -> None:
+    """Refuse a body that is not declared as JSON (415 through the app's handler).
+
+    Requiring ``application/json`` also keeps other web sites from posting to the
+    local server: a cross-origin JSON request needs a CORS preflight, which this
+    server never grants.
+
+    Raises:
+        UnsupportedMediaType: If the ``Content-Type`` is not ``application/json``.
+    """
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "application/json":
+        raise UnsupportedMediaType(
+            f"the body must be JSON with Content-Type application/json, got {kind or 'none'!r}"
+        )
+
+
+class UnsupportedMediaType(InputDataError):
+    """A request body of another content type than JSON (HTTP 415)."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class Preference(_Strict):
+    """The gait at position ``winner`` of the pair was preferred."""
+
+    kind: Literal["preference"]
+    winner: Literal[0, 1]
+
+
+class Tie(_Strict):
+    """No preference between the two gaits."""
+
+    kind: Literal["tie"]
+
+
+class Skip(_Strict):
+    """The trial was skipped (recorded, not modelled)."""
+
+    kind: Literal["skip"]
+
+
+class Invalid(_Strict):
+    """The trial was invalid (recorded, not modelled)."""
+
+    kind: Literal["invalid"]
+
+
+class Continue(_Strict):
+    """The gait was walked and there is nothing to compare yet."""
+
+    kind: Literal["continue"]
+
+
+class Coactive(_Strict):
+    """A suggestion: a little or a lot more or less of one parameter of the new gait."""
+
+    kind: Literal["coactive"]
+    parameter: str = Field(min_length=1, max_length=100)
+    direction: Literal["more", "less"]
+    size: Literal["little", "lot"] = "little"
+
+
+Answer = Annotated[
+    Preference | Tie | Skip | Invalid | Continue | Coactive, Field(discriminator="kind")
+]
+
+
+class AnswerRequest(_Strict):
+    """An answer to the open ``trial``, recorded once per client ``token``."""
+
+    trial: int = Field(ge=0)
+    answer: Answer
+    token: str = Field(pattern=r"^[A-Za-z0-9_-]{8,128}$")
+
+
+class UndoRequest(_Strict):
+    """Undo the last answer; ``version`` is the history version the client saw."""
+
+    version: str | None = Field(default=None, max_length=64)
+
+
+class RestoreRequest(_Strict):
+    """Restore the undone answer recorded as ``event``."""
+
+    event: int = Field(ge=0)
+    version: str | None = Field(default=None, max_length=64)
+
+
+def _check_version(gw: Gateway, sid: int, version: str | None) -> None:
+    """Refuse a stale history version (caller holds the lock).
+
+    Raises:
+        SessionConflictError: If ``version`` is given and differs from the current one.
+    """
+    if version is None:
+        return
+    current = history_version(gw.service.history(sid))
+    if version != current:
+        raise SessionConflictError(
+            f"the answer history of session {sid} changed since it was shown "
+            f"(version {version!r}, now {current!r}): reload and try again"
+        )
+
+
+router = APIRouter(prefix="/api")
+GatewayDep = Annotated[Gateway, Depends(gateway)]
+
+
+@router.get("/sessions")
+def list_sessions(gw: GatewayDep) -> list[dict[str, Any]]:
+    """Every session of the store."""
+    return gw.call(gw.service.sessions)
+
+
+@router.get("/sessions/{sid}/status")
+def get_status(sid: str, gw: GatewayDep) -> dict[str, Any]:
+    """The session's status (``trials_answered``, ``open_trial``, ...)."""
+    return gw.call(gw.service.status, session_id(sid))
+
+
+@router.get("/sessions/{sid}/trial")
+def get_trial(sid: str, gw: GatewayDep) -> dict[str, Any]:
+    """The open trial."""
+    return gw.call(gw.service.open_trial, session_id(sid))
+
+
+@router.post("/sessions/{sid}/answers", dependencies=[Depends(json_body)])
+def post_answer(sid: str, body: AnswerRequest, gw: GatewayDep) -> dict[str, Any]:
+    """Record an answer to the open trial (once per token)."""
+    answer = body.answer.model_dump()
+    return gw.call(gw.service.answer, session_id(sid), body.trial, answer, body.token)
+
+
+@router.post("/sessions/{sid}/undo", dependencies=[Depends(json_body)])
+def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> dict[str, Any]:
+    """Undo the last answer that is not undone."""
+    s = session_id(sid)
+    with gw.locked():
+        _check_version(gw, s, body.version)
+        return gw.service.undo(s)  # type: ignore[no-any-return]
+
+
+@router.post("/sessions/{sid}/restore", dependencies=[Depends(json_body)])
+def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> dict[str, Any]:
+    """Restore an undone answer."""
+    s = session_id(sid)
+    with gw.locked():
+        _check_version(gw, s, body.version)
+        return gw.service.restore(s, body.event)  # type: ignore[no-any-return]
+
+
+@router.get("/sessions/{sid}/history")
+def get_history(sid: str, gw: GatewayDep) -> dict[str, Any]:
+    """Every answer with its time and undone flag, and the history version."""
+    s = session_id(sid)
+    history = gw.call(gw.service.history, s)
+    return {"session": s, "version": history_version(history), "answers": history}
+
+
+@router.get("/sessions/{sid}/recommendation")
+def get_recommendation(sid: str, gw: GatewayDep) -> dict[str, Any]:
+    """The posterior-mean argmax with its uncertainty."""
+    return gw.call(gw.service.recommendation, session_id(sid))
+
+
+@router.get("/sessions/{sid}/posterior")
+def get_posterior(sid: str, gw: GatewayDep) -> dict[str, Any]:
+    """The posterior mean and std along each parameter through the recommendation."""
+    return gw.call(gw.service.posterior_slices, session_id(sid))

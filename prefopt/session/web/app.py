@@ -1,0 +1,185 @@
+r"""The session page's FastAPI application: :func:`create_app`.
+
+The app serves server-rendered pages (Jinja2 templates, a small plain script,
+no front-end build step and no network access at run time) and the JSON API of
+:mod:`prefopt.session.web.api`. Every request goes through two guards
+(:mod:`prefopt.session.web.guards`): a body size limit (413) and, when the
+server is exposed beyond the loopback interface, an access token (401).
+
+Errors of the service map to statuses with a JSON body
+``{"error", "message", "status"}`` on the API (an HTML page elsewhere):
+
+==========================================  ======
+unknown session, trial or event             404
+answer to a closed trial, stale token/undo  409
+bad answer, unknown parameter, out of bounds 422
+malformed JSON                              400
+body that is not JSON                       415
+oversized body                              413
+==========================================  ======
+
+A refused request never changes the store: the schema is checked before the
+service is called, and the service checks the rest before it writes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+
+from prefopt.exceptions import InputDataError, PrefoptError, UnsupportedError
+from prefopt.session.errors import SessionConflictError, SessionNotFoundError, StoreError
+from prefopt.session.web.api import Gateway, UnsupportedMediaType, router
+from prefopt.session.web.guards import AccessTokenGuard, BodySizeLimit
+from prefopt.session.web.pages import add_filters, pages
+
+__all__ = ["DEFAULT_MAX_BODY_BYTES", "create_app", "status_for"]
+
+#: Largest request body accepted (an answer is a few hundred bytes).
+DEFAULT_MAX_BODY_BYTES = 16 * 1024
+
+
+def status_for(error: BaseException) -> int:
+    """The HTTP status of a service error.
+
+    Args:
+        error: An exception raised by the service or a route.
+
+    Returns:
+        404, 409, 415, 422 or 500 (400 for any other :class:`PrefoptError`).
+    """
+    if isinstance(error, UnsupportedMediaType):
+        return 415
+    if isinstance(error, SessionNotFoundError):
+        return 404
+    if isinstance(error, SessionConflictError):
+        return 409
+    if isinstance(error, InputDataError | UnsupportedError):
+        return 422
+    if isinstance(error, StoreError):
+        return 500
+    return 400
+
+
+def _wants_json(request: Request) -> bool:
+    return request.url.path.startswith("/api/")
+
+
+def _error_response(request: Request, status: int, name: str, message: str) -> Response:
+    if _wants_json(request):
+        return JSONResponse(
+            {"error": name, "message": message, "status": status}, status_code=status
+        )
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(
+        request,
+        "error.html",
+        {"status": status, "name": name, "message": message},
+        status_code=status,
+    )
+
+
+async def _prefopt_error(request: Request, error: Exception) -> Response:
+    return _error_response(request, status_for(error), type(error).__name__, str(error))
+
+
+def _location(loc: tuple[Any, ...] | list[Any]) -> str:
+    parts = [str(p) for p in loc if p != "body"]
+    return ".".join(parts) or "body"
+
+
+async def _validation_error(request: Request, error: Exception) -> Response:
+    assert isinstance(error, RequestValidationError)
+    problems = error.errors()
+    if any(p.get("type") == "json_invalid" for p in problems):
+        detail = next(p for p in problems if p.get("type") == "json_invalid")
+        reason = detail.get("ctx", {}).get("error", "invalid JSON")
+        return _error_response(
+            request, 400, "MalformedJSON", f"the body must be valid JSON: {reason}"
+        )
+    lines = []
+    for p in problems[:10]:
+        got = p.get("input")
+        shown = repr(got) if got is not None and len(repr(got)) <= 80 else type(got).__name__
+        lines.append(f"{_location(p.get('loc', ()))}: {p.get('msg')} (got {shown})")
+    return _error_response(request, 422, "InvalidRequest", "; ".join(lines))
+
+
+def create_app(
+    store_path: str | Path,
+    *,
+    token: str | None = None,
+    session_id: int | None = None,
+    controller_dir: str | Path | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    service: Any = None,
+) -> FastAPI:
+    """The session page and its JSON API for one store.
+
+    Args:
+        store_path: SQLite store of the sessions (created when missing).
+        token: Access token every request must present (None: no token, for a
+            server bound to the loopback interface only).
+        session_id: The session the root page opens (None: the session picker).
+        controller_dir: Folder for the per-trial controller files (None: none).
+        max_body_bytes: Largest accepted request body, in bytes.
+        service: A ready :class:`~prefopt.session.service.SessionService` to use
+            instead of opening ``store_path`` (its owner closes it).
+
+    Returns:
+        The ASGI application (``app.state.gateway.service`` is the service).
+
+    Raises:
+        ValueError: If ``token`` is shorter than 16 characters or
+            ``max_body_bytes`` is not positive.
+    """
+    owns_service = service is None
+    if service is None:
+        from prefopt.session.service import SessionService
+
+        service = SessionService(store_path, controller_dir=controller_dir)
+    package = resources.files("prefopt.session.web")
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        yield
+        if owns_service:
+            gw.call(service.close)
+
+    gw = Gateway(service, session_id=session_id)
+    app = FastAPI(
+        lifespan=lifespan,
+        title="prefopt session",
+        docs_url=None,
+        redoc_url=None,
+        openapi_url="/api/openapi.json",
+    )
+    app.state.gateway = gw
+    templates = Jinja2Templates(directory=str(package / "templates"))
+    add_filters(templates)
+    app.state.templates = templates
+    app.state.token_required = token is not None
+    app.add_exception_handler(PrefoptError, _prefopt_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.include_router(router)
+    app.include_router(pages)
+    app.mount("/static", StaticFiles(directory=str(package / "static")), name="static")
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> Response:
+        return Response(status_code=204)
+
+    app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
+    if token is not None:
+        app.add_middleware(AccessTokenGuard, token=token)
+    return app
+

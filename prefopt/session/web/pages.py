@@ -1,0 +1,173 @@
+r"""Server-rendered pages: the session picker, the session page and its refreshable panel.
+
+The session page is rendered entirely on the server from the service's
+answers (trial, gaits, history, recommendation, posterior plots); its script
+only posts answers to the JSON API and swaps in a freshly rendered panel, so a
+reload always shows exactly what the store holds.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from fastapi import APIRouter, Request
+from fastapi.responses import RedirectResponse, Response
+from fastapi.templating import Jinja2Templates
+
+from prefopt.session.web.api import Gateway, history_version, session_id
+from prefopt.session.web.plots import slice_svg
+
+__all__ = ["add_filters", "describe_answer", "page_context", "pages"]
+
+pages = APIRouter(include_in_schema=False)
+
+
+def _number(value: Any) -> str:
+    """A parameter value for display (at most 4 significant digits)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return str(value)
+    return f"{value:.4g}"
+
+
+def _clock(value: Any) -> str:
+    """A history time (ISO text or seconds since the epoch) as ``HH:MM:SS`` in UTC."""
+    if isinstance(value, int | float):
+        return dt.datetime.fromtimestamp(value, tz=dt.UTC).strftime("%H:%M:%S")
+    if isinstance(value, str):
+        try:
+            return dt.datetime.fromisoformat(value).strftime("%H:%M:%S")
+        except ValueError:
+            return value
+    return ""
+
+
+def describe_answer(answer: dict[str, Any], labels: tuple[str, str] = ("A", "B")) -> str:
+    """A short human description of an answer dict (as the service stores it).
+
+    Args:
+        answer: ``{"kind": ..., ...}`` as accepted by ``SessionService.answer``.
+        labels: The names of the pair's two gaits.
+
+    Returns:
+        E.g. ``"A better"``, ``"no preference"``, ``"more step_length (a lot)"``.
+    """
+    kind = answer.get("kind")
+    if kind == "preference":
+        winner = answer.get("winner")
+        return f"{labels[winner]} better" if winner in (0, 1) else "preference"
+    if kind == "tie":
+        return "no preference"
+    if kind == "coactive":
+        size = "a lot" if answer.get("size") == "lot" else "a little"
+        return f"{answer.get('direction', '?')} {answer.get('parameter', '?')} ({size})"
+    if kind == "continue":
+        return "walked"
+    return str(kind)
+
+
+def add_filters(templates: Jinja2Templates) -> None:
+    """Register the page's Jinja2 filters (``number``, ``clock``, ``answer``)."""
+    templates.env.filters["number"] = _number
+    templates.env.filters["clock"] = _clock
+    templates.env.filters["answer"] = describe_answer
+
+
+def _gaits(trial: dict[str, Any]) -> list[dict[str, Any]]:
+    """The gaits to show side by side: label, values, and whether it is the new one."""
+    actions = trial.get("actions", [])
+    pairs = trial.get("pairs") or []
+    if pairs:
+        labels = trial.get("labels") or ["A", "B"]
+        return [
+            {"label": label, "values": actions[i], "new": i == 0, "position": pos}
+            for pos, (label, i) in enumerate(zip(labels, pairs[0]))
+        ]
+    return [
+        {"label": "new" if i == 0 else str(i), "values": a, "new": i == 0, "position": i}
+        for i, a in enumerate(actions)
+    ]
+
+
+def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
+    """Everything the session page shows, read from the service in one locked sequence.
+
+    Args:
+        gw: The app's gateway.
+        sid: The session id.
+
+    Returns:
+        The template context: ``session, status, trial, gaits, parameters, history,
+        version, last_active, recommendation, plots, sessions``.
+
+    Raises:
+        SessionNotFoundError: If the session does not exist.
+    """
+    with gw.locked():
+        svc = gw.service
+        status = svc.status(sid)
+        trial = svc.open_trial(sid)
+        history = svc.history(sid)
+        recommendation = trial.get("recommendation") or svc.recommendation(sid)
+        slices = svc.posterior_slices(sid).get("slices", [])
+        sessions = svc.sessions()
+    plots = [
+        slice_svg(s["name"], s["x"], s["mean"], s["std"], at=s.get("at"), unit=s.get("unit", ""))
+        for s in slices
+    ]
+    active = [e for e in history if not e.get("undone")]
+    labels = tuple(trial.get("labels") or ("A", "B"))
+    return {
+        "session": sid,
+        "status": status,
+        "trial": trial,
+        "answers": set(trial.get("answers", [])),
+        "gaits": _gaits(trial),
+        "parameters": trial.get("parameters", []),
+        "history": list(reversed(history)),
+        "labels": labels,
+        "version": history_version(history),
+        "can_undo": bool(active),
+        "recommendation": recommendation,
+        "plots": plots,
+        "sessions": sessions,
+    }
+
+
+@pages.get("/")
+def root(request: Request) -> Response:
+    """The session the server was started for, or the picker."""
+    gw: Gateway = request.app.state.gateway
+    if gw.session_id is not None:
+        return RedirectResponse(f"/sessions/{gw.session_id}", status_code=303)
+    return picker(request)
+
+
+@pages.get("/sessions")
+def picker(request: Request) -> Response:
+    """Every subject and session of the store, newest first."""
+    gw: Gateway = request.app.state.gateway
+    sessions = gw.call(gw.service.sessions)
+    subjects: dict[str, list[dict[str, Any]]] = {}
+    for s in sorted(sessions, key=lambda s: s["session"], reverse=True):
+        subjects.setdefault(str(s.get("subject", "")), []).append(s)
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(
+        request, "picker.html", {"subjects": dict(sorted(subjects.items()))}
+    )
+
+
+@pages.get("/sessions/{sid}")
+def session_page(sid: str, request: Request) -> Response:
+    """The full session page."""
+    context = page_context(request.app.state.gateway, session_id(sid))
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(request, "session.html", context)
+
+
+@pages.get("/sessions/{sid}/panel")
+def session_panel(sid: str, request: Request) -> Response:
+    """The page's panel alone (the script swaps it in after each action)."""
+    context = page_context(request.app.state.gateway, session_id(sid))
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(request, "_panel.html", context)
