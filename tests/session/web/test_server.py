@@ -1,0 +1,49 @@
+"""Running the page: loopback detection and the server in a background thread."""
+
+from __future__ import annotations
+
+import socket
+import urllib.request
+
+import pytest
+from starlette.applications import Starlette
+from starlette.responses import PlainTextResponse
+from starlette.routing import Route
+
+from prefopt.session.web.server import is_loopback, serve_in_thread
+
+
+@pytest.mark.parametrize(
+    ("host", "expected"),
+    [
+        ("127.0.0.1", True),
+        ("127.0.0.2", True),
+        ("localhost", True),
+        ("::1", True),
+        ("[::1]", True),
+        ("0.0.0.0", False),
+        ("::", False),
+        ("192.168.1.10", False),
+        ("example.org", False),
+    ],
+)
+def test_is_loopback(host, expected):
+    assert is_loopback(host) is expected
+
+
+def _hello() -> Starlette:
+    async def hello(request):
+        return PlainTextResponse("hello")
+
+    return Starlette(routes=[Route("/", hello)])
+
+
+def test_serve_in_thread_answers_on_loopback_then_frees_its_port():
+    with serve_in_thread(_hello()) as url:
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url + "/", timeout=10) as response:
+            assert response.read() == b"hello"
+        port = int(url.rsplit(":", 1)[1])
+    with socket.socket() as probe:
+        probe.settimeout(2)
+        assert probe.connect_ex(("127.0.0.1", port)) != 0
