@@ -76,8 +76,7 @@ class Parameter:
                 raise InputDataError(f"parameter {self.name!r}: {key} must be finite")
         if not self.lower < self.upper:
             raise InputDataError(
-                f"parameter {self.name!r}: expected lower < upper, got "
-                f"[{self.lower}, {self.upper}]"
+                f"parameter {self.name!r}: expected lower < upper, got [{self.lower}, {self.upper}]"
             )
         if not 0 < self.step <= self.upper - self.lower:
             raise InputDataError(
@@ -188,8 +187,7 @@ class SessionConfig:
             isinstance(v, int) and v >= 1 for v in self.coactive_steps.values()
         ):
             raise InputDataError(
-                "coactive needs integer steps little >= 1 and lot >= 1, got "
-                f"{self.coactive_steps}"
+                f"coactive needs integer steps little >= 1 and lot >= 1, got {self.coactive_steps}"
             )
         if self.strategy == "cospar":
             size = math.prod(p.grid_size for p in self.parameters)
@@ -199,7 +197,9 @@ class SessionConfig:
                     "use strategy.kind = 'linecospar' or larger steps"
                 )
         if not isinstance(self.max_redraws, int) or self.max_redraws < 0:
-            raise InputDataError(f"strategy.max_redraws must be an int >= 0, got {self.max_redraws!r}")
+            raise InputDataError(
+                f"strategy.max_redraws must be an int >= 0, got {self.max_redraws!r}"
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InputDataError(f"seed must be an int >= 0, got {self.seed!r}")
 
@@ -282,7 +282,9 @@ class SessionConfig:
         }  # fmt: skip
         unknown = sorted(set(raw) - known)
         if unknown:
-            raise InputDataError(f"{source}: unknown keys {unknown}; expected some of {sorted(known)}")
+            raise InputDataError(
+                f"{source}: unknown keys {unknown}; expected some of {sorted(known)}"
+            )
         strategy = dict(raw.get("strategy", {}))
         model = dict(raw.get("model", {}))
         kwargs: dict[str, Any] = {

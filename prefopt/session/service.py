@@ -19,12 +19,45 @@ Answer shapes accepted by :meth:`SessionService.answer`::
 
 from __future__ import annotations
 
+import contextlib
+import threading
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from prefopt.session.config import SessionConfig
+from prefopt.exceptions import InputDataError
+from prefopt.session.answers import (
+    allowed_answers,
+    check_against_trial,
+    describe,
+    event_type,
+    normalize_answer,
+)
+from prefopt.session.config import SessionConfig, load_config
+from prefopt.session.controller import write_json_atomic
+from prefopt.session.engine import Engine
+from prefopt.session.errors import SessionConflictError, SessionNotFoundError
+from prefopt.session.log import LogState, Proposal, fold
+from prefopt.session.store import Event, EventStore
 
 __all__ = ["SessionService"]
+
+_LEASE_TTL = 30.0
+
+
+@dataclass
+class _Session:
+    id: int
+    subject: str
+    config: SessionConfig
+    engine: Engine
+    state: LogState
+
+
+def _round(v: float) -> float:
+    return float(f"{v:.12g}")
 
 
 class SessionService:
@@ -37,78 +70,433 @@ class SessionService:
             store_path: SQLite file of the event log (created when missing).
             controller_dir: Folder where the action of each trial is written as
                 JSON for the device's controller (None: no controller files).
-        """
-        raise NotImplementedError
 
+        Raises:
+            StoreError: If the file is not a session store.
+            InputDataError: If ``controller_dir`` is not an existing folder.
+        """
+        if controller_dir is not None and not Path(controller_dir).is_dir():
+            raise InputDataError(f"controller folder {str(controller_dir)!r} does not exist")
+        self.store = EventStore(store_path)
+        self.controller_dir = Path(controller_dir) if controller_dir is not None else None
+        self._sessions: dict[int, _Session] = {}
+        self._written: set[tuple[int, int]] = set()
+        self._lock = threading.RLock()
+
+    # internals ----------------------------------------------------------------------
+    def _get(self, session_id: int) -> _Session:
+        s = self._sessions.get(session_id) if isinstance(session_id, int) else None
+        if s is None:
+            row = self.store.session(session_id)
+            config = SessionConfig.from_dict(row["config"])
+            s = _Session(row["id"], row["subject"], config, Engine(config), LogState())
+            self._sessions[session_id] = s
+        fold(self.store.events(session_id, s.state.last_event), s.state)
+        return s
+
+    def _catch_up(self, s: _Session, events: list[Event]) -> None:
+        fold(events, s.state)
+
+    def _ensure_open(self, s: _Session) -> Proposal:
+        for _ in range(5):
+            if s.state.open is not None:
+                return s.state.open
+            trial = s.state.next_trial
+            payload = s.engine.propose(s.state.active, trial)
+
+            def check(new: list[Event], trial: int = trial) -> bool:
+                self._catch_up(s, new)
+                if s.state.open is not None:
+                    return True  # another process proposed it meanwhile
+                if s.state.next_trial != trial:
+                    raise _Retry
+                return False
+
+            try:
+                event, _ = self.store.append(
+                    s.id, "proposal", trial, payload, check=check, after=s.state.last_event
+                )
+            except _Retry:
+                continue
+            if event is not None:
+                fold([event], s.state)
+        assert s.state.open is not None
+        return s.state.open
+
+    def _action(self, s: _Session, point: list[float]) -> dict[str, float]:
+        return {
+            p.name: _round(p.lower + x * (p.upper - p.lower))
+            for p, x in zip(s.config.parameters, point)
+        }
+
+    def _trial_dict(self, s: _Session, prop: Proposal) -> dict[str, Any]:
+        cfg = s.config
+        return {
+            "session": s.id,
+            "subject": s.subject,
+            "trial": prop.trial,
+            "event": prop.event,
+            "actions": [self._action(s, it) for it in prop.items],
+            "points": prop.items,
+            "num_new": prop.num_new,
+            "pairs": prop.pairs,
+            "labels": ["A", "B"] if prop.pairs else [],
+            "answers": allowed_answers(cfg, prop),
+            "parameters": [p.to_dict() for p in cfg.parameters],
+            "units": {p.name: p.unit for p in cfg.parameters},
+            "trials_answered": s.state.trials_answered,
+            "recommendation": self._recommendation(s),
+        }
+
+    def _write_controller(self, s: _Session, trial: dict[str, Any]) -> None:
+        if self.controller_dir is None or (s.id, trial["event"]) in self._written:
+            return
+        payload = {k: trial[k] for k in ("session", "subject", "trial", "actions", "num_new")}
+        payload["execute"] = trial["actions"][: trial["num_new"]]
+        write_json_atomic(
+            self.controller_dir, f"session-{s.id}-trial-{trial['trial']:04d}.json", payload
+        )
+        self._written.add((s.id, trial["event"]))
+
+    def _recommendation(self, s: _Session) -> dict[str, Any]:
+        x, mean, std = s.engine.recommendation(s.state.active)
+        return {
+            "action": self._action(s, x.tolist()),
+            "point": x.tolist(),
+            "mean": mean,
+            "std": std,
+            "trials_answered": s.state.trials_answered,
+        }
+
+    # API ----------------------------------------------------------------------------
     def new_session(self, config: str | Path | SessionConfig, subject: str) -> dict[str, Any]:
-        """Create a session; returns ``{"session": id, "subject", "config", "open_trial"}``."""
-        raise NotImplementedError
+        """Create a session; returns ``{"session": id, "subject", "config", "open_trial"}``.
+
+        Raises:
+            InputDataError: On a bad config or an empty subject.
+        """
+        cfg = load_config(config)
+        if not isinstance(subject, str) or not subject.strip() or len(subject) > 200:
+            raise InputDataError(
+                f"subject must be a non-empty name (<= 200 chars), got {subject!r}"
+            )
+        with self._lock:
+            sid, _ = self.store.create_session(subject.strip(), cfg.to_dict())
+            s = self._get(sid)
+            prop = self._ensure_open(s)
+            self._write_controller(s, self._trial_dict(s, prop))
+        return {"session": sid, "subject": s.subject, "config": cfg.name, "open_trial": prop.trial}
 
     def sessions(self) -> list[dict[str, Any]]:
         """Every session of the store: ``session, subject, config, created, trials_answered``."""
-        raise NotImplementedError
+        with self._lock:
+            out = []
+            for row in self.store.sessions():
+                s = self._get(row["id"])
+                out.append({
+                    "session": s.id,
+                    "subject": s.subject,
+                    "config": s.config.name,
+                    "created": row["created"],
+                    "trials_answered": s.state.trials_answered,
+                    "open_trial": s.state.next_trial,
+                })  # fmt: skip
+            return out
 
     def open_trial(self, session_id: int) -> dict[str, Any]:
-        """The open trial (proposed when there is none yet).
+        """The open trial (proposed, recorded and written for the controller when due).
 
         Returns:
-            ``{"session", "trial", "actions": [{name: value}, ...], "units": {name: unit},
-            "pairs": [[i, j], ...], "answers": [allowed kinds], "parameters": [...],
-            "recommendation": {...}}``.
+            ``{"session", "subject", "trial", "event", "actions": [{name: value}, ...],
+            "points" (normalized), "num_new", "pairs": [[i, j]] or [], "labels",
+            "answers": [allowed kinds], "parameters": [{name, unit, lower, upper, step}],
+            "units", "trials_answered", "recommendation"}``.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
         """
-        raise NotImplementedError
+        with self._lock:
+            s = self._get(session_id)
+            trial = self._trial_dict(s, self._ensure_open(s))
+            self._write_controller(s, trial)
+            return trial
 
     def answer(
         self, session_id: int, trial: int, answer: dict[str, Any], token: str
     ) -> dict[str, Any]:
         """Record ``answer`` to the open ``trial`` once per ``token`` (idempotent).
 
+        The answer is acknowledged (this returns) only after its commit is
+        durable; the next trial is then proposed.
+
         Returns:
             ``{"session", "trial", "event", "recorded": bool (False for a repeated
-            token), "open_trial": the next trial number}``, after a durable commit.
+            token), "kind", "open_trial": the next trial number, "trials_answered"}``.
+
+        Raises:
+            SessionNotFoundError: Unknown session, or a trial never proposed.
+            SessionConflictError: A trial that is not the open one; a token used
+                for another answer.
+            InputDataError: A malformed answer, an answer kind the trial does not
+                accept, an unknown parameter or a value outside the bounds.
         """
-        raise NotImplementedError
+        ans = normalize_answer(answer)
+        if not isinstance(token, str) or not 1 <= len(token) <= 200:
+            raise InputDataError(f"token must be a string of 1..200 characters, got {token!r}")
+        if isinstance(trial, bool) or not isinstance(trial, int):
+            raise InputDataError(f"trial must be an int, got {trial!r}")
+        with self._lock:
+            s = self._get(session_id)
+            self._ensure_open(s)
 
-    def undo(self, session_id: int) -> dict[str, Any]:
-        """Undo the last answer that is not undone; returns its event and the new open trial."""
-        raise NotImplementedError
+            def check(new: list[Event]) -> bool:
+                self._catch_up(s, new)
+                open_ = s.state.open
+                current = s.state.next_trial
+                if trial < 1 or trial > current:
+                    raise SessionNotFoundError(
+                        f"session {s.id} has no trial {trial}; the open trial is {current}"
+                    )
+                if open_ is None or open_.trial != trial:
+                    raise SessionConflictError(
+                        f"trial {trial} of session {s.id} is closed; the open trial is {current}"
+                    )
+                check_against_trial(s.config, open_, ans)
+                return False
 
-    def restore(self, session_id: int, event_id: int) -> dict[str, Any]:
-        """Restore an undone answer (event ``event_id``)."""
-        raise NotImplementedError
+            event, written = self.store.append(
+                s.id, event_type(ans["kind"]), trial, ans, token=token, check=check,
+                after=s.state.last_event,
+            )  # fmt: skip
+            assert event is not None
+            self._get(session_id)
+            nxt = self._ensure_open(s)
+            return {
+                "session": s.id,
+                "trial": trial,
+                "event": event.id,
+                "recorded": written,
+                "kind": ans["kind"],
+                "open_trial": nxt.trial,
+                "trials_answered": s.state.trials_answered,
+            }
+
+    def undo(self, session_id: int, token: str | None = None) -> dict[str, Any]:
+        """Undo the last active response; its trial is open again.
+
+        Returns:
+            ``{"session", "undone": event id, "trial", "open_trial", "event"}``.
+
+        Raises:
+            SessionConflictError: If there is nothing to undo.
+        """
+        with self._lock:
+            s = self._get(session_id)
+            last = s.state.last_active()
+            if last is None:
+                raise SessionConflictError(f"session {s.id} has no answer to undo")
+
+            def check(new: list[Event]) -> bool:
+                self._catch_up(s, new)
+                now = s.state.last_active()
+                if now is None or now.event != last.event:
+                    raise SessionConflictError(
+                        f"the last answer of session {s.id} changed meanwhile; undo again"
+                    )
+                return False
+
+            event, written = self.store.append(
+                s.id, "undo", last.trial, {"target": last.event}, token=token, check=check,
+                after=s.state.last_event,
+            )  # fmt: skip
+            assert event is not None
+            self._get(session_id)
+            return {
+                "session": s.id,
+                "event": event.id,
+                "undone": event.payload["target"],
+                "trial": event.trial,
+                "recorded": written,
+                "open_trial": s.state.next_trial,
+            }
+
+    def restore(self, session_id: int, event_id: int, token: str | None = None) -> dict[str, Any]:
+        """Restore an undone response (event ``event_id``).
+
+        Raises:
+            SessionNotFoundError: If the event is not a response of the session.
+            SessionConflictError: If it is not undone, or its trial has another
+                active response.
+        """
+        if isinstance(event_id, bool) or not isinstance(event_id, int):
+            raise InputDataError(f"event must be an int, got {event_id!r}")
+        with self._lock:
+            s = self._get(session_id)
+
+            def check(new: list[Event]) -> bool:
+                self._catch_up(s, new)
+                r = s.state.response(event_id)
+                if r is None:
+                    raise SessionNotFoundError(f"session {s.id} has no answer event {event_id}")
+                if not r.undone:
+                    raise SessionConflictError(f"answer event {event_id} is not undone")
+                if any(o.trial == r.trial and not o.undone for o in s.state.responses):
+                    raise SessionConflictError(
+                        f"trial {r.trial} has another answer; undo it before restoring {event_id}"
+                    )
+                return False
+
+            r0 = s.state.response(event_id)
+            trial = r0.trial if r0 is not None else None
+            event, written = self.store.append(
+                s.id, "restore", trial, {"target": event_id}, token=token, check=check,
+                after=s.state.last_event,
+            )  # fmt: skip
+            self._get(session_id)
+            assert event is not None
+            nxt = self._ensure_open(s)
+            return {"session": s.id, "event": event.id, "restored": event_id,
+                    "recorded": written, "open_trial": nxt.trial}  # fmt: skip
 
     def status(self, session_id: int) -> dict[str, Any]:
-        """``{"session", "subject", "trials_answered", "open_trial", ...}``."""
-        raise NotImplementedError
+        """``{"session", "subject", "config", "trials_answered", "open_trial", "responses",
+        "undone", "skipped", "invalid", "last_event"}``."""
+        with self._lock:
+            s = self._get(session_id)
+            st = s.state
+            active = st.active
+            return {
+                "session": s.id,
+                "subject": s.subject,
+                "config": s.config.name,
+                "trials_answered": st.trials_answered,
+                "open_trial": st.next_trial,
+                "responses": len(active),
+                "undone": sum(1 for r in st.responses if r.undone),
+                "skipped": sum(1 for r in active if r.kind == "skip"),
+                "invalid": sum(1 for r in active if r.kind == "invalid"),
+                "last_event": st.last_event,
+            }
 
     def history(self, session_id: int) -> list[dict[str, Any]]:
-        """Every answer: ``event, trial, time, kind, answer, undone``."""
-        raise NotImplementedError
+        """Every response in log order: ``event, trial, time, kind, answer, text, undone, token,
+        actions``."""
+        with self._lock:
+            s = self._get(session_id)
+            return [
+                {
+                    "event": r.event,
+                    "trial": r.trial,
+                    "time": r.time,
+                    "kind": r.kind,
+                    "answer": r.answer,
+                    "text": describe(r.kind, r.answer),
+                    "undone": r.undone,
+                    "token": r.token,
+                    "actions": [self._action(s, it) for it in r.proposal.items],
+                    "pairs": r.proposal.pairs,
+                    "num_new": r.proposal.num_new,
+                }
+                for r in s.state.responses
+            ]
 
     def recommendation(self, session_id: int) -> dict[str, Any]:
-        """Posterior-mean argmax: ``{"action": {name: value}, "mean", "std"}``."""
-        raise NotImplementedError
+        """Posterior-mean argmax: ``{"action": {name: value}, "point", "mean", "std"}``."""
+        with self._lock:
+            return self._recommendation(self._get(session_id))
 
-    def posterior_slices(self, session_id: int, points: int = 50) -> dict[str, Any]:
-        """Posterior mean and std along each parameter through the recommendation."""
-        raise NotImplementedError
+    def posterior_slices(self, session_id: int, points: int = 41) -> dict[str, Any]:
+        """Posterior mean and std along each parameter through the recommendation.
+
+        Returns:
+            ``{"session", "recommendation", "slices": [{"name", "unit", "lower",
+            "upper", "x", "mean", "std", "at"}]}`` in physical units.
+        """
+        if isinstance(points, bool) or not isinstance(points, int) or not 2 <= points <= 500:
+            raise InputDataError(f"points must be an int in [2, 500], got {points!r}")
+        with self._lock:
+            s = self._get(session_id)
+            rec = self._recommendation(s)
+            import torch
+
+            at = torch.tensor(rec["point"], dtype=torch.float64)
+            out = []
+            for sl, p in zip(s.engine.slices(s.state.active, at, points), s.config.parameters):
+                span = p.upper - p.lower
+                out.append({
+                    "name": p.name, "unit": p.unit, "lower": p.lower, "upper": p.upper,
+                    "x": [_round(p.lower + float(v) * span) for v in sl["x"]],
+                    "mean": sl["mean"].tolist(), "std": sl["std"].tolist(),
+                    "at": rec["action"][p.name],
+                })  # fmt: skip
+            return {"session": s.id, "recommendation": rec, "slices": out}
 
     def export_frame(self, session_id: int | None = None) -> Any:
-        """Tidy answers as a pandas DataFrame (one session or all)."""
-        raise NotImplementedError
+        """Tidy responses as a pandas DataFrame (one session or all).
+
+        One row per response (undone ones too): ``subject, session, trial, event,
+        time`` (UTC, ISO 8601), the executed action's parameters, ``other_<name>``
+        for the action it was compared with, ``answer`` (A, B, no preference,
+        ...), ``kind``, ``undone``.
+        """
+        from prefopt.session.export import export_frame
+
+        with self._lock:
+            ids = [r["id"] for r in self.store.sessions()] if session_id is None else [session_id]
+            sessions = [self._get(i) for i in ids]
+            return export_frame([(s.id, s.subject, s.config, self.history(s.id)) for s in sessions])
 
     def model_at(self, session_id: int, trial: int | None = None) -> Any:
-        """The model of ``session_id`` fitted on the answers before ``trial`` (None: all)."""
-        raise NotImplementedError
+        """The model fitted on the active responses to trials before ``trial`` (None: all)."""
+        with self._lock:
+            s = self._get(session_id)
+            active = s.state.active
+            if trial is not None:
+                if isinstance(trial, bool) or not isinstance(trial, int) or trial < 1:
+                    raise InputDataError(f"trial must be an int >= 1, got {trial!r}")
+                active = [r for r in active if r.trial < trial]
+            return Engine(s.config).model(active)
 
-    def serving(self, session_id: int | None = None) -> Any:
-        """A context manager holding the serve lease of ``session_id`` (None: the store).
+    @contextlib.contextmanager
+    def serving(self, session_id: int | None = None) -> Iterator[None]:
+        """Hold the serve lease of ``session_id`` (None: the whole store) while inside.
+
+        The lease is renewed in the background and given back on exit; a
+        holder that died is taken over once its lease expires (at once on the
+        same host).
 
         Raises:
             SessionConflictError: If another live process holds the lease.
         """
-        raise NotImplementedError
+        key = 0 if session_id is None else int(self.store.session(session_id)["id"])
+        owner = uuid.uuid4().hex
+        self.store.acquire_lease(key, owner, _LEASE_TTL)
+        stop = threading.Event()
+
+        def renew() -> None:
+            while not stop.wait(_LEASE_TTL / 3):
+                with contextlib.suppress(Exception):
+                    self.store.acquire_lease(key, owner, _LEASE_TTL)
+
+        thread = threading.Thread(target=renew, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join(timeout=5)
+            self.store.release_lease(key, owner)
 
     def close(self) -> None:
         """Close the store connection."""
-        raise NotImplementedError
+        self.store.close()
+
+    def __enter__(self) -> SessionService:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _Retry(Exception):
+    """The log moved on while a proposal was computed: compute it again."""

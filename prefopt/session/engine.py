@@ -1,0 +1,353 @@
+r"""The model and the next proposal of a session as a pure function of its log.
+
+The engine turns the active responses of a :class:`~prefopt.session.log.LogState`
+into comparisons on normalized actions (``[0, 1]^d``), fits a
+:class:`~prefopt.models.preference_gp.PreferenceGP` with the config's
+hyperparameters, and draws the next trial with prefopt's strategies:
+:class:`~prefopt.acquisition.CoSpar` on the config's grid or
+:class:`~prefopt.acquisition.LineCoSpar` in the box.
+
+Purity: the proposal of trial ``t`` depends only on the config, the active
+responses and ``t`` (the generator is seeded from the session seed and ``t``).
+The model of a list of responses is defined as a chain: the model of each
+prefix is the Newton mode warm-started from the model of the prefix one
+shorter (as the simulated loop does). The engine caches that chain, so a live
+session pays one warm-started fit per answer, and a replay of the same log
+from scratch walks the same chain and reproduces every proposal bit for bit.
+
+What each response contributes (``w ≻ l`` rows; ``kinds`` per
+:class:`~prefopt.data.ComparisonKind`):
+
+- ``preference``: the winner of the pair over the loser;
+- ``tie`` ("no preference"): the pair with weight 0, recorded, not yet
+  modelled (there is no tie likelihood in :mod:`prefopt.models` yet);
+- ``coactive``: the suggested action (the executed one with one parameter
+  moved by a little or a lot of grid steps, or set to a value) over the
+  executed action, with the coactive noise;
+- ``continue``: no comparison, but the executed action becomes the buffer;
+- ``skip`` and ``invalid``: nothing (they are not in the active list).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from prefopt.acquisition import CoSpar, LineCoSpar
+from prefopt.data import ComparisonKind
+from prefopt.exceptions import InputDataError
+from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
+from prefopt.models.preference_gp import PreferenceGP
+from prefopt.models.sampling import CandidatePrior
+from prefopt.session.config import SessionConfig
+from prefopt.session.log import Response
+
+__all__ = ["Engine", "coactive_target", "trial_seed"]
+
+_F64 = torch.float64
+_MODELLED = ("preference", "tie", "coactive", "continue")
+
+
+def trial_seed(seed: int, trial: int) -> int:
+    """The generator seed of trial ``trial`` of a session seeded ``seed``."""
+    return (int(seed) * 1_000_003 + int(trial) * 7_919 + 17) % (2**63 - 1)
+
+
+def coactive_target(
+    config: SessionConfig, executed: list[float], answer: dict[str, Any]
+) -> list[float]:
+    """The normalized action a coactive answer suggests instead of ``executed``.
+
+    Args:
+        config: The session config.
+        executed: `d` normalized executed action.
+        answer: ``{"parameter", "direction": "more"|"less", "size": "little"|"lot"}``
+            or ``{"parameter", "value": physical value}``.
+
+    Returns:
+        `d` normalized suggested action.
+
+    Raises:
+        InputDataError: On an unknown parameter, direction or size, a value
+            outside the parameter's bounds, or a move past a bound.
+    """
+    name = answer.get("parameter")
+    if not isinstance(name, str):
+        raise InputDataError(f"a coactive answer needs 'parameter' (a name), got {name!r}")
+    p = config.parameter(name)
+    j = config.parameter_names.index(name)
+    span = p.upper - p.lower
+    out = list(executed)
+    if "value" in answer:
+        value = answer["value"]
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
+            raise InputDataError(f"coactive 'value' must be a finite number, got {value!r}")
+        if not p.lower <= value <= p.upper:
+            raise InputDataError(
+                f"coactive value {value} of {name!r} is outside its bounds [{p.lower}, {p.upper}]"
+            )
+        out[j] = (float(value) - p.lower) / span
+    else:
+        direction, size = answer.get("direction"), answer.get("size", "little")
+        if direction not in ("more", "less"):
+            raise InputDataError(
+                f"coactive 'direction' must be 'more' or 'less', got {direction!r}"
+            )
+        if size not in config.coactive_steps:
+            raise InputDataError(f"coactive 'size' must be 'little' or 'lot', got {size!r}")
+        sign = 1.0 if direction == "more" else -1.0
+        step = p.step / span
+        moved = executed[j] + sign * config.coactive_steps[size] * step
+        top = (p.grid_size - 1) * step
+        moved = min(max(moved, 0.0), top)
+        if abs(moved - executed[j]) < 1e-12:
+            bound = "upper" if sign > 0 else "lower"
+            raise InputDataError(
+                f"{name!r} is already at its {bound} bound "
+                f"({p.upper if sign > 0 else p.lower} {p.unit}): cannot suggest {direction}"
+            )
+        out[j] = round(moved / step) * step
+    return out
+
+
+@dataclass
+class _Link:
+    """One step of the model chain: the data after a response, and its model."""
+
+    event: int
+    points: list[tuple[float, ...]]  # registry (box) or unused (grid)
+    comps: list[tuple[int, int]]
+    weights: list[float]
+    kinds: list[int]
+    buffer: list[tuple[float, ...]]
+    model: PreferenceGP
+
+
+class Engine:
+    """Model and proposals of one session config (caches the model chain)."""
+
+    def __init__(self, config: SessionConfig) -> None:
+        """Prepare the kernel, likelihood, candidate grid (CoSpar) and box (LineCoSpar)."""
+        self.config = config
+        gp = config.gp_values()
+        d = config.dim
+        Lik = ProbitLikelihood if gp["link"] == "probit" else LogisticLikelihood
+        kw: dict[str, Any] = {"sqrt2": True} if gp["link"] == "probit" else {}
+        self.likelihood = Lik(gp["noise"], gp["coactive_noise"], **kw)
+        from prefopt.models.presets import GPPreset
+
+        self.preset = GPPreset("session", gp["outputscale"], gp["lengthscale"], gp["nugget"],
+                               gp["noise"], gp["link"], gp["coactive_noise"])  # fmt: skip
+        self.kernel = self.preset.covar_module(d)
+        self.nugget = float(gp["nugget"])
+        self.steps = torch.tensor(
+            [p.step / (p.upper - p.lower) for p in config.parameters], dtype=_F64
+        )
+        self.bounds = torch.stack([torch.zeros(d, dtype=_F64), torch.ones(d, dtype=_F64)])
+        self.grid: Tensor | None = None
+        self.prior: CandidatePrior | None = None
+        if config.strategy == "cospar":
+            axes = [
+                torch.arange(p.grid_size, dtype=_F64) * s
+                for p, s in zip(config.parameters, self.steps)
+            ]
+            self.grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
+            probe = self._model(self.grid, [], [], [], None)
+            self.prior = CandidatePrior.compute(probe, self.grid)
+            self._sizes = [p.grid_size for p in config.parameters]
+        self._chain: list[_Link] = []
+        self._empty: _Link | None = None
+
+    # data ---------------------------------------------------------------------------
+    def grid_index(self, x: list[float] | tuple[float, ...]) -> int:
+        """Row of the normalized point ``x`` in the CoSpar grid (last parameter fastest)."""
+        k = 0
+        for j, size in enumerate(self._sizes):
+            i = round(x[j] / float(self.steps[j]))
+            k = k * size + min(max(i, 0), size - 1)
+        return k
+
+    def _model(
+        self, X: Tensor, comps: list, weights: list, kinds: list, warm: _Link | None
+    ) -> PreferenceGP:
+        C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
+        W = torch.tensor(weights, dtype=_F64)
+        Kd = torch.tensor(kinds, dtype=torch.long)
+        options: dict[str, Any] = {}
+        if warm is not None:
+            state = warm.model.laplace_state()
+            beta = state.beta
+            extra = C.shape[0] - beta.shape[-1]
+            options = {"warm_start": torch.cat([beta, beta.new_zeros(extra)]), "warm_state": state}
+        if self.prior is not None:
+            options["candidate_prior"] = self.prior
+            options["candidate_index"] = torch.arange(X.shape[0])
+        return PreferenceGP(
+            X, C, weights=W, kinds=Kd, likelihood=self.likelihood, covar_module=self.kernel,
+            nugget=self.nugget, newton_tol=1e-6, **options,
+        ).eval()  # fmt: skip
+
+    def _root(self) -> _Link:
+        if self._empty is None:
+            X = self.grid if self.grid is not None else self._registry([])
+            self._empty = _Link(0, [], [], [], [], [], self._model(X, [], [], [], None))
+        return self._empty
+
+    def _registry(self, points: list[tuple[float, ...]]) -> Tensor:
+        # slot 0 is a masked placeholder, so the model always has a datapoint
+        center = [0.5] * self.config.dim
+        return torch.tensor([center, *points], dtype=_F64).view(-1, self.config.dim)
+
+    def _index(self, link: _Link, x: tuple[float, ...]) -> int:
+        if self.grid is not None:
+            return self.grid_index(x)
+        try:
+            return 1 + link.points.index(x)
+        except ValueError:
+            link.points.append(x)
+            return len(link.points)
+
+    def _step(self, prev: _Link, r: Response) -> _Link:
+        p = r.proposal
+        items = [tuple(float(v) for v in it) for it in p.items]
+        link = _Link(r.event, list(prev.points), list(prev.comps), list(prev.weights),
+                     list(prev.kinds), list(prev.buffer), prev.model)  # fmt: skip
+        new = items[: p.num_new]
+        for x in new:
+            self._index(link, x)
+        if r.kind in ("preference", "tie") and p.pairs:
+            i, j = p.pairs[0]
+            a, b = self._index(link, items[i]), self._index(link, items[j])
+            if r.kind == "preference":
+                w, l = (a, b) if int(r.answer["winner"]) == 0 else (b, a)
+                link.comps.append((w, l))
+                link.weights.append(1.0)
+            else:
+                link.comps.append((a, b))
+                link.weights.append(0.0)
+            link.kinds.append(int(ComparisonKind.PREFERENCE))
+        elif r.kind == "coactive":
+            item = int(r.answer.get("item", 0))
+            target = tuple(coactive_target(self.config, list(items[item]), r.answer))
+            s = self._index(link, target)
+            link.comps.append((s, self._index(link, items[item])))
+            link.weights.append(1.0)
+            link.kinds.append(int(ComparisonKind.COACTIVE))
+        link.buffer = (link.buffer + new)[-max(self.config.buffer_size, 1) :]
+        changed = len(link.comps) != len(prev.comps) or len(link.points) != len(prev.points)
+        if changed:
+            X = self.grid if self.grid is not None else self._registry(link.points)
+            link.model = self._model(X, link.comps, link.weights, link.kinds, prev)
+        return link
+
+    def link(self, responses: list[Response]) -> _Link:
+        """The chain link after the active ``responses`` (cached along the chain)."""
+        records = [r for r in responses if r.kind in _MODELLED]
+        keep = 0
+        while (
+            keep < min(len(records), len(self._chain))
+            and self._chain[keep].event == records[keep].event
+        ):
+            keep += 1
+        del self._chain[keep:]
+        prev = self._chain[-1] if self._chain else self._root()
+        for r in records[keep:]:
+            prev = self._step(prev, r)
+            self._chain.append(prev)
+        return prev
+
+    def model(self, responses: list[Response]) -> PreferenceGP:
+        """The model fitted on the active ``responses`` (in trial order)."""
+        return self.link(responses).model
+
+    # proposals ----------------------------------------------------------------------
+    def propose(self, responses: list[Response], trial: int) -> dict[str, Any]:
+        """The proposal of ``trial`` after the active ``responses``.
+
+        Returns:
+            The payload of a ``proposal`` event: ``items`` (normalized, new ones
+            first), ``pairs`` (``[[i, j]]`` or ``[]``), ``num_new``, ``seed``.
+        """
+        link = self.link(responses)
+        cfg = self.config
+        seed = trial_seed(cfg.seed, trial)
+        g = torch.Generator().manual_seed(seed)
+        b = cfg.buffer_size
+        buf_rows = link.buffer[-b:] if b > 0 else []
+        buf = torch.tensor(buf_rows, dtype=_F64).view(-1, cfg.dim) if buf_rows else None
+        if self.grid is not None:
+            strategy = CoSpar(link.model, cfg.num_samples, b, prior=self.prior)
+            query: Any = strategy(self.grid, buffer=buf, generator=g)
+        else:
+            strategy2 = LineCoSpar(
+                link.model, self.bounds, self.steps, cfg.num_samples, b,
+                coordinate_aligned=cfg.coordinate_aligned, snap=cfg.snap,
+                max_redraws=cfg.max_redraws,
+            )  # fmt: skip
+            X = self._registry(link.points)
+            mask = torch.ones(X.shape[0], dtype=torch.bool)
+            mask[0] = False
+            query = strategy2(X, buffer=buf, visited_mask=mask, generator=g)
+        points = query.points.reshape(-1, cfg.dim)  # n x d
+        items = points.tolist() + (buf_rows if buf is not None else [])
+        pairs: list[list[int]] = []
+        pm = query.pair_mask.reshape(-1)
+        if pm.numel() > 0 and bool(pm[0]):  # asked (distinct actions, a buffer where needed)
+            # with a buffer, A is the earlier (buffered) action and B the new one
+            pairs = [[1, 0]] if cfg.num_samples == 1 else [[0, 1]]
+        return {"items": items, "pairs": pairs, "num_new": cfg.num_samples, "seed": seed}
+
+    # summaries ----------------------------------------------------------------------
+    def candidates(self, responses: list[Response]) -> Tensor:
+        """Where the recommendation is sought: the grid, or the visited actions."""
+        if self.grid is not None:
+            return self.grid
+        pts = self.link(responses).points
+        if not pts:
+            return torch.full((1, self.config.dim), 0.5, dtype=_F64)
+        return torch.tensor(pts, dtype=_F64)
+
+    def recommendation(self, responses: list[Response]) -> tuple[Tensor, float, float]:
+        """Posterior-mean argmax: `d` normalized action, its mean and standard deviation."""
+        model = self.model(responses)
+        X = self.candidates(responses)
+        with torch.no_grad():
+            if self.grid is not None:
+                mean = model.candidate_mean()
+            else:
+                mean = model.posterior(X).mean.squeeze(-1)
+            k = int(mean.argmax())
+            x = X[k]
+            post: Any = model.posterior(x.unsqueeze(0))
+            m = float(post.mean.reshape(-1)[0])
+            s = float(post.variance.reshape(-1)[0].clamp_min(0).sqrt())
+        return x, m, s
+
+    def slices(
+        self, responses: list[Response], at: Tensor, points: int = 41
+    ) -> list[dict[str, Any]]:
+        """Posterior mean and std along each parameter through ``at`` (normalized)."""
+        model = self.model(responses)
+        out = []
+        for j, p in enumerate(self.config.parameters):
+            n = p.grid_size if p.grid_size <= points else points
+            top = (p.grid_size - 1) * float(self.steps[j])
+            xs = torch.linspace(0.0, top, n, dtype=_F64) if n > 1 else torch.zeros(1, dtype=_F64)
+            if p.grid_size <= points:
+                xs = torch.arange(p.grid_size, dtype=_F64) * self.steps[j]
+            X = at.expand(xs.shape[0], -1).clone()
+            X[:, j] = xs
+            with torch.no_grad():
+                post: Any = model.posterior(X)
+                mean = post.mean.reshape(-1)
+                std = post.variance.reshape(-1).clamp_min(0).sqrt()
+            out.append({"j": j, "x": xs, "mean": mean, "std": std})
+        return out

@@ -1,0 +1,154 @@
+r"""The state of a session as a pure function of its event log.
+
+:func:`fold` walks the events in order and returns what every front end needs:
+the proposals, every response (answer, skip, invalid) with its undone flag, the
+open trial, and the active responses the model is fitted on.
+
+Semantics:
+
+- a ``proposal`` of trial ``t`` opens ``t``; a response to ``t`` closes it;
+- ``undo`` (of the last active response) re-opens that response's trial with
+  the proposal that was answered; a proposal of a later trial that was open
+  is dropped;
+- ``restore`` makes an undone response active again; if its trial is the
+  open one, it closes it;
+- when no trial is open, the next trial is one more than the highest trial
+  with an active response.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from prefopt.session.store import Event
+
+__all__ = ["RESPONSE_TYPES", "LogState", "Proposal", "Response", "fold"]
+
+#: Event types that close a trial.
+RESPONSE_TYPES = ("answer", "skip", "invalid")
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """A proposed trial: ``items`` (normalized) and the question about them.
+
+    Attributes:
+        event: Id of the proposal event.
+        trial: Trial number.
+        items: `k x d` normalized actions as nested lists: the ``num_new`` new
+            actions, then the buffered ones they are compared with.
+        pairs: The question: ``[[i, j]]`` indices into ``items`` (``[]``: none).
+        num_new: How many of ``items`` are executed in this trial.
+        seed: Seed of the generator the proposal was drawn with.
+    """
+
+    event: int
+    trial: int
+    items: list[list[float]]
+    pairs: list[list[int]]
+    num_new: int
+    seed: int
+
+    @classmethod
+    def from_event(cls, event: Event) -> Proposal:
+        """Read a ``proposal`` event."""
+        p = event.payload
+        assert event.trial is not None
+        return cls(event.id, event.trial, p["items"], p["pairs"], p["num_new"], p["seed"])
+
+
+@dataclass
+class Response:
+    """A response (``answer``, ``skip`` or ``invalid`` event) to a proposal."""
+
+    event: int
+    trial: int
+    kind: str
+    answer: dict[str, Any]
+    time: float
+    token: str | None
+    proposal: Proposal
+    undone: bool = False
+    undo_event: int | None = None
+
+
+@dataclass
+class LogState:
+    """What :func:`fold` returns.
+
+    Attributes:
+        responses: Every response, in log order.
+        open: The open proposal (None when a new one is due).
+        proposals: The latest proposal of each trial number.
+        last_event: Id of the last event folded (0 if none).
+    """
+
+    responses: list[Response] = field(default_factory=list)
+    open: Proposal | None = None
+    proposals: dict[int, Proposal] = field(default_factory=dict)
+    last_event: int = 0
+
+    @property
+    def active(self) -> list[Response]:
+        """Responses not undone, ordered by trial (then by event)."""
+        return sorted((r for r in self.responses if not r.undone), key=lambda r: (r.trial, r.event))
+
+    @property
+    def next_trial(self) -> int:
+        """The open trial's number, or the number of the trial due next."""
+        if self.open is not None:
+            return self.open.trial
+        return 1 + max((r.trial for r in self.responses if not r.undone), default=0)
+
+    @property
+    def trials_answered(self) -> int:
+        """Active responses that are answers (not skip, invalid or continue)."""
+        return sum(
+            1
+            for r in self.responses
+            if not r.undone and r.kind not in ("skip", "invalid", "continue")
+        )
+
+    def response(self, event_id: int) -> Response | None:
+        """The response recorded by event ``event_id`` (None if there is none)."""
+        for r in self.responses:
+            if r.event == event_id:
+                return r
+        return None
+
+    def last_active(self) -> Response | None:
+        """The response that ``undo`` removes: the active one of the highest trial."""
+        active = self.active
+        return active[-1] if active else None
+
+
+def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
+    """Fold events (in log order) into a :class:`LogState` (continuing ``state``)."""
+    state = state or LogState()
+    for e in events:
+        state.last_event = e.id
+        if e.type == "proposal":
+            prop = Proposal.from_event(e)
+            state.proposals[prop.trial] = prop
+            state.open = prop
+        elif e.type in RESPONSE_TYPES:
+            assert e.trial is not None
+            prop = state.open if state.open is not None else state.proposals[e.trial]
+            kind = e.payload.get("kind", e.type)
+            state.responses.append(Response(e.id, e.trial, kind, e.payload, e.time, e.token, prop))
+            state.open = None
+        elif e.type == "undo":
+            target = state.response(int(e.payload["target"]))
+            assert target is not None
+            target.undone, target.undo_event = True, e.id
+            state.open = target.proposal
+            state.proposals[target.trial] = target.proposal
+        elif e.type == "restore":
+            target = state.response(int(e.payload["target"]))
+            assert target is not None
+            target.undone, target.undo_event = False, None
+            if state.open is not None and state.open.trial == target.trial:
+                state.open = None
+    return state
