@@ -6,19 +6,20 @@ Routes (``ID`` is a session id)::
     GET  /api/sessions/ID/status            trials_answered, open_trial, ...
     GET  /api/sessions/ID/trial             the open trial (proposed when there is none)
     POST /api/sessions/ID/answers           {"trial", "answer": {...}, "token"}
-    POST /api/sessions/ID/undo              {"version"?}: undo the last answer
-    POST /api/sessions/ID/restore           {"event", "version"?}: restore an undone answer
+    POST /api/sessions/ID/undo              {"version"?, "token"?}: undo the last answer
+    POST /api/sessions/ID/restore           {"event", "version"?, "token"?}: restore an answer
     GET  /api/sessions/ID/history           every answer, with time and undone flag
     GET  /api/sessions/ID/recommendation    posterior-mean argmax with its uncertainty
     GET  /api/sessions/ID/posterior         the posterior along each parameter
 
 Every answer carries a client ``token``: the service records an answer once
 per token, so a double click or a retried request records it once. Undo and
-restore may carry the history ``version`` the client saw; a request whose
-version is stale (the history changed since) is refused with 409, so a double
-click on undo undoes one answer. Bodies must be JSON (``Content-Type:
-application/json``); their schema is checked here before the service sees them,
-and the service checks the rest (open trial, parameter names, bounds).
+restore may carry a token too, and the history ``version`` the client saw: a
+request whose version is stale (the history changed since) is refused with
+409, so a double click on undo undoes one answer. Bodies must be JSON (``Content-Type:
+application/json``); their envelope (trial, token, types) is checked here, and
+the service checks the answer itself (open trial, kind, parameter names,
+bounds) before it writes.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import threading
 from collections.abc import Callable
-from typing import Annotated, Any, Literal, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel, ConfigDict, Field
@@ -113,74 +114,39 @@ class UnsupportedMediaType(InputDataError):
     """A request body of another content type than JSON (HTTP 415)."""
 
 
+_TOKEN = r"^[A-Za-z0-9_-]{8,128}$"
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
 
-class Preference(_Strict):
-    """The gait at position ``winner`` of the pair was preferred."""
-
-    kind: Literal["preference"]
-    winner: Literal[0, 1]
-
-
-class Tie(_Strict):
-    """No preference between the two gaits."""
-
-    kind: Literal["tie"]
-
-
-class Skip(_Strict):
-    """The trial was skipped (recorded, not modelled)."""
-
-    kind: Literal["skip"]
-
-
-class Invalid(_Strict):
-    """The trial was invalid (recorded, not modelled)."""
-
-    kind: Literal["invalid"]
-
-
-class Continue(_Strict):
-    """The gait was walked and there is nothing to compare yet."""
-
-    kind: Literal["continue"]
-
-
-class Coactive(_Strict):
-    """A suggestion: a little or a lot more or less of one parameter of the new gait."""
-
-    kind: Literal["coactive"]
-    parameter: str = Field(min_length=1, max_length=100)
-    direction: Literal["more", "less"]
-    size: Literal["little", "lot"] = "little"
-
-
-Answer = Annotated[
-    Preference | Tie | Skip | Invalid | Continue | Coactive, Field(discriminator="kind")
-]
-
-
 class AnswerRequest(_Strict):
-    """An answer to the open ``trial``, recorded once per client ``token``."""
+    """An answer to the open ``trial``, recorded once per client ``token``.
+
+    ``answer`` is one of the shapes of :mod:`prefopt.session.service`; the
+    service checks it (kind, keys, parameter names, bounds) before it writes.
+    """
 
     trial: int = Field(ge=0)
-    answer: Answer
-    token: str = Field(pattern=r"^[A-Za-z0-9_-]{8,128}$")
+    answer: dict[str, Any]
+    token: str = Field(pattern=_TOKEN)
 
 
 class UndoRequest(_Strict):
-    """Undo the last answer; ``version`` is the history version the client saw."""
+    """Undo the last answer; ``version``: the history version the client saw; ``token``:
+    recorded once per token (a retried request undoes once)."""
 
     version: str | None = Field(default=None, max_length=64)
+    token: str | None = Field(default=None, pattern=_TOKEN)
 
 
 class RestoreRequest(_Strict):
-    """Restore the undone answer recorded as ``event``."""
+    """Restore the undone answer recorded as ``event`` (``version``, ``token``: as for undo)."""
 
     event: int = Field(ge=0)
     version: str | None = Field(default=None, max_length=64)
+    token: str | None = Field(default=None, pattern=_TOKEN)
 
 
 def _check_version(gw: Gateway, sid: int, version: str | None) -> None:
@@ -224,8 +190,7 @@ def get_trial(sid: str, gw: GatewayDep) -> dict[str, Any]:
 @router.post("/sessions/{sid}/answers", dependencies=[Depends(json_body)])
 def post_answer(sid: str, body: AnswerRequest, gw: GatewayDep) -> dict[str, Any]:
     """Record an answer to the open trial (once per token)."""
-    answer = body.answer.model_dump()
-    return gw.call(gw.service.answer, session_id(sid), body.trial, answer, body.token)
+    return gw.call(gw.service.answer, session_id(sid), body.trial, body.answer, body.token)
 
 
 @router.post("/sessions/{sid}/undo", dependencies=[Depends(json_body)])
@@ -234,7 +199,7 @@ def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> dict[str, Any]:
     s = session_id(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
-        return gw.service.undo(s)  # type: ignore[no-any-return]
+        return gw.service.undo(s, token=body.token)  # type: ignore[no-any-return]
 
 
 @router.post("/sessions/{sid}/restore", dependencies=[Depends(json_body)])
@@ -243,7 +208,7 @@ def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> dict[str, An
     s = session_id(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
-        return gw.service.restore(s, body.event)  # type: ignore[no-any-return]
+        return gw.service.restore(s, body.event, token=body.token)  # type: ignore[no-any-return]
 
 
 @router.get("/sessions/{sid}/history")

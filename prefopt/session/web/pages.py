@@ -58,6 +58,8 @@ def describe_answer(answer: dict[str, Any], labels: tuple[str, str] = ("A", "B")
         return f"{labels[winner]} better" if winner in (0, 1) else "preference"
     if kind == "tie":
         return "no preference"
+    if kind == "coactive" and "value" in answer:
+        return f"{answer.get('parameter', '?')} = {_number(answer['value'])}"
     if kind == "coactive":
         size = "a lot" if answer.get("size") == "lot" else "a little"
         return f"{answer.get('direction', '?')} {answer.get('parameter', '?')} ({size})"
@@ -74,18 +76,23 @@ def add_filters(templates: Jinja2Templates) -> None:
 
 
 def _gaits(trial: dict[str, Any]) -> list[dict[str, Any]]:
-    """The gaits to show side by side: label, values, and whether it is the new one."""
+    """The gaits to show side by side: label, values, position in the pair, and whether new.
+
+    With a pair, its two actions in pair order (labelled A and B); without one
+    (nothing to compare yet), the new actions alone.
+    """
     actions = trial.get("actions", [])
     pairs = trial.get("pairs") or []
+    num_new = max(1, int(trial.get("num_new", 1)))
     if pairs:
         labels = trial.get("labels") or ["A", "B"]
         return [
-            {"label": label, "values": actions[i], "new": i == 0, "position": pos}
+            {"label": label, "values": actions[i], "new": i < num_new, "position": pos}
             for pos, (label, i) in enumerate(zip(labels, pairs[0]))
         ]
     return [
-        {"label": "new" if i == 0 else str(i), "values": a, "new": i == 0, "position": i}
-        for i, a in enumerate(actions)
+        {"label": "to walk", "values": a, "new": True, "position": i}
+        for i, a in enumerate(actions[:num_new])
     ]
 
 

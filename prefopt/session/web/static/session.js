@@ -115,8 +115,9 @@
   }
 
   function history(action, event) {
+    // The history version refuses a repeated click once the first one went through.
     var p = panel();
-    var body = { version: p.dataset.version };
+    var body = { version: p.dataset.version, token: newToken() };
     if (action === "restore") { body.event = Number(event); }
     run(function () {
       return post("/api/sessions/" + p.dataset.session + "/" + action, body);
