@@ -259,6 +259,10 @@ def _mount_robots() -> None:
 
 _mount_robots()
 
+from prefopt.session.cli import session_app  # noqa: E402  (light: typer and rich only)
+
+app.add_typer(session_app, name="session")
+
 
 def main() -> None:  # pragma: no cover
     """Entry point."""

@@ -11,14 +11,7 @@ r"""Live sessions with a person: a durable event log, an engine, and front ends.
 
 from __future__ import annotations
 
-from prefopt.session.config import Parameter, SessionConfig, load_config
-from prefopt.session.errors import (
-    SessionConflictError,
-    SessionError,
-    SessionNotFoundError,
-    StoreError,
-)
-from prefopt.session.service import SessionService
+from typing import Any
 
 __all__ = [
     "Parameter",
@@ -30,3 +23,23 @@ __all__ = [
     "StoreError",
     "load_config",
 ]
+
+_WHERE = {
+    "Parameter": "config",
+    "SessionConfig": "config",
+    "load_config": "config",
+    "SessionConflictError": "errors",
+    "SessionError": "errors",
+    "SessionNotFoundError": "errors",
+    "StoreError": "errors",
+    "SessionService": "service",
+}
+
+
+def __getattr__(name: str) -> Any:
+    # lazy, so that ``prefopt session --help`` does not import torch
+    if name in _WHERE:
+        import importlib
+
+        return getattr(importlib.import_module(f"prefopt.session.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'prefopt.session' has no attribute {name!r}")

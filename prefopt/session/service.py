@@ -187,6 +187,11 @@ class SessionService:
             self._write_controller(s, self._trial_dict(s, prop))
         return {"session": sid, "subject": s.subject, "config": cfg.name, "open_trial": prop.trial}
 
+    def config(self, session_id: int) -> SessionConfig:
+        """The config a session was created with."""
+        with self._lock:
+            return self._get(session_id).config
+
     def sessions(self) -> list[dict[str, Any]]:
         """Every session of the store: ``session, subject, config, created, trials_answered``."""
         with self._lock:
