@@ -118,8 +118,12 @@ def parse_choice(choice: str) -> dict[str, Any]:
     parts = c.split(":")
     if parts[0].lower() in ("more", "less") and len(parts) in (2, 3):
         size = parts[2].lower() if len(parts) == 3 else "little"
-        return {"kind": "coactive", "parameter": parts[1], "direction": parts[0].lower(),
-                "size": size}  # fmt: skip
+        return {
+            "kind": "coactive",
+            "parameter": parts[1],
+            "direction": parts[0].lower(),
+            "size": size,
+        }
     if "=" in c:
         name, _, value = c.partition("=")
         try:
@@ -149,9 +153,11 @@ def new(
 
 @session_app.command("next")
 def next_(
-    store: Path = STORE, session: int = SESSION, controller_dir: Path = CONTROLLER,
+    store: Path = STORE,
+    session: int = SESSION,
+    controller_dir: Path = CONTROLLER,
     as_json: bool = JSON,
-) -> None:  # fmt: skip
+) -> None:
     """Show the open trial (proposed when due; written for the controller)."""
     with _service(store, controller_dir) as svc:
         _emit(svc.open_trial(session), as_json, _render_trial)
@@ -163,7 +169,7 @@ def answer(
         ...,
         help="A, B, tie, skip, invalid, continue, more:PARAM[:lot], "
         "less:PARAM[:lot], PARAM=VALUE or JSON.",
-    ),  # fmt: skip
+    ),
     store: Path = STORE,
     session: int = SESSION,
     trial: int = typer.Option(None, "--trial", help="Trial answered (default: the open one)."),
@@ -178,18 +184,24 @@ def answer(
         out = svc.answer(session, t, ans, token or uuid.uuid4().hex)
         if controller_dir is not None:
             svc.open_trial(session)
-    _emit(out, as_json, lambda o: console.print(
-        f"recorded {o['kind']} for trial {o['trial']} (event {o['event']}); "
-        f"open trial {o['open_trial']}"))  # fmt: skip
+    _emit(
+        out,
+        as_json,
+        lambda o: console.print(
+            f"recorded {o['kind']} for trial {o['trial']} (event {o['event']}); "
+            f"open trial {o['open_trial']}"
+        ),
+    )
 
 
 @session_app.command()
 def skip(
-    store: Path = STORE, session: int = SESSION,
+    store: Path = STORE,
+    session: int = SESSION,
     trial: int = typer.Option(None, "--trial", help="Trial skipped (default: the open one)."),
     invalid: bool = typer.Option(False, "--invalid", help="Mark invalid instead of skipped."),
     as_json: bool = JSON,
-) -> None:  # fmt: skip
+) -> None:
     """Skip the open trial (recorded, not modelled)."""
     with _service(store) as svc:
         t = svc.open_trial(session)["trial"] if trial is None else trial
@@ -202,15 +214,22 @@ def undo(store: Path = STORE, session: int = SESSION, as_json: bool = JSON) -> N
     """Undo the last answer (its trial is open again)."""
     with _service(store) as svc:
         out = svc.undo(session)
-    _emit(out, as_json, lambda o: console.print(
-        f"undid event {o['undone']} (trial {o['trial']}); open trial {o['open_trial']}"))  # fmt: skip
+    _emit(
+        out,
+        as_json,
+        lambda o: console.print(
+            f"undid event {o['undone']} (trial {o['trial']}); open trial {o['open_trial']}"
+        ),
+    )
 
 
 @session_app.command()
 def restore(
     event: int = typer.Argument(..., help="Event id of an undone answer (see history)."),
-    store: Path = STORE, session: int = SESSION, as_json: bool = JSON,
-) -> None:  # fmt: skip
+    store: Path = STORE,
+    session: int = SESSION,
+    as_json: bool = JSON,
+) -> None:
     """Restore an undone answer."""
     with _service(store) as svc:
         out = svc.restore(session, event)
@@ -243,8 +262,9 @@ def history(store: Path = STORE, session: int = SESSION, as_json: bool = JSON) -
             table.add_column(col)
         for r in rows:
             when = dt.datetime.fromtimestamp(r["time"]).strftime("%H:%M:%S")
-            table.add_row(str(r["event"]), str(r["trial"]), when, r["text"],
-                          "undone" if r["undone"] else "")  # fmt: skip
+            table.add_row(
+                str(r["event"]), str(r["trial"]), when, r["text"], "undone" if r["undone"] else ""
+            )
         console.print(table)
 
     with _service(store) as svc:
@@ -287,8 +307,18 @@ def autopilot(
 
     def ack(a: dict[str, Any]) -> None:
         if as_json:
-            print(json.dumps({"ack": a["event"], "trial": a["trial"], "token": a["token"],
-                              "kind": a["kind"], "recorded": a["recorded"]}), flush=True)  # fmt: skip
+            print(
+                json.dumps(
+                    {
+                        "ack": a["event"],
+                        "trial": a["trial"],
+                        "token": a["token"],
+                        "kind": a["kind"],
+                        "recorded": a["recorded"],
+                    }
+                ),
+                flush=True,
+            )
 
     with _service(store, controller_dir) as svc:
         final = run_autopilot(svc, session, subject, trials, on_ack=ack)
@@ -297,8 +327,10 @@ def autopilot(
 
 @session_app.command()
 def run(
-    store: Path = STORE, session: int = SESSION, controller_dir: Path = CONTROLLER,
-) -> None:  # fmt: skip
+    store: Path = STORE,
+    session: int = SESSION,
+    controller_dir: Path = CONTROLLER,
+) -> None:
     """Interactive loop: a / b / n (no preference) / s (skip) / i (invalid) / u (undo) /
     c (coactive) / h (history) / q (quit). Resumable: the store holds everything."""
     from prefopt.session.interactive import interactive_loop
@@ -321,9 +353,13 @@ def serve(
 
     try:
         serve_page(
-            store, host=host, port=port, session_id=session, controller_dir=controller_dir,
+            store,
+            host=host,
+            port=port,
+            session_id=session,
+            controller_dir=controller_dir,
             echo=typer.echo,
-        )  # fmt: skip
+        )
     except (PrefoptError, OSError) as err:
         err_console.print(f"[red]error:[/red] {err}", markup=True, highlight=False)
         raise typer.Exit(2) from err

@@ -18,9 +18,14 @@ from prefopt.exceptions import PrefoptError
 
 __all__ = ["interactive_loop"]
 
-_KEYS = {"a": {"kind": "preference", "winner": 0}, "b": {"kind": "preference", "winner": 1},
-         "n": {"kind": "tie"}, "s": {"kind": "skip"}, "i": {"kind": "invalid"},
-         "": {"kind": "continue"}}  # fmt: skip
+_KEYS = {
+    "a": {"kind": "preference", "winner": 0},
+    "b": {"kind": "preference", "winner": 1},
+    "n": {"kind": "tie"},
+    "s": {"kind": "skip"},
+    "i": {"kind": "invalid"},
+    "": {"kind": "continue"},
+}
 
 
 def interactive_loop(service: Any, session_id: int, console: Console) -> None:
@@ -51,9 +56,12 @@ def interactive_loop(service: Any, session_id: int, console: Console) -> None:
                 name = console.input("parameter: ").strip()
                 sign = console.input("more (+) or less (-): ").strip()
                 size = console.input("a little (1) or a lot (2): ").strip()
-                answer: dict[str, Any] = {"kind": "coactive", "parameter": name,
-                                          "direction": "more" if sign == "+" else "less",
-                                          "size": "lot" if size == "2" else "little"}  # fmt: skip
+                answer: dict[str, Any] = {
+                    "kind": "coactive",
+                    "parameter": name,
+                    "direction": "more" if sign == "+" else "less",
+                    "size": "lot" if size == "2" else "little",
+                }
             elif key in _KEYS:
                 answer = dict(_KEYS[key])
             else:
