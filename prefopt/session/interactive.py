@@ -18,7 +18,7 @@ from prefopt.exceptions import PrefoptError
 
 __all__ = ["interactive_loop"]
 
-_KEYS = {
+_KEYS: dict[str, dict[str, object]] = {
     "a": {"kind": "preference", "winner": 0},
     "b": {"kind": "preference", "winner": 1},
     "n": {"kind": "tie"},
