@@ -129,6 +129,7 @@ class _Link:
     kinds: list[int]
     buffer: list[tuple[float, ...]]
     model: PreferenceGP
+    recommendation: tuple[Tensor, float, float] | None = None
 
 
 class Engine:
@@ -281,7 +282,7 @@ class Engine:
         seed = trial_seed(cfg.seed, trial)
         g = torch.Generator().manual_seed(seed)
         b = cfg.buffer_size
-        buf_rows = link.buffer[-b:] if b > 0 else []
+        buf_rows = [list(x) for x in link.buffer[-b:]] if b > 0 else []
         buf = torch.tensor(buf_rows, dtype=_F64).view(-1, cfg.dim) if buf_rows else None
         if self.grid is not None:
             strategy = CoSpar(link.model, cfg.num_samples, b, prior=self.prior)
@@ -317,7 +318,13 @@ class Engine:
 
     def recommendation(self, responses: list[Response]) -> tuple[Tensor, float, float]:
         """Posterior-mean argmax: `d` normalized action, its mean and standard deviation."""
-        model = self.model(responses)
+        link = self.link(responses)
+        if link.recommendation is None:
+            link.recommendation = self._recommend(link, responses)
+        return link.recommendation
+
+    def _recommend(self, link: _Link, responses: list[Response]) -> tuple[Tensor, float, float]:
+        model = link.model
         X = self.candidates(responses)
         with torch.no_grad():
             if self.grid is not None:

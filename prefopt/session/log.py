@@ -89,11 +89,15 @@ class LogState:
     open: Proposal | None = None
     proposals: dict[int, Proposal] = field(default_factory=dict)
     last_event: int = 0
+    _active: list[Response] | None = field(default=None, repr=False)
 
     @property
     def active(self) -> list[Response]:
         """Responses not undone, ordered by trial (then by event)."""
-        return sorted((r for r in self.responses if not r.undone), key=lambda r: (r.trial, r.event))
+        if self._active is None:
+            live = (r for r in self.responses if not r.undone)
+            self._active = sorted(live, key=lambda r: (r.trial, r.event))
+        return self._active
 
     @property
     def next_trial(self) -> int:
@@ -129,6 +133,7 @@ def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
     state = state or LogState()
     for e in events:
         state.last_event = e.id
+        state._active = None
         if e.type == "proposal":
             prop = Proposal.from_event(e)
             state.proposals[prop.trial] = prop

@@ -114,7 +114,8 @@ class SessionService:
 
             try:
                 event, _ = self.store.append(
-                    s.id, "proposal", trial, payload, check=check, after=s.state.last_event
+                    s.id, "proposal", trial, payload, check=check, after=s.state.last_event,
+                    durable=False,  # a proposal is recomputed from the log if lost
                 )
             except _Retry:
                 continue

@@ -254,6 +254,7 @@ class EventStore:
         token: str | None = None,
         check: Callable[[list[Event]], bool] | None = None,
         after: int = 0,
+        durable: bool = True,
     ) -> tuple[Event | None, bool]:
         """Append one event atomically after ``check`` accepts the current log.
 
@@ -262,6 +263,12 @@ class EventStore:
         session's events with ``id > after`` (those the caller has not seen)
         and raises to refuse, or returns True when nothing needs writing; then
         the event is inserted and committed durably.
+
+        Args:
+            durable: Commit with ``synchronous=FULL`` (on disk when this
+                returns); False uses ``NORMAL`` (WAL: durable at the next
+                checkpoint or full commit), for events that can be recomputed
+                from the log, such as proposals.
 
         Returns:
             ``(event, written)``: the earlier event of the same token and False,
@@ -272,8 +279,8 @@ class EventStore:
             SessionConflictError: If ``token`` was used for a different event.
             Whatever ``check`` raises.
         """
-        self.session(session_id)
         with self._lock:
+            self.conn.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
             self.conn.execute("BEGIN IMMEDIATE")
             try:
                 if token is not None:

@@ -1,0 +1,103 @@
+"""Live-session speed: answer -> next proposal at trial 150, and replaying a session.
+
+Run by hand (not a test):
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_session.py [--trials 150] [--repeats 15]
+
+For each shipped config (``cospar-2d``: CoSpar on 900 grid points; ``exo-gait``:
+LineCoSpar over the six gait parameters) a session is driven to ``trials``
+answered trials with scripted answers (a fixed synthetic utility, a coactive
+suggestion every fifth trial); then ``repeats`` times one answer is recorded
+and the next proposal made (``answer`` + ``open_trial``, the path of the page
+and the API, durable commit included), each followed by an undo so the
+session stays at trial ``trials``. The median is printed against its target.
+Then the whole log is replayed in a fresh service (a cold engine rebuilding
+every proposal) and checked bit for bit against the stored proposals.
+Targets: 20 ms (CoSpar), 50 ms (LineCoSpar), 2 s (replay).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+torch.set_num_threads(1)
+
+from prefopt.session.replay import replay_session  # noqa: E402
+from prefopt.session.service import SessionService  # noqa: E402
+
+TARGETS = {"cospar-2d": 0.020, "exo-gait": 0.050}
+
+
+def scripted_answer(trial: dict, k: int) -> dict:
+    """A fixed synthetic utility (closeness to 0.3 in every normalized parameter)."""
+    if "coactive" in trial["answers"] and k % 5 == 4:
+        name = trial["parameters"][k % len(trial["parameters"])]["name"]
+        x = trial["points"][0][k % len(trial["parameters"])]
+        return {"kind": "coactive", "parameter": name,
+                "direction": "less" if x > 0.3 else "more", "size": "little"}  # fmt: skip
+    if not trial["pairs"]:
+        return {"kind": "continue"}
+    i, j = trial["pairs"][0]
+    u = [-sum((v - 0.3) ** 2 for v in trial["points"][t]) for t in (i, j)]
+    return {"kind": "preference", "winner": 0 if u[0] >= u[1] else 1}
+
+
+def drive(svc: SessionService, sid: int, trials: int) -> None:
+    k = 0
+    while svc.status(sid)["trials_answered"] < trials:
+        t = svc.open_trial(sid)
+        try:
+            svc.answer(sid, t["trial"], scripted_answer(t, k), f"bench-{k}")
+        except Exception:  # a coactive move past a bound: answer the pair instead
+            svc.answer(sid, t["trial"], scripted_answer(t, 0), f"bench-{k}")
+        k += 1
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--trials", type=int, default=150)
+    parser.add_argument("--repeats", type=int, default=15)
+    args = parser.parse_args()
+    folder = Path(tempfile.mkdtemp(prefix="bench-session-"))
+    for name, target in TARGETS.items():
+        store = folder / f"{name}.db"
+        svc = SessionService(store)
+        sid = svc.new_session(name, "bench")["session"]
+        t0 = time.perf_counter()
+        drive(svc, sid, args.trials)
+        built = time.perf_counter() - t0
+        times = []
+        for r in range(args.repeats):
+            t = svc.open_trial(sid)
+            answer = scripted_answer(t, 0)
+            start = time.perf_counter()
+            svc.answer(sid, t["trial"], answer, f"timed-{r}")
+            svc.open_trial(sid)
+            times.append(time.perf_counter() - start)
+            svc.undo(sid)
+        med = statistics.median(times)
+        print(f"{name}: answer -> next proposal at trial {args.trials}: median "
+              f"{med * 1e3:.1f} ms over {args.repeats} (target {target * 1e3:.0f} ms, "
+              f"ratio {med / target:.2f}); building the session took {built:.1f} s")  # fmt: skip
+        svc.close()
+        fresh = SessionService(store)
+        start = time.perf_counter()
+        result = replay_session(fresh, sid)
+        took = time.perf_counter() - start
+        print(f"{name}: replay of {result['proposals']} proposals: {took:.2f} s (target 2 s, "
+              f"ratio {took / 2.0:.2f}); identical: {result['identical']}")  # fmt: skip
+        fresh.close()
+
+
+if __name__ == "__main__":
+    main()
