@@ -9,6 +9,7 @@ reload always shows exactly what the store holds.
 from __future__ import annotations
 
 import datetime as dt
+import math
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -30,13 +31,15 @@ def _number(value: Any) -> str:
     return f"{value:.4g}"
 
 
-def _clock(value: Any) -> str:
-    """A history time (ISO text or seconds since the epoch) as ``HH:MM:SS`` in UTC."""
+def _clock(value: Any, fmt: str = "%H:%M:%S") -> str:
+    """A time (ISO text or seconds since the epoch) in UTC, as ``HH:MM:SS`` by default."""
+    if isinstance(value, bool):
+        return str(value)
     if isinstance(value, int | float):
-        return dt.datetime.fromtimestamp(value, tz=dt.UTC).strftime("%H:%M:%S")
+        return dt.datetime.fromtimestamp(value, tz=dt.UTC).strftime(fmt)
     if isinstance(value, str):
         try:
-            return dt.datetime.fromisoformat(value).strftime("%H:%M:%S")
+            return dt.datetime.fromisoformat(value).strftime(fmt)
         except ValueError:
             return value
     return ""
@@ -96,6 +99,27 @@ def _gaits(trial: dict[str, Any]) -> list[dict[str, Any]]:
     ]
 
 
+def _coactive_limits(trial: dict[str, Any]) -> dict[str, dict[str, bool]]:
+    """Per parameter, whether the new action can move ``more`` / ``less`` on its grid.
+
+    A suggestion past a bound is refused by the service; the page disables its
+    button instead of offering it.
+    """
+    actions = trial.get("actions") or [{}]
+    out = {}
+    for p in trial.get("parameters", []):
+        value = actions[0].get(p["name"])
+        lower, upper, step = float(p["lower"]), float(p["upper"]), float(p["step"])
+        top = lower + math.floor((upper - lower) / step + 1e-6) * step
+        tol = 1e-9 * max(1.0, abs(upper - lower))
+        ok = isinstance(value, int | float)
+        out[p["name"]] = {
+            "more": ok and float(value) < top - tol,
+            "less": ok and float(value) > lower + tol,
+        }
+    return out
+
+
 def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
     """Everything the session page shows, read from the service in one locked sequence.
 
@@ -131,6 +155,7 @@ def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
         "answers": set(trial.get("answers", [])),
         "gaits": _gaits(trial),
         "parameters": trial.get("parameters", []),
+        "coactive": _coactive_limits(trial),
         "history": list(reversed(history)),
         "labels": labels,
         "version": history_version(history),

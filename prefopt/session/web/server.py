@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import ipaddress
+import os
 import secrets
 import socket
 import threading
@@ -72,6 +73,10 @@ def serve(
     from prefopt.session.service import SessionService
     from prefopt.session.web.app import create_app
 
+    if "OMP_NUM_THREADS" not in os.environ:
+        import torch
+
+        torch.set_num_threads(1)  # small models: more threads only oversubscribe the cores
     if token is None and not is_loopback(host):
         token = secrets.token_urlsafe(24)
     service = SessionService(store, controller_dir=controller_dir)
@@ -82,7 +87,8 @@ def serve(
         with lease if lease is not None else contextlib.nullcontext():
             app = create_app(store, token=token, session_id=session_id, service=service)
             sock = _bind(host, port)
-            shown = f"[{host}]" if ":" in host else host
+            shown = socket.gethostname() if host in ("0.0.0.0", "::") else host
+            shown = f"[{shown}]" if ":" in shown else shown
             where = f"http://{shown}:{sock.getsockname()[1]}/"
             if token is not None:
                 echo(f"serving {store} at {where}?token={token}")

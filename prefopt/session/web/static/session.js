@@ -66,8 +66,12 @@
     var p = panel();
     p.setAttribute("aria-busy", on ? "true" : "false");
     p.querySelectorAll("button").forEach(function (b) {
+      // A freshly rendered panel has no saved state: its buttons are as the server made them.
       if (on) { b.dataset.wasDisabled = b.disabled ? "1" : ""; b.disabled = true; }
-      else { b.disabled = b.dataset.wasDisabled === "1"; }
+      else if ("wasDisabled" in b.dataset) {
+        b.disabled = b.dataset.wasDisabled === "1";
+        delete b.dataset.wasDisabled;
+      }
     });
   }
 
