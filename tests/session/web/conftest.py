@@ -28,18 +28,26 @@ def find_chromium() -> str | None:
     return None
 
 
-@pytest.fixture(scope="session")
-def browser_type_launch_args(browser_type_launch_args: dict[str, Any]) -> dict[str, Any]:
-    """Launch the system Chromium (Playwright cannot download its own browsers here).
+def chromium_or_skip() -> str:
+    """The system Chromium's path; skips the test without one, but fails when ``CI`` is set.
 
-    Skips when no Chromium is installed, but fails when ``CI`` is set, so a CI
-    run never passes without the browser tests.
+    Raises:
+        pytest.skip.Exception: No Chromium and no ``CI``.
+        pytest.fail.Exception: No Chromium under ``CI`` (a CI run never passes without
+            the browser tests).
     """
     executable = find_chromium()
     if executable is None:
         if os.environ.get("CI"):
             pytest.fail(f"no Chromium found for the browser tests: {CHROMIUM_HINT}")
         pytest.skip(f"no Chromium found: {CHROMIUM_HINT}")
+    return executable
+
+
+@pytest.fixture(scope="session")
+def browser_type_launch_args(browser_type_launch_args: dict[str, Any]) -> dict[str, Any]:
+    """Launch the system Chromium (Playwright cannot download its own browsers here)."""
+    executable = chromium_or_skip()
     return {**browser_type_launch_args, "executable_path": executable, "headless": True}
 
 

@@ -17,6 +17,8 @@ from prefopt.session.service import SessionService
 from prefopt.session.web import create_app
 from prefopt.session.web.server import serve_in_thread
 
+from .conftest import chromium_or_skip
+
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 SID = 1
@@ -182,3 +184,15 @@ def test_a_second_page_answering_a_closed_trial_is_told_and_records_nothing(
     expect(other.locator("#message")).to_contain_text("is closed")
     assert store.history(SID) == before
     check_page_against_store(other, store)  # the refused page shows the store's state again
+
+
+@pytest.mark.parametrize("ci", [None, "true"])
+def test_missing_chromium_skips_locally_and_fails_under_ci(ci, monkeypatch):
+    monkeypatch.setenv("PREFOPT_CHROMIUM", "/nonexistent/chromium")
+    if ci is None:
+        monkeypatch.delenv("CI", raising=False)
+    else:
+        monkeypatch.setenv("CI", ci)
+    expected = pytest.skip.Exception if ci is None else pytest.fail.Exception
+    with pytest.raises(expected, match="install it: apt-get install -y chromium"):
+        chromium_or_skip()
