@@ -43,8 +43,12 @@ def scripted_answer(trial: dict, k: int) -> dict:
     if "coactive" in trial["answers"] and k % 5 == 4:
         name = trial["parameters"][k % len(trial["parameters"])]["name"]
         x = trial["points"][0][k % len(trial["parameters"])]
-        return {"kind": "coactive", "parameter": name,
-                "direction": "less" if x > 0.3 else "more", "size": "little"}  # fmt: skip
+        return {
+            "kind": "coactive",
+            "parameter": name,
+            "direction": "less" if x > 0.3 else "more",
+            "size": "little",
+        }
     if not trial["pairs"]:
         return {"kind": "continue"}
     i, j = trial["pairs"][0]
@@ -86,16 +90,20 @@ def main() -> None:
             times.append(time.perf_counter() - start)
             svc.undo(sid)
         med = statistics.median(times)
-        print(f"{name}: answer -> next proposal at trial {args.trials}: median "
-              f"{med * 1e3:.1f} ms over {args.repeats} (target {target * 1e3:.0f} ms, "
-              f"ratio {med / target:.2f}); building the session took {built:.1f} s")  # fmt: skip
+        print(
+            f"{name}: answer -> next proposal at trial {args.trials}: median "
+            f"{med * 1e3:.1f} ms over {args.repeats} (target {target * 1e3:.0f} ms, "
+            f"ratio {med / target:.2f}); building the session took {built:.1f} s"
+        )
         svc.close()
         fresh = SessionService(store)
         start = time.perf_counter()
         result = replay_session(fresh, sid)
         took = time.perf_counter() - start
-        print(f"{name}: replay of {result['proposals']} proposals: {took:.2f} s (target 2 s, "
-              f"ratio {took / 2.0:.2f}); identical: {result['identical']}")  # fmt: skip
+        print(
+            f"{name}: replay of {result['proposals']} proposals: {took:.2f} s (target 2 s, "
+            f"ratio {took / 2.0:.2f}); identical: {result['identical']}"
+        )
         fresh.close()
 
 

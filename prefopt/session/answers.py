@@ -70,8 +70,11 @@ def normalize_answer(answer: object) -> dict[str, Any]:
         if isinstance(item, bool) or not isinstance(item, int) or item < 0:
             raise InputDataError(f"coactive 'item' must be an int >= 0, got {item!r}")
         value = answer.get("value")
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
-                                  or not math.isfinite(value)):  # fmt: skip
+        if value is not None and (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
             raise InputDataError(f"coactive 'value' must be a finite number, got {value!r}")
     for key in ("reason",):
         if key in answer and (not isinstance(answer[key], str) or len(answer[key]) > 500):

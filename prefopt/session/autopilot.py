@@ -84,8 +84,12 @@ class AutopilotSubject:
         moves, targets = [], []
         for p in config.parameters:
             for direction in ("more", "less"):
-                answer = {"kind": "coactive", "parameter": p.name, "direction": direction,
-                          "size": "little"}  # fmt: skip
+                answer = {
+                    "kind": "coactive",
+                    "parameter": p.name,
+                    "direction": direction,
+                    "size": "little",
+                }
                 try:
                     targets.append(coactive_target(config, point, answer))
                 except InputDataError:  # at a bound

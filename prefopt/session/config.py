@@ -277,9 +277,16 @@ class SessionConfig:
         except tomllib.TOMLDecodeError as err:
             raise InputDataError(f"{source}: invalid TOML: {err}") from err
         known = {
-            "name", "description", "seed", "strategy", "model", "noise", "answers",
-            "coactive", "parameters",
-        }  # fmt: skip
+            "name",
+            "description",
+            "seed",
+            "strategy",
+            "model",
+            "noise",
+            "answers",
+            "coactive",
+            "parameters",
+        }
         unknown = sorted(set(raw) - known)
         if unknown:
             raise InputDataError(

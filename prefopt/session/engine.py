@@ -145,8 +145,15 @@ class Engine:
         self.likelihood = Lik(gp["noise"], gp["coactive_noise"], **kw)
         from prefopt.models.presets import GPPreset
 
-        self.preset = GPPreset("session", gp["outputscale"], gp["lengthscale"], gp["nugget"],
-                               gp["noise"], gp["link"], gp["coactive_noise"])  # fmt: skip
+        self.preset = GPPreset(
+            "session",
+            gp["outputscale"],
+            gp["lengthscale"],
+            gp["nugget"],
+            gp["noise"],
+            gp["link"],
+            gp["coactive_noise"],
+        )
         self.kernel = self.preset.covar_module(d)
         self.nugget = float(gp["nugget"])
         self.steps = torch.tensor(
@@ -192,9 +199,16 @@ class Engine:
             options["candidate_prior"] = self.prior
             options["candidate_index"] = torch.arange(X.shape[0])
         return PreferenceGP(
-            X, C, weights=W, kinds=Kd, likelihood=self.likelihood, covar_module=self.kernel,
-            nugget=self.nugget, newton_tol=1e-6, **options,
-        ).eval()  # fmt: skip
+            X,
+            C,
+            weights=W,
+            kinds=Kd,
+            likelihood=self.likelihood,
+            covar_module=self.kernel,
+            nugget=self.nugget,
+            newton_tol=1e-6,
+            **options,
+        ).eval()
 
     def _root(self) -> _Link:
         if self._empty is None:
@@ -219,8 +233,15 @@ class Engine:
     def _step(self, prev: _Link, r: Response) -> _Link:
         p = r.proposal
         items = [tuple(float(v) for v in it) for it in p.items]
-        link = _Link(r.event, list(prev.points), list(prev.comps), list(prev.weights),
-                     list(prev.kinds), list(prev.buffer), prev.model)  # fmt: skip
+        link = _Link(
+            r.event,
+            list(prev.points),
+            list(prev.comps),
+            list(prev.weights),
+            list(prev.kinds),
+            list(prev.buffer),
+            prev.model,
+        )
         new = items[: p.num_new]
         for x in new:
             self._index(link, x)
@@ -289,10 +310,15 @@ class Engine:
             query: Any = strategy(self.grid, buffer=buf, generator=g)
         else:
             strategy2 = LineCoSpar(
-                link.model, self.bounds, self.steps, cfg.num_samples, b,
-                coordinate_aligned=cfg.coordinate_aligned, snap=cfg.snap,
+                link.model,
+                self.bounds,
+                self.steps,
+                cfg.num_samples,
+                b,
+                coordinate_aligned=cfg.coordinate_aligned,
+                snap=cfg.snap,
                 max_redraws=cfg.max_redraws,
-            )  # fmt: skip
+            )
             X = self._registry(link.points)
             mask = torch.ones(X.shape[0], dtype=torch.bool)
             mask[0] = False

@@ -114,7 +114,12 @@ class SessionService:
 
             try:
                 event, _ = self.store.append(
-                    s.id, "proposal", trial, payload, check=check, after=s.state.last_event,
+                    s.id,
+                    "proposal",
+                    trial,
+                    payload,
+                    check=check,
+                    after=s.state.last_event,
                     durable=False,  # a proposal is recomputed from the log if lost
                 )
             except _Retry:
@@ -199,14 +204,16 @@ class SessionService:
             out = []
             for row in self.store.sessions():
                 s = self._get(row["id"])
-                out.append({
-                    "session": s.id,
-                    "subject": s.subject,
-                    "config": s.config.name,
-                    "created": row["created"],
-                    "trials_answered": s.state.trials_answered,
-                    "open_trial": s.state.next_trial,
-                })  # fmt: skip
+                out.append(
+                    {
+                        "session": s.id,
+                        "subject": s.subject,
+                        "config": s.config.name,
+                        "created": row["created"],
+                        "trials_answered": s.state.trials_answered,
+                        "open_trial": s.state.next_trial,
+                    }
+                )
             return out
 
     def open_trial(self, session_id: int) -> dict[str, Any]:
@@ -271,9 +278,14 @@ class SessionService:
                 return False
 
             event, written = self.store.append(
-                s.id, event_type(ans["kind"]), trial, ans, token=token, check=check,
+                s.id,
+                event_type(ans["kind"]),
+                trial,
+                ans,
+                token=token,
+                check=check,
                 after=s.state.last_event,
-            )  # fmt: skip
+            )
             assert event is not None
             self._get(session_id)
             nxt = self._ensure_open(s)
@@ -312,9 +324,14 @@ class SessionService:
                 return False
 
             event, written = self.store.append(
-                s.id, "undo", last.trial, {"target": last.event}, token=token, check=check,
+                s.id,
+                "undo",
+                last.trial,
+                {"target": last.event},
+                token=token,
+                check=check,
                 after=s.state.last_event,
-            )  # fmt: skip
+            )
             assert event is not None
             self._get(session_id)
             return {
@@ -355,14 +372,24 @@ class SessionService:
             r0 = s.state.response(event_id)
             trial = r0.trial if r0 is not None else None
             event, written = self.store.append(
-                s.id, "restore", trial, {"target": event_id}, token=token, check=check,
+                s.id,
+                "restore",
+                trial,
+                {"target": event_id},
+                token=token,
+                check=check,
                 after=s.state.last_event,
-            )  # fmt: skip
+            )
             self._get(session_id)
             assert event is not None
             nxt = self._ensure_open(s)
-            return {"session": s.id, "event": event.id, "restored": event_id,
-                    "recorded": written, "open_trial": nxt.trial}  # fmt: skip
+            return {
+                "session": s.id,
+                "event": event.id,
+                "restored": event_id,
+                "recorded": written,
+                "open_trial": nxt.trial,
+            }
 
     def status(self, session_id: int) -> dict[str, Any]:
         """``{"session", "subject", "config", "trials_answered", "open_trial", "responses",
@@ -429,12 +456,18 @@ class SessionService:
             out = []
             for sl, p in zip(s.engine.slices(s.state.active, at, points), s.config.parameters):
                 span = p.upper - p.lower
-                out.append({
-                    "name": p.name, "unit": p.unit, "lower": p.lower, "upper": p.upper,
-                    "x": [_round(p.lower + float(v) * span) for v in sl["x"]],
-                    "mean": sl["mean"].tolist(), "std": sl["std"].tolist(),
-                    "at": rec["action"][p.name],
-                })  # fmt: skip
+                out.append(
+                    {
+                        "name": p.name,
+                        "unit": p.unit,
+                        "lower": p.lower,
+                        "upper": p.upper,
+                        "x": [_round(p.lower + float(v) * span) for v in sl["x"]],
+                        "mean": sl["mean"].tolist(),
+                        "std": sl["std"].tolist(),
+                        "at": rec["action"][p.name],
+                    }
+                )
             return {"session": s.id, "recommendation": rec, "slices": out}
 
     def export_frame(self, session_id: int | None = None) -> Any:

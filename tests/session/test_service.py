@@ -103,8 +103,11 @@ def _mixed_session(svc: SessionService, config: str, subject: str | None, n: int
         elif k % 7 == 6:
             p = t["parameters"][k % len(t["parameters"])]
             x = t["actions"][0][p["name"]]
-            ans = {"kind": "coactive", "parameter": p["name"],
-                   "direction": "less" if x > (p["lower"] + p["upper"]) / 2 else "more"}  # fmt: skip
+            ans = {
+                "kind": "coactive",
+                "parameter": p["name"],
+                "direction": "less" if x > (p["lower"] + p["upper"]) / 2 else "more",
+            }
         else:
             ans = {"kind": "preference", "winner": k % 2}
         svc.answer(sid, t["trial"], ans, f"m{k}")
@@ -140,8 +143,9 @@ def test_ties_are_recorded_with_weight_zero_and_coactive_with_its_kind(svc: Sess
     _answer_open(svc, sid, {"kind": "preference", "winner": 0}, "c")
     t = svc.open_trial(sid)
     direction = "more" if t["actions"][0]["x1"] < 0.5 else "less"
-    svc.answer(sid, t["trial"], {"kind": "coactive", "parameter": "x1", "direction": direction},
-               "d")  # fmt: skip
+    svc.answer(
+        sid, t["trial"], {"kind": "coactive", "parameter": "x1", "direction": direction}, "d"
+    )
     model = svc.model_at(sid)
     assert model.weights.tolist() == [0.0, 1.0, 1.0]
     assert model.kinds.tolist() == [0, 0, 1]
@@ -261,8 +265,9 @@ def test_two_clients_answering_the_open_trial_record_one_answer(tmp_path: Path):
     def client(svc: SessionService, winner: int) -> None:
         barrier.wait()
         try:
-            results.append(svc.answer(sid, trial, {"kind": "preference", "winner": winner},
-                                      f"client-{winner}"))  # fmt: skip
+            results.append(
+                svc.answer(sid, trial, {"kind": "preference", "winner": winner}, f"client-{winner}")
+            )
         except SessionConflictError as err:
             results.append(err)
 
@@ -289,9 +294,12 @@ def test_two_clients_answering_the_open_trial_record_one_answer(tmp_path: Path):
 def test_second_serve_lease_of_a_session_is_refused(tmp_path: Path):
     a, b = SessionService(tmp_path / "s.db"), SessionService(tmp_path / "s.db")
     sid = a.new_session("cospar-2d", "S01")["session"]
-    with a.serving(sid), pytest.raises(SessionConflictError, match="already served"):
-        with b.serving(sid):
-            pass
+    with (
+        a.serving(sid),
+        pytest.raises(SessionConflictError, match="already served"),
+        b.serving(sid),
+    ):
+        pass
     with b.serving(sid):
         pass
     a.close()

@@ -25,9 +25,13 @@ def test_round_trip_of_sessions_and_events(tmp_path: Path):
     store.close()
     again = EventStore(tmp_path / "s.db")
     assert again.sessions() == [
-        {"id": sid, "subject": "S01", "config": {"name": "cfg", "seed": 1},
-         "created": again.sessions()[0]["created"]}
-    ]  # fmt: skip
+        {
+            "id": sid,
+            "subject": "S01",
+            "config": {"name": "cfg", "seed": 1},
+            "created": again.sessions()[0]["created"],
+        }
+    ]
     events = again.events(sid)
     assert [e.type for e in events] == ["created", "proposal", "answer"]
     assert events[1].payload == {"items": [[0.5, 0.25]], "seed": 7}
@@ -96,7 +100,8 @@ def test_version_1_store_migrates_and_keeps_its_events(tmp_path: Path):
     conn.executescript(SCHEMA_V1)
     conn.execute("INSERT INTO sessions (subject, config, created) VALUES ('S01', '{}', 1.0)")
     conn.execute(
-        "INSERT INTO events (session, trial, type, payload, time) VALUES (1, NULL, 'created', ?, 1.0)",
+        "INSERT INTO events (session, trial, type, payload, time) "
+        "VALUES (1, NULL, 'created', ?, 1.0)",
         (json.dumps({"subject": "S01"}),),
     )
     conn.commit()
