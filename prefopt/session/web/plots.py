@@ -108,7 +108,7 @@ def slice_svg(
             f'<line class="best" x1="{px(a):.1f}" y1="{_PAD_TOP}" '
             f'x2="{px(a):.1f}" y2="{_HEIGHT - _PAD_BOTTOM}"/>'
         )
-        if 0.2 * plot_w < px(a) - _PAD_LEFT < 0.75 * plot_w:  # clear of the end labels
+        if 0.2 * plot_w < px(a) - _PAD_LEFT < 0.7 * plot_w:  # clear of the end labels
             parts.append(
                 f'<text x="{px(a):.1f}" y="{_HEIGHT - 6}" class="tick best-label" '
                 f'text-anchor="middle">{escape(_fmt(float(at)))}</text>'
