@@ -10,7 +10,7 @@ from starlette.applications import Starlette
 from starlette.responses import PlainTextResponse
 from starlette.routing import Route
 
-from prefopt.session.web.server import is_loopback, serve_in_thread
+from prefopt.session.web.server import _bind, is_loopback, serve_in_thread
 
 
 @pytest.mark.parametrize(
@@ -47,3 +47,17 @@ def test_serve_in_thread_answers_on_loopback_then_frees_its_port():
     with socket.socket() as probe:
         probe.settimeout(2)
         assert probe.connect_ex(("127.0.0.1", port)) != 0
+
+
+def test_listening_socket_is_tcp_so_asyncio_disables_nagle_on_connections():
+    # asyncio sets TCP_NODELAY on accepted sockets only when their protocol is
+    # IPPROTO_TCP; without it every response waits for the peer's delayed ACK.
+    sock = _bind("127.0.0.1", 0)
+    try:
+        assert sock.proto == socket.IPPROTO_TCP
+        client = socket.create_connection(sock.getsockname(), timeout=5)
+        accepted, _ = sock.accept()
+        with client, accepted:
+            assert accepted.proto == socket.IPPROTO_TCP
+    finally:
+        sock.close()
