@@ -13,8 +13,10 @@ along three paths measured in the same run:
 - ``service``: ``SessionService.answer`` + ``open_trial`` in process (the peer);
 - ``api``: ``POST /api/sessions/ID/answers`` + ``GET /api/sessions/ID/trial``;
 - ``page``: ``POST`` the answer + ``GET /sessions/ID/panel``, what the page's
-  script does after a click (the panel also renders the recommendation and the
-  posterior along every parameter).
+  script does after a click before the next trial shows (the panel also
+  renders the recommendation and the answer history);
+- ``page+plots``: the same, then ``GET /sessions/ID/plots``, the posterior along
+  every parameter, which the script fetches after showing the panel.
 
 Medians are printed with their ratio to the service path and to the target of
 the answer -> next proposal latency (20 ms CoSpar, 50 ms LineCoSpar).
@@ -77,20 +79,23 @@ def bench(name: str, trials: int, repeats: int, folder: Path) -> dict[str, float
     ) as http:
         shown = {"trial": http.get(f"{api}/trial").json()}
 
-        def http_step(r: int, path: str) -> None:
+        def http_step(r: int, *paths: str) -> None:
             t = shown["trial"]
             answer = scripted_answer(t, 0)
-            body = {"trial": t["trial"], "answer": answer, "token": f"http-{path[1:4]}-{r:06d}"}
+            body = {"trial": t["trial"], "answer": answer, "token": f"http-{len(paths)}-{r:06d}"}
             http.post(f"{api}/answers", json=body).raise_for_status()
-            http.get(path).raise_for_status()
+            for path in paths:
+                http.get(path).raise_for_status()
 
         def http_undo() -> None:
             http.post(f"{api}/undo", json={}).raise_for_status()
             shown["trial"] = http.get(f"{api}/trial").json()
 
+        page = f"/sessions/{sid}"
         medians["api"] = timed(repeats, lambda r: http_step(r, f"{api}/trial"), http_undo)
-        medians["page"] = timed(
-            repeats, lambda r: http_step(r, f"/sessions/{sid}/panel"), http_undo
+        medians["page"] = timed(repeats, lambda r: http_step(r, f"{page}/panel"), http_undo)
+        medians["page+plots"] = timed(
+            repeats, lambda r: http_step(r, f"{page}/panel", f"{page}/plots"), http_undo
         )
     svc.close()
     return medians

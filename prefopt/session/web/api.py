@@ -88,12 +88,12 @@ def session_id(raw: str) -> int:
     return int(raw)
 
 
-def gateway(request: Request) -> Gateway:
-    """The app's gateway (a FastAPI dependency)."""
+async def gateway(request: Request) -> Gateway:
+    """The app's gateway (a FastAPI dependency; async: no worker thread for a lookup)."""
     return request.app.state.gateway  # type: ignore[no-any-return]
 
 
-def json_body(request: Request) -> None:
+async def json_body(request: Request) -> None:
     """Refuse a body that is not declared as JSON (415 through the app's handler).
 
     Requiring ``application/json`` also keeps other web sites from posting to the

@@ -19,7 +19,7 @@ from fastapi.templating import Jinja2Templates
 from prefopt.session.web.api import Gateway, history_version, session_id
 from prefopt.session.web.plots import slice_svg
 
-__all__ = ["add_filters", "describe_answer", "page_context", "pages"]
+__all__ = ["add_filters", "describe_answer", "page_context", "pages", "posterior_plots"]
 
 pages = APIRouter(include_in_schema=False)
 
@@ -120,12 +120,14 @@ def _coactive_limits(trial: dict[str, Any]) -> dict[str, dict[str, bool]]:
     return out
 
 
-def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
+def page_context(gw: Gateway, sid: int, *, with_plots: bool = True) -> dict[str, Any]:
     """Everything the session page shows, read from the service in one locked sequence.
 
     Args:
         gw: The app's gateway.
         sid: The session id.
+        with_plots: Compute the posterior plots (False: the page's script fetches
+            them after showing the next trial, which then appears sooner).
 
     Returns:
         The template context: ``session, status, trial, gaits, parameters, history,
@@ -140,12 +142,8 @@ def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
         trial = svc.open_trial(sid)
         history = svc.history(sid)
         recommendation = trial.get("recommendation") or svc.recommendation(sid)
-        slices = svc.posterior_slices(sid).get("slices", [])
         sessions = svc.sessions()
-    plots = [
-        slice_svg(s["name"], s["x"], s["mean"], s["std"], at=s.get("at"), unit=s.get("unit", ""))
-        for s in slices
-    ]
+    plots = posterior_plots(gw, sid) if with_plots else None
     active = [e for e in history if not e.get("undone")]
     labels = tuple(trial.get("labels") or ("A", "B"))
     return {
@@ -164,6 +162,15 @@ def page_context(gw: Gateway, sid: int) -> dict[str, Any]:
         "plots": plots,
         "sessions": sessions,
     }
+
+
+def posterior_plots(gw: Gateway, sid: int) -> list[Any]:
+    """The SVG plots of the posterior along each parameter, through the recommendation."""
+    slices = gw.call(gw.service.posterior_slices, sid).get("slices", [])
+    return [
+        slice_svg(s["name"], s["x"], s["mean"], s["std"], at=s.get("at"), unit=s.get("unit", ""))
+        for s in slices
+    ]
 
 
 @pages.get("/")
@@ -199,7 +206,15 @@ def session_page(sid: str, request: Request) -> Response:
 
 @pages.get("/sessions/{sid}/panel")
 def session_panel(sid: str, request: Request) -> Response:
-    """The page's panel alone (the script swaps it in after each action)."""
-    context = page_context(request.app.state.gateway, session_id(sid))
+    """The page's panel alone, without its plots (the script swaps it in after each action)."""
+    context = page_context(request.app.state.gateway, session_id(sid), with_plots=False)
     templates: Jinja2Templates = request.app.state.templates
     return templates.TemplateResponse(request, "_panel.html", context)
+
+
+@pages.get("/sessions/{sid}/plots")
+def session_plots(sid: str, request: Request) -> Response:
+    """The posterior plots alone (the script fetches them after swapping in the panel)."""
+    plots = posterior_plots(request.app.state.gateway, session_id(sid))
+    templates: Jinja2Templates = request.app.state.templates
+    return templates.TemplateResponse(request, "_plots.html", {"plots": plots})

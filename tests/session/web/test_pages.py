@@ -57,6 +57,15 @@ def test_panel_after_an_answer_shows_the_pair_and_the_history(client, service):
     assert f'data-version="{client.get(f"/api/sessions/{SID}/history").json()["version"]}"' in html
 
 
+def test_panel_defers_its_plots_to_their_own_fragment(client, service):
+    names = [p["name"] for p in service.open_trial(SID)["parameters"]]
+    panel = client.get(f"/sessions/{SID}/panel").text
+    assert '<svg class="slice"' not in panel and 'id="plots" data-pending="1"' in panel
+    plots = client.get(f"/sessions/{SID}/plots").text
+    assert re.findall(r'<svg class="slice"[^>]* data-parameter="([^"]+)"', plots) == names
+    assert client.get("/sessions/99/plots").status_code == 404
+
+
 def test_picker_lists_every_subject_and_session(client, service):
     service.new_session("cospar-2d", "S02")
     html = client.get("/sessions").text

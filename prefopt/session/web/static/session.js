@@ -58,7 +58,24 @@
         var fresh = holder.querySelector("#panel");
         panel().replaceWith(fresh);
         document.title = "Trial " + fresh.dataset.trial + " · prefopt";
+        loadPlots(fresh);
       });
+  }
+
+  // The posterior plots come after the panel, so the next trial shows without waiting
+  // for them; plots of a panel that was replaced meanwhile are dropped.
+  function loadPlots(shown) {
+    var holder = shown.querySelector("#plots[data-pending]");
+    if (!holder) { return; }
+    fetch("/sessions/" + shown.dataset.session + "/plots", { credentials: "same-origin" })
+      .then(function (response) { return response.ok ? response.text() : null; })
+      .then(function (html) {
+        if (html === null || panel() !== shown) { return; }
+        var box = document.createElement("div");
+        box.innerHTML = html;
+        holder.replaceWith(box.querySelector("#plots"));
+      })
+      .catch(function () {});
   }
 
   function setBusy(on) {
