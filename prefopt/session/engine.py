@@ -37,7 +37,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from prefopt import random as prandom
 from prefopt.acquisition import CoSpar, LineCoSpar
+from prefopt.acquisition.candidates import snap_to_grid
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
 from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
@@ -129,6 +131,8 @@ class _Link:
     kinds: list[int]
     buffer: list[tuple[float, ...]]
     model: PreferenceGP
+    K: Tensor | None = None  # box: prior covariance of the registry (placeholder first)
+    mean: Tensor | None = None  # box: posterior mean on the registry
     recommendation: tuple[Tensor, float, float] | None = None
 
 
@@ -162,14 +166,14 @@ class Engine:
         self.bounds = torch.stack([torch.zeros(d, dtype=_F64), torch.ones(d, dtype=_F64)])
         self.grid: Tensor | None = None
         self.prior: CandidatePrior | None = None
+        self._probe = self._model(self._registry([]), [], [], [], None)
         if config.strategy == "cospar":
             axes = [
                 torch.arange(p.grid_size, dtype=_F64) * s
                 for p, s in zip(config.parameters, self.steps)
             ]
             self.grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)
-            probe = self._model(self.grid, [], [], [], None)
-            self.prior = CandidatePrior.compute(probe, self.grid)
+            self.prior = CandidatePrior.compute(self._probe, self.grid)
             self._sizes = [p.grid_size for p in config.parameters]
         self._chain: list[_Link] = []
         self._empty: _Link | None = None
@@ -184,7 +188,13 @@ class Engine:
         return k
 
     def _model(
-        self, X: Tensor, comps: list, weights: list, kinds: list, warm: _Link | None
+        self,
+        X: Tensor,
+        comps: list,
+        weights: list,
+        kinds: list,
+        warm: _Link | None,
+        gram: Tensor | None = None,
     ) -> PreferenceGP:
         C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
         W = torch.tensor(weights, dtype=_F64)
@@ -195,6 +205,8 @@ class Engine:
             beta = state.beta
             extra = C.shape[0] - beta.shape[-1]
             options = {"warm_start": torch.cat([beta, beta.new_zeros(extra)]), "warm_state": state}
+        if gram is not None:
+            options["prior_gram"] = gram
         if self.prior is not None:
             options["candidate_prior"] = self.prior
             options["candidate_index"] = torch.arange(X.shape[0])
@@ -213,7 +225,8 @@ class Engine:
     def _root(self) -> _Link:
         if self._empty is None:
             X = self.grid if self.grid is not None else self._registry([])
-            self._empty = _Link(0, [], [], [], [], [], self._model(X, [], [], [], None))
+            K = None if self.grid is not None else self._probe.prior_covariance(X, X)
+            self._empty = _Link(0, [], [], [], [], [], self._model(X, [], [], [], None), K)
         return self._empty
 
     def _registry(self, points: list[tuple[float, ...]]) -> Tensor:
@@ -241,6 +254,8 @@ class Engine:
             list(prev.kinds),
             list(prev.buffer),
             prev.model,
+            prev.K,
+            prev.mean,
         )
         new = items[: p.num_new]
         for x in new:
@@ -267,18 +282,60 @@ class Engine:
         changed = len(link.comps) != len(prev.comps) or len(link.points) != len(prev.points)
         if changed:
             X = self.grid if self.grid is not None else self._registry(link.points)
-            link.model = self._model(X, link.comps, link.weights, link.kinds, prev)
+            if self.grid is None and len(link.points) > len(prev.points):
+                link.K = self._bordered(prev.K, X)
+            K = self.prior.covariance if self.prior is not None else link.K
+            assert K is not None
+            gram = self._pair_gram(K, link.comps, link.kinds)
+            link.model = self._model(X, link.comps, link.weights, link.kinds, prev, gram)
+            link.mean = None
         return link
 
+    def _bordered(self, K: Tensor | None, X: Tensor) -> Tensor:
+        """The prior covariance of ``X`` (`n x d`) from that of its leading rows."""
+        assert K is not None
+        n0, n = K.shape[-1], X.shape[-2]
+        cross = self._probe.prior_covariance(X[n0:], X)  # (n - n0) x n
+        out = X.new_zeros(n, n)
+        out[:n0, :n0] = K
+        out[n0:, :] = cross
+        out[:n0, n0:] = cross[:, :n0].transpose(-1, -2)
+        return out
+
+    def _pair_gram(self, K: Tensor, comps: list, kinds: list) -> Tensor:
+        r""":math:`\tilde A K \tilde A^\top` of the comparisons (rows scaled by ``1 / s_k``)."""
+        C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
+        inv = 1.0 / self.likelihood.scale(torch.tensor(kinds, dtype=torch.long)).to(K)  # m
+        w, l = C[:, 0], C[:, 1]
+        Kw, Kl = K[w], K[l]  # m x n
+        G = Kw[:, w] - Kw[:, l] - Kl[:, w] + Kl[:, l]  # m x m
+        return G * inv.unsqueeze(-1) * inv.unsqueeze(0)
+
+    @torch.no_grad()
+    def visited_mean(self, link: _Link) -> Tensor:
+        r"""Box: the posterior mean on the registry, :math:`K \tilde A^\top \beta` (`1 + V`)."""
+        if link.mean is None:
+            assert link.K is not None
+            u = link.K.new_zeros(link.K.shape[-1])
+            if link.comps:
+                beta = link.model.laplace_state().beta  # m
+                C = torch.tensor(link.comps, dtype=torch.long).view(-1, 2)
+                kinds = torch.tensor(link.kinds, dtype=torch.long)
+                v = beta / self.likelihood.scale(kinds).to(beta)
+                u.index_add_(0, C[:, 0], v)
+                u.index_add_(0, C[:, 1], -v)
+            link.mean = link.K @ u
+        return link.mean
+
+    @torch.no_grad()
     def link(self, responses: list[Response]) -> _Link:
         """The chain link after the active ``responses`` (cached along the chain)."""
         records = [r for r in responses if r.kind in _MODELLED]
-        keep = 0
-        while (
-            keep < min(len(records), len(self._chain))
-            and self._chain[keep].event == records[keep].event
-        ):
-            keep += 1
+        ids = [r.event for r in records]
+        have = [link.event for link in self._chain]
+        keep = min(len(ids), len(have))
+        if ids[:keep] != have[:keep]:  # else the chain is a prefix of these records
+            keep = next(i for i, (a, b) in enumerate(zip(ids, have)) if a != b)
         del self._chain[keep:]
         prev = self._chain[-1] if self._chain else self._root()
         for r in records[keep:]:
@@ -286,11 +343,13 @@ class Engine:
             self._chain.append(prev)
         return prev
 
+    @torch.no_grad()
     def model(self, responses: list[Response]) -> PreferenceGP:
         """The model fitted on the active ``responses`` (in trial order)."""
         return self.link(responses).model
 
     # proposals ----------------------------------------------------------------------
+    @torch.no_grad()
     def propose(self, responses: list[Response], trial: int) -> dict[str, Any]:
         """The proposal of ``trial`` after the active ``responses``.
 
@@ -309,7 +368,8 @@ class Engine:
             strategy = CoSpar(link.model, cfg.num_samples, b, prior=self.prior)
             query: Any = strategy(self.grid, buffer=buf, generator=g)
         else:
-            strategy2 = LineCoSpar(
+            strategy2 = _Line(
+                self.visited_mean(link),
                 link.model,
                 self.bounds,
                 self.steps,
@@ -342,6 +402,7 @@ class Engine:
             return torch.full((1, self.config.dim), 0.5, dtype=_F64)
         return torch.tensor(pts, dtype=_F64)
 
+    @torch.no_grad()
     def recommendation(self, responses: list[Response]) -> tuple[Tensor, float, float]:
         """Posterior-mean argmax: `d` normalized action, its mean and standard deviation."""
         link = self.link(responses)
@@ -355,8 +416,10 @@ class Engine:
         with torch.no_grad():
             if self.grid is not None:
                 mean = model.candidate_mean()
+            elif link.points:
+                mean = self.visited_mean(link)[1:]
             else:
-                mean = model.posterior(X).mean.squeeze(-1)
+                mean = torch.zeros(1, dtype=_F64)
             k = int(mean.argmax())
             x = X[k]
             post: Any = model.posterior(x.unsqueeze(0))
@@ -364,6 +427,7 @@ class Engine:
             s = float(post.variance.reshape(-1)[0].clamp_min(0).sqrt())
         return x, m, s
 
+    @torch.no_grad()
     def slices(
         self, responses: list[Response], at: Tensor, points: int = 41
     ) -> list[dict[str, Any]]:
@@ -384,3 +448,39 @@ class Engine:
                 std = post.variance.reshape(-1).clamp_min(0).sqrt()
             out.append({"j": j, "x": xs, "mean": mean, "std": std})
         return out
+
+
+class _Line(LineCoSpar):
+    """LineCoSpar whose incumbent reads a precomputed posterior mean on the visited actions.
+
+    The mean on the registry is already at hand (it also gives the
+    recommendation), so the incumbent costs an argmax instead of a posterior.
+    The random draw of the no-data incumbent is made exactly as LineCoSpar's.
+    """
+
+    def __init__(self, mean: Tensor, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._mean = mean  # V
+
+    def incumbent(
+        self,
+        visited: Tensor,
+        visited_mask: Tensor | None = None,
+        *,
+        generator: prandom.GeneratorLike = None,
+    ) -> Tensor:
+        """Posterior-mean argmax over the visited actions (a random point before any)."""
+        d = self.bounds.shape[-1]
+        lb, ub = self.bounds
+        rand = lb + (ub - lb) * prandom.rand((d,), generator)
+        if self.snap:
+            rand = snap_to_grid(rand, self.bounds, self.step)
+        mask = (
+            visited_mask
+            if visited_mask is not None
+            else torch.ones_like(self._mean, dtype=torch.bool)
+        )
+        if visited.shape[-2] == 0 or not bool(mask.any()):
+            return rand
+        best = int(self._mean.masked_fill(~mask, float("-inf")).argmax())
+        return visited[best]
