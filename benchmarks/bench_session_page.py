@@ -79,10 +79,10 @@ def bench(name: str, trials: int, repeats: int, folder: Path) -> dict[str, float
     ) as http:
         shown = {"trial": http.get(f"{api}/trial").json()}
 
-        def http_step(r: int, *paths: str) -> None:
+        def http_step(r: int, label: str, *paths: str) -> None:
             t = shown["trial"]
             answer = scripted_answer(t, 0)
-            body = {"trial": t["trial"], "answer": answer, "token": f"http-{len(paths)}-{r:06d}"}
+            body = {"trial": t["trial"], "answer": answer, "token": f"{label}-{r:06d}"}
             http.post(f"{api}/answers", json=body).raise_for_status()
             for path in paths:
                 http.get(path).raise_for_status()
@@ -92,10 +92,12 @@ def bench(name: str, trials: int, repeats: int, folder: Path) -> dict[str, float
             shown["trial"] = http.get(f"{api}/trial").json()
 
         page = f"/sessions/{sid}"
-        medians["api"] = timed(repeats, lambda r: http_step(r, f"{api}/trial"), http_undo)
-        medians["page"] = timed(repeats, lambda r: http_step(r, f"{page}/panel"), http_undo)
+        medians["api"] = timed(repeats, lambda r: http_step(r, "api", f"{api}/trial"), http_undo)
+        medians["page"] = timed(
+            repeats, lambda r: http_step(r, "page", f"{page}/panel"), http_undo
+        )
         medians["page+plots"] = timed(
-            repeats, lambda r: http_step(r, f"{page}/panel", f"{page}/plots"), http_undo
+            repeats, lambda r: http_step(r, "plots", f"{page}/panel", f"{page}/plots"), http_undo
         )
     svc.close()
     return medians

@@ -30,6 +30,7 @@ from collections.abc import Callable
 from typing import Annotated, Any, TypeVar
 
 from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from prefopt.exceptions import InputDataError
@@ -75,6 +76,11 @@ def history_version(history: list[dict[str, Any]]) -> str:
     """
     text = ";".join(f"{e.get('event')}:{int(bool(e.get('undone')))}" for e in history)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _json(data: Any) -> JSONResponse:
+    """The service's JSON-ready answer as it is (no response-model validation on the way)."""
+    return JSONResponse(data)
 
 
 def session_id(raw: str) -> int:
@@ -170,62 +176,62 @@ GatewayDep = Annotated[Gateway, Depends(gateway)]
 
 
 @router.get("/sessions")
-def list_sessions(gw: GatewayDep) -> list[dict[str, Any]]:
+def list_sessions(gw: GatewayDep) -> JSONResponse:
     """Every session of the store."""
-    return gw.call(gw.service.sessions)
+    return _json(gw.call(gw.service.sessions))
 
 
 @router.get("/sessions/{sid}/status")
-def get_status(sid: str, gw: GatewayDep) -> dict[str, Any]:
+def get_status(sid: str, gw: GatewayDep) -> JSONResponse:
     """The session's status (``trials_answered``, ``open_trial``, ...)."""
-    return gw.call(gw.service.status, session_id(sid))
+    return _json(gw.call(gw.service.status, session_id(sid)))
 
 
 @router.get("/sessions/{sid}/trial")
-def get_trial(sid: str, gw: GatewayDep) -> dict[str, Any]:
+def get_trial(sid: str, gw: GatewayDep) -> JSONResponse:
     """The open trial."""
-    return gw.call(gw.service.open_trial, session_id(sid))
+    return _json(gw.call(gw.service.open_trial, session_id(sid)))
 
 
 @router.post("/sessions/{sid}/answers", dependencies=[Depends(json_body)])
-def post_answer(sid: str, body: AnswerRequest, gw: GatewayDep) -> dict[str, Any]:
+def post_answer(sid: str, body: AnswerRequest, gw: GatewayDep) -> JSONResponse:
     """Record an answer to the open trial (once per token)."""
-    return gw.call(gw.service.answer, session_id(sid), body.trial, body.answer, body.token)
+    return _json(gw.call(gw.service.answer, session_id(sid), body.trial, body.answer, body.token))
 
 
 @router.post("/sessions/{sid}/undo", dependencies=[Depends(json_body)])
-def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> dict[str, Any]:
+def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> JSONResponse:
     """Undo the last answer that is not undone."""
     s = session_id(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
-        return gw.service.undo(s, token=body.token)  # type: ignore[no-any-return]
+        return _json(gw.service.undo(s, token=body.token))
 
 
 @router.post("/sessions/{sid}/restore", dependencies=[Depends(json_body)])
-def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> dict[str, Any]:
+def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> JSONResponse:
     """Restore an undone answer."""
     s = session_id(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
-        return gw.service.restore(s, body.event, token=body.token)  # type: ignore[no-any-return]
+        return _json(gw.service.restore(s, body.event, token=body.token))
 
 
 @router.get("/sessions/{sid}/history")
-def get_history(sid: str, gw: GatewayDep) -> dict[str, Any]:
+def get_history(sid: str, gw: GatewayDep) -> JSONResponse:
     """Every answer with its time and undone flag, and the history version."""
     s = session_id(sid)
     history = gw.call(gw.service.history, s)
-    return {"session": s, "version": history_version(history), "answers": history}
+    return _json({"session": s, "version": history_version(history), "answers": history})
 
 
 @router.get("/sessions/{sid}/recommendation")
-def get_recommendation(sid: str, gw: GatewayDep) -> dict[str, Any]:
+def get_recommendation(sid: str, gw: GatewayDep) -> JSONResponse:
     """The posterior-mean argmax with its uncertainty."""
-    return gw.call(gw.service.recommendation, session_id(sid))
+    return _json(gw.call(gw.service.recommendation, session_id(sid)))
 
 
 @router.get("/sessions/{sid}/posterior")
-def get_posterior(sid: str, gw: GatewayDep) -> dict[str, Any]:
+def get_posterior(sid: str, gw: GatewayDep) -> JSONResponse:
     """The posterior mean and std along each parameter through the recommendation."""
-    return gw.call(gw.service.posterior_slices, session_id(sid))
+    return _json(gw.call(gw.service.posterior_slices, session_id(sid)))

@@ -24,7 +24,7 @@ service is called, and the service checks the rest before it writes.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from importlib import resources
 from pathlib import Path
@@ -39,7 +39,7 @@ from fastapi.templating import Jinja2Templates
 from prefopt.exceptions import InputDataError, PrefoptError, UnsupportedError
 from prefopt.session.errors import SessionConflictError, SessionNotFoundError, StoreError
 from prefopt.session.web.api import Gateway, UnsupportedMediaType, router
-from prefopt.session.web.guards import AccessTokenGuard, BodySizeLimit
+from prefopt.session.web.guards import AccessTokenGuard, BodySizeLimit, HostGuard
 from prefopt.session.web.pages import add_filters, pages
 
 __all__ = ["DEFAULT_MAX_BODY_BYTES", "create_app", "status_for"]
@@ -121,6 +121,7 @@ def create_app(
     session_id: int | None = None,
     controller_dir: str | Path | None = None,
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    allowed_hosts: Sequence[str] | None = None,
     service: Any = None,
 ) -> FastAPI:
     """The session page and its JSON API for one store.
@@ -132,6 +133,9 @@ def create_app(
         session_id: The session the root page opens (None: the session picker).
         controller_dir: Folder for the per-trial controller files (None: none).
         max_body_bytes: Largest accepted request body, in bytes.
+        allowed_hosts: Host names the ``Host`` header may carry (None: any); a
+            loopback server without a token passes its loopback names, so that
+            no other site can reach it by rebinding its name to 127.0.0.1.
         service: A ready :class:`~prefopt.session.service.SessionService` to use
             instead of opening ``store_path`` (its owner closes it).
 
@@ -181,5 +185,7 @@ def create_app(
     app.add_middleware(BodySizeLimit, max_bytes=max_body_bytes)
     if token is not None:
         app.add_middleware(AccessTokenGuard, token=token)
+    if allowed_hosts is not None:
+        app.add_middleware(HostGuard, allowed=tuple(allowed_hosts))
     return app
 

@@ -5,6 +5,10 @@ an oversized body is refused with 413 without being read to the end, and a
 request without the access token never reaches a route (so it cannot change
 the store).
 
+A server bound to the loopback interface without a token also checks the
+``Host`` header (:class:`HostGuard`): a page of another site that rebinds its
+own name to ``127.0.0.1`` would otherwise be same-origin with this server.
+
 The access token is required only when the server is exposed beyond the
 loopback interface. A browser presents it once as ``?token=...`` on any page;
 the server answers with an ``HttpOnly``, ``SameSite=Strict`` cookie and a
@@ -21,7 +25,14 @@ from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 from urllib.parse import parse_qsl, urlencode
 
-__all__ = ["TOKEN_COOKIE", "TOKEN_HEADER", "AccessTokenGuard", "BodySizeLimit"]
+__all__ = [
+    "TOKEN_COOKIE",
+    "TOKEN_HEADER",
+    "AccessTokenGuard",
+    "BodySizeLimit",
+    "HostGuard",
+    "host_name",
+]
 
 Scope = MutableMapping[str, Any]
 Message = MutableMapping[str, Any]
@@ -210,3 +221,43 @@ def _cookie(header: str, name: str) -> str | None:
         if sep and key == name:
             return value
     return None
+
+
+def host_name(header: str) -> str:
+    """The host of a ``Host`` header without its port (IPv6 literals keep their brackets)."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[: header.find("]") + 1] if "]" in header else header
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+class HostGuard:
+    """Refuse requests whose ``Host`` header names another host than ``allowed`` (400)."""
+
+    def __init__(self, app: ASGIApp, allowed: list[str] | tuple[str, ...]) -> None:
+        """Wrap ``app``.
+
+        Args:
+            app: The ASGI application to protect.
+            allowed: Host names accepted (e.g. ``127.0.0.1``, ``localhost``, ``[::1]``).
+        """
+        self.app = app
+        self.allowed = frozenset(h.lower() for h in allowed)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        host = host_name(_headers(scope).get("host", ""))
+        if host in self.allowed:
+            await self.app(scope, receive, send)
+            return
+        await _send_json(
+            send,
+            400,
+            {
+                "error": "BadHost",
+                "message": f"this server answers for {sorted(self.allowed)}, got Host {host!r}",
+                "status": 400,
+            },
+        )

@@ -85,7 +85,10 @@ def serve(
             service.status(session_id)  # an unknown session fails before binding
         lease = service.serving(session_id) if hasattr(service, "serving") else None
         with lease if lease is not None else contextlib.nullcontext():
-            app = create_app(store, token=token, session_id=session_id, service=service)
+            hosts = None if token is not None else _loopback_names(host)
+            app = create_app(
+                store, token=token, session_id=session_id, service=service, allowed_hosts=hosts
+            )
             sock = _bind(host, port)
             shown = socket.gethostname() if host in ("0.0.0.0", "::") else host
             shown = f"[{shown}]" if ":" in shown else shown
@@ -99,6 +102,12 @@ def serve(
             uvicorn.Server(config).run(sockets=[sock])
     finally:
         service.close()
+
+
+def _loopback_names(host: str) -> list[str]:
+    """The ``Host`` names a loopback server answers for."""
+    bracketed = f"[{host.strip('[]')}]" if ":" in host else host
+    return sorted({"localhost", "127.0.0.1", "[::1]", bracketed.lower()})
 
 
 def _bind(host: str, port: int) -> socket.socket:

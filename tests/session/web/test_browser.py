@@ -28,7 +28,7 @@ SID = 1
 def live(store_path: Path) -> Iterator[str]:
     """The page of ``store_path`` served on a free loopback port (stopped at the end)."""
     with SessionService(store_path) as service, serve_in_thread(
-        create_app(store_path, service=service)
+        create_app(store_path, service=service, allowed_hosts=["127.0.0.1"])
     ) as url:
         yield url
 
@@ -184,6 +184,25 @@ def test_a_second_page_answering_a_closed_trial_is_told_and_records_nothing(
     expect(other.locator("#message")).to_contain_text("is closed")
     assert store.history(SID) == before
     check_page_against_store(other, store)  # the refused page shows the store's state again
+
+
+def test_a_token_protected_page_works_once_opened_with_its_token(
+    page: Page, store_path: Path, store: SessionService
+):
+    token = "browser-token-0123456789"
+    page.set_default_timeout(15_000)
+    with SessionService(store_path) as service, serve_in_thread(
+        create_app(store_path, service=service, token=token)
+    ) as url:
+        refused = page.goto(f"{url}/sessions/{SID}")
+        assert refused is not None and refused.status == 401
+        page.goto(f"{url}/sessions/{SID}?token={token}")
+        assert "token=" not in page.url  # the token moved into an HttpOnly cookie
+        version = page.locator("#panel").get_attribute("data-version") or ""
+        page.get_by_role("button", name="Walked: next").click()
+        _after(page, version)
+        assert [e["kind"] for e in store.history(SID)] == ["continue"]
+        check_page_against_store(page, store)
 
 
 @pytest.mark.parametrize("ci", [None, "true"])

@@ -9,7 +9,13 @@ from starlette.responses import JSONResponse
 from starlette.routing import Route
 from starlette.testclient import TestClient
 
-from prefopt.session.web.guards import TOKEN_COOKIE, AccessTokenGuard, BodySizeLimit
+from prefopt.session.web.guards import (
+    TOKEN_COOKIE,
+    AccessTokenGuard,
+    BodySizeLimit,
+    HostGuard,
+    host_name,
+)
 
 TOKEN = "t" * 8 + "0123456789abcdef"
 
@@ -100,3 +106,26 @@ def test_token_in_query_sets_the_cookie_and_redirects_without_it():
 def test_token_guard_rejects_a_short_token():
     with pytest.raises(ValueError, match="16 characters"):
         AccessTokenGuard(_echo_app(), "short")
+
+
+@pytest.mark.parametrize(
+    ("header", "name"),
+    [
+        ("127.0.0.1:8000", "127.0.0.1"),
+        ("LOCALHOST", "localhost"),
+        ("[::1]:8000", "[::1]"),
+        ("[::1]", "[::1]"),
+        ("evil.example:80", "evil.example"),
+    ],
+)
+def test_host_name_drops_the_port(header, name):
+    assert host_name(header) == name
+
+
+def test_host_guard_refuses_other_hosts_before_the_app():
+    inner = _echo_app()
+    client = TestClient(HostGuard(inner, ["127.0.0.1", "localhost"]), base_url="http://127.0.0.1")
+    assert client.get("/echo").status_code == 200
+    refused = client.post("/echo", content=b"{}", headers={"Host": "rebound.example:8000"})
+    assert refused.status_code == 400 and "rebound.example" in refused.json()["message"]
+    assert inner.state.calls == [0]

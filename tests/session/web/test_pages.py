@@ -125,6 +125,8 @@ def _run_recording(seen: dict):
             url = f"/api/sessions/{SID}/status"
             seen["plain"] = c.get(url).status_code
             seen["with_token"] = c.get(url, headers={"X-Prefopt-Token": seen.get("token", "")})
+            seen["loopback_host"] = c.get(url, headers={"Host": "127.0.0.1:8000"}).status_code
+            seen["other_host"] = c.get(url, headers={"Host": "rebound.example"}).status_code
 
     return run
 
@@ -151,7 +153,8 @@ def test_serve_on_loopback_needs_no_token(store_path, monkeypatch):
     lines: list[str] = []
     serve(store_path, port=0, echo=lines.append)
     assert "token" not in lines[0] and f"127.0.0.1:{seen['port']}" in lines[0]
-    assert seen["plain"] == 200
+    assert seen["loopback_host"] == 200
+    assert seen["other_host"] == 400  # no page of another site reaches it by DNS rebinding
 
 
 def test_second_serve_of_the_same_session_is_refused(store_path, monkeypatch):
