@@ -12,7 +12,9 @@ and the next proposal made (``answer`` + ``open_trial``, the path of the page
 and the API, durable commit included), each followed by an undo so the
 session stays at trial ``trials``. The median is printed against its target.
 Then the whole log is replayed in a fresh service (a cold engine rebuilding
-every proposal) and checked bit for bit against the stored proposals.
+every proposal) and checked bit for bit against the stored proposals; the
+time to resume a session in a fresh process (the log folded, the model chain
+rebuilt, the open trial shown) is printed too.
 Targets: 20 ms (CoSpar), 50 ms (LineCoSpar), 2 s (replay).
 """
 
@@ -96,6 +98,15 @@ def main() -> None:
             f"ratio {med / target:.2f}); building the session took {built:.1f} s"
         )
         svc.close()
+        fresh = SessionService(store)
+        start = time.perf_counter()
+        fresh.open_trial(sid)
+        took = time.perf_counter() - start
+        print(
+            f"{name}: resume in a fresh process (log -> model chain -> open trial): {took:.2f} s "
+            f"(target 2 s, ratio {took / 2.0:.2f})"
+        )
+        fresh.close()
         fresh = SessionService(store)
         start = time.perf_counter()
         result = replay_session(fresh, sid)

@@ -42,6 +42,7 @@ from prefopt.acquisition import CoSpar, LineCoSpar
 from prefopt.acquisition.candidates import snap_to_grid
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
+from prefopt.models.laplace import posterior_root
 from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
 from prefopt.models.preference_gp import PreferenceGP
 from prefopt.models.sampling import CandidatePrior
@@ -411,21 +412,31 @@ class Engine:
         return link.recommendation
 
     def _recommend(self, link: _Link, responses: list[Response]) -> tuple[Tensor, float, float]:
-        model = link.model
+        r"""Argmax of the posterior mean; its variance :math:`K_{kk} - \|V\|^2` (one column)."""
         X = self.candidates(responses)
-        with torch.no_grad():
-            if self.grid is not None:
-                mean = model.candidate_mean()
-            elif link.points:
-                mean = self.visited_mean(link)[1:]
-            else:
-                mean = torch.zeros(1, dtype=_F64)
-            k = int(mean.argmax())
-            x = X[k]
-            post: Any = model.posterior(x.unsqueeze(0))
-            m = float(post.mean.reshape(-1)[0])
-            s = float(post.variance.reshape(-1)[0].clamp_min(0).sqrt())
-        return x, m, s
+        if self.grid is not None:
+            mean = link.model.candidate_mean().reshape(-1)  # N
+            K = self.prior.covariance if self.prior is not None else None
+        elif link.points:
+            mean = self.visited_mean(link)[1:]  # V (slot 0 is the placeholder)
+            K = link.K
+        else:
+            mean = torch.zeros(1, dtype=_F64)
+            K = None
+        k = int(mean.argmax())
+        if K is None:  # no data: the prior at the centre of the box
+            var = float(self._probe.prior_covariance(X[:1], X[:1]).reshape(-1)[0])
+            return X[k], 0.0, max(var, 0.0) ** 0.5
+        col = k if self.grid is not None else k + 1
+        prior_var = float(K[col, col])
+        if not link.comps:
+            return X[k], float(mean[k]), max(prior_var, 0.0) ** 0.5
+        C = torch.tensor(link.comps, dtype=torch.long).view(-1, 2)
+        inv = 1.0 / self.likelihood.scale(torch.tensor(link.kinds, dtype=torch.long)).to(K)
+        cross = ((K[C[:, 0], col] - K[C[:, 1], col]) * inv).unsqueeze(-1)  # m x 1
+        _, V = posterior_root(link.model.laplace_state(), cross)
+        var = prior_var - float(V.square().sum())
+        return X[k], float(mean[k]), max(var, 0.0) ** 0.5
 
     @torch.no_grad()
     def slices(
