@@ -101,7 +101,10 @@ def test_a_session_clicked_through_in_chromium_matches_the_store(
     expect(page.locator('article[data-subject="S01"]')).to_be_visible()
     page.get_by_role("link", name="open").click()
     expect(page.locator("#panel")).to_be_visible()
-    done = {"tie": False, "coactive": False, "undo": False, "reload": False, "double": False}
+    done = {
+        "tie": False, "coactive": False, "undo": False, "reload": False, "double": False,
+        "keyboard": False,
+    }  # fmt: skip
     shots = 0
     for step in range(40):
         trial = check_page_against_store(page, store)
@@ -154,6 +157,11 @@ def test_a_session_clicked_through_in_chromium_matches_the_store(
             check_page_against_store(page, store)
             assert store.status(SID)["trials_answered"] == 8
             done["double"] = True
+        elif step % 4 == 0 or (answered >= 9 and not done["keyboard"]):
+            page.keyboard.press("a")  # the keyboard shortcut of "A is better"
+            _after(page, version)
+            assert store.history(SID)[-1]["answer"] == {"kind": "preference", "winner": 0}
+            done["keyboard"] = True
         else:
             label = "A is better" if step % 2 else "B is better"
             page.get_by_role("button", name=label).click()
