@@ -2,24 +2,23 @@ r"""The session page's FastAPI application: :func:`create_app`.
 
 The app serves server-rendered pages (Jinja2 templates, a small plain script,
 no front-end build step and no network access at run time) and the JSON API of
-:mod:`prefopt.session.web.api`. Every request goes through two guards
-(:mod:`prefopt.session.web.guards`): a body size limit (413) and, when the
-server is exposed beyond the loopback interface, an access token (401).
+:mod:`prefopt.session.web.api`. Every request goes through the guards of
+:mod:`prefopt.session.web.guards`: a body size limit (413), an access token
+when the server is exposed beyond the loopback interface (401), and otherwise
+a check of the ``Host`` header (400).
 
-Errors of the service map to statuses with a JSON body
-``{"error", "message", "status"}`` on the API (an HTML page elsewhere):
+Errors map to statuses with a JSON body ``{"error", "message", "status"}`` on
+the API (an HTML page elsewhere):
 
-==========================================  ======
-unknown session, trial or event             404
-answer to a closed trial, stale token/undo  409
-bad answer, unknown parameter, out of bounds 422
-malformed JSON                              400
-body that is not JSON                       415
-oversized body                              413
-==========================================  ======
+- 404: an unknown session, trial or event;
+- 409: an answer to a closed trial, a token reused for another answer, an
+  undo of a history that changed since it was shown, nothing to undo;
+- 422: a bad answer, an unknown parameter, a value outside the bounds, a
+  request envelope of the wrong shape;
+- 400: malformed JSON; 415: a body that is not JSON; 413: an oversized body.
 
-A refused request never changes the store: the schema is checked before the
-service is called, and the service checks the rest before it writes.
+A refused request never changes the store: the envelope is checked before the
+service is called, and the service checks the answer before it writes.
 """
 
 from __future__ import annotations

@@ -144,11 +144,7 @@ class BodySizeLimit:
 
 
 class AccessTokenGuard:
-    """Require an access token on every request except static files.
-
-    Args of the constructor: the wrapped ``app`` and the ``token`` (a string of
-    at least 16 characters, compared in constant time).
-    """
+    """Require an access token (compared in constant time) on every request but static files."""
 
     def __init__(self, app: ASGIApp, token: str) -> None:
         """Wrap ``app``.
