@@ -42,7 +42,7 @@ from prefopt.acquisition import CoSpar, LineCoSpar
 from prefopt.acquisition.candidates import snap_to_grid
 from prefopt.data import ComparisonKind
 from prefopt.exceptions import InputDataError
-from prefopt.models.laplace import posterior_root
+from prefopt.models.laplace import LaplaceState, posterior_root
 from prefopt.models.likelihoods import LogisticLikelihood, ProbitLikelihood
 from prefopt.models.preference_gp import PreferenceGP
 from prefopt.models.sampling import CandidatePrior
@@ -131,10 +131,17 @@ class _Link:
     weights: list[float]
     kinds: list[int]
     buffer: list[tuple[float, ...]]
-    model: PreferenceGP
-    K: Tensor | None = None  # box: prior covariance of the registry (placeholder first)
+    model: PreferenceGP | None  # kept on the chain's tail only
+    K: Tensor | None = None  # box, tail only: prior covariance of the registry (placeholder first)
     mean: Tensor | None = None  # box: posterior mean on the registry
     recommendation: tuple[Tensor, float, float] | None = None
+    state: LaplaceState | None = None  # the mode, kept for recent links and checkpoints
+    changed: bool = True  # False: same data as the previous link (same model)
+
+
+#: Links behind the tail that keep their Laplace state, and the checkpoint spacing
+#: beyond them: an undo deeper than that refits from the nearest checkpoint.
+_RECENT, _CHECKPOINT = 20, 25
 
 
 class Engine:
@@ -194,7 +201,7 @@ class Engine:
         comps: list,
         weights: list,
         kinds: list,
-        warm: _Link | None,
+        warm: LaplaceState | None,
         gram: Tensor | None = None,
     ) -> PreferenceGP:
         C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
@@ -202,7 +209,7 @@ class Engine:
         Kd = torch.tensor(kinds, dtype=torch.long)
         options: dict[str, Any] = {}
         if warm is not None:
-            state = warm.model.laplace_state()
+            state = warm
             beta = state.beta
             extra = C.shape[0] - beta.shape[-1]
             options = {"warm_start": torch.cat([beta, beta.new_zeros(extra)]), "warm_state": state}
@@ -280,17 +287,74 @@ class Engine:
             link.weights.append(1.0)
             link.kinds.append(int(ComparisonKind.COACTIVE))
         link.buffer = (link.buffer + new)[-max(self.config.buffer_size, 1) :]
-        changed = len(link.comps) != len(prev.comps) or len(link.points) != len(prev.points)
-        if changed:
-            X = self.grid if self.grid is not None else self._registry(link.points)
+        link.changed = len(link.comps) != len(prev.comps) or len(link.points) != len(prev.points)
+        if link.changed:
             if self.grid is None and len(link.points) > len(prev.points):
-                link.K = self._bordered(prev.K, X)
-            K = self.prior.covariance if self.prior is not None else link.K
-            assert K is not None
-            gram = self._pair_gram(K, link.comps, link.kinds)
-            link.model = self._model(X, link.comps, link.weights, link.kinds, prev, gram)
+                link.K = self._bordered(prev.K, self._registry(link.points))
+            link.model = self._fit(link, link.K, self._state(prev))
             link.mean = None
+        else:
+            link.state = prev.state
         return link
+
+    def _state(self, link: _Link) -> LaplaceState:
+        if link.state is None:
+            assert link.model is not None
+            link.state = link.model.laplace_state()
+        return link.state
+
+    def _fit(self, link: _Link, K_box: Tensor | None, warm: LaplaceState | None) -> PreferenceGP:
+        """The model of ``link``'s data, warm-started from the previous link's mode."""
+        X = self.grid if self.grid is not None else self._registry(link.points)
+        K = self.prior.covariance if self.prior is not None else K_box
+        assert K is not None
+        if self.grid is None:
+            K = K[: X.shape[0], : X.shape[0]]  # the registry is a prefix of K's
+        gram = self._pair_gram(K, link.comps, link.kinds)
+        return self._model(X, link.comps, link.weights, link.kinds, warm, gram)
+
+    def _state_at(self, i: int, K_box: Tensor | None) -> LaplaceState:
+        """The mode of chain link ``i`` (-1: no data), refitted from a checkpoint if dropped."""
+        if i < 0:
+            return self._state(self._root())
+        link = self._chain[i]
+        if link.state is None:
+            if not link.changed:
+                link.state = self._state_at(i - 1, K_box)
+            else:
+                model = self._fit(link, K_box, self._state_at(i - 1, K_box))
+                link.state = model.laplace_state()
+        return link.state
+
+    def _revive(self, i: int, K_box: Tensor | None) -> None:
+        """Make link ``i`` a complete tail again (model, and K for the box)."""
+        link = self._chain[i]
+        if link.model is not None:
+            return
+        if self.grid is None:
+            assert K_box is not None
+            n = 1 + len(link.points)
+            link.K = K_box[:n, :n].clone()
+        j = i
+        while j >= 0 and not self._chain[j].changed:
+            j -= 1
+        if j < 0:
+            link.model = self._root().model
+        else:
+            link.model = self._fit(self._chain[j], K_box, self._state_at(j - 1, K_box))
+        if link.state is None:
+            link.state = _tail(link).laplace_state()
+
+    def _retire(self, i: int) -> None:
+        """Link ``i`` is no longer the tail: keep its mode, drop its model and covariance."""
+        if i < 0:
+            return
+        link = self._chain[i]
+        self._state(link)
+        link.model, link.K, link.mean, link.recommendation = None, None, None, None
+        j = i - _RECENT
+        if j >= 0 and j % _CHECKPOINT != _CHECKPOINT - 1:
+            self._chain[j].state = None
 
     def _bordered(self, K: Tensor | None, X: Tensor) -> Tensor:
         """The prior covariance of ``X`` (`n x d`) from that of its leading rows."""
@@ -319,7 +383,7 @@ class Engine:
             assert link.K is not None
             u = link.K.new_zeros(link.K.shape[-1])
             if link.comps:
-                beta = link.model.laplace_state().beta  # m
+                beta = self._state(link).beta  # m
                 C = torch.tensor(link.comps, dtype=torch.long).view(-1, 2)
                 kinds = torch.tensor(link.kinds, dtype=torch.long)
                 v = beta / self.likelihood.scale(kinds).to(beta)
@@ -337,17 +401,22 @@ class Engine:
         keep = min(len(ids), len(have))
         if ids[:keep] != have[:keep]:  # else the chain is a prefix of these records
             keep = next(i for i, (a, b) in enumerate(zip(ids, have)) if a != b)
-        del self._chain[keep:]
+        if keep < len(self._chain):
+            K_box = self._chain[-1].K  # the tail's registry extends every other one
+            del self._chain[keep:]
+            if self._chain:
+                self._revive(len(self._chain) - 1, K_box)
         prev = self._chain[-1] if self._chain else self._root()
         for r in records[keep:]:
             prev = self._step(prev, r)
             self._chain.append(prev)
+            self._retire(len(self._chain) - 2)
         return prev
 
     @torch.no_grad()
     def model(self, responses: list[Response]) -> PreferenceGP:
         """The model fitted on the active ``responses`` (in trial order)."""
-        return self.link(responses).model
+        return _tail(self.link(responses))
 
     # proposals ----------------------------------------------------------------------
     @torch.no_grad()
@@ -366,12 +435,12 @@ class Engine:
         buf_rows = [list(x) for x in link.buffer[-b:]] if b > 0 else []
         buf = torch.tensor(buf_rows, dtype=_F64).view(-1, cfg.dim) if buf_rows else None
         if self.grid is not None:
-            strategy = CoSpar(link.model, cfg.num_samples, b, prior=self.prior)
+            strategy = CoSpar(_tail(link), cfg.num_samples, b, prior=self.prior)
             query: Any = strategy(self.grid, buffer=buf, generator=g)
         else:
             strategy2 = _Line(
                 self.visited_mean(link),
-                link.model,
+                _tail(link),
                 self.bounds,
                 self.steps,
                 cfg.num_samples,
@@ -415,7 +484,7 @@ class Engine:
         r"""Argmax of the posterior mean; its variance :math:`K_{kk} - \|V\|^2` (one column)."""
         X = self.candidates(responses)
         if self.grid is not None:
-            mean = link.model.candidate_mean().reshape(-1)  # N
+            mean = _tail(link).candidate_mean().reshape(-1)  # N
             K = self.prior.covariance if self.prior is not None else None
         elif link.points:
             mean = self.visited_mean(link)[1:]  # V (slot 0 is the placeholder)
@@ -434,7 +503,7 @@ class Engine:
         C = torch.tensor(link.comps, dtype=torch.long).view(-1, 2)
         inv = 1.0 / self.likelihood.scale(torch.tensor(link.kinds, dtype=torch.long)).to(K)
         cross = ((K[C[:, 0], col] - K[C[:, 1], col]) * inv).unsqueeze(-1)  # m x 1
-        _, V = posterior_root(link.model.laplace_state(), cross)
+        _, V = posterior_root(self._state(link), cross)
         var = prior_var - float(V.square().sum())
         return X[k], float(mean[k]), max(var, 0.0) ** 0.5
 
@@ -459,6 +528,11 @@ class Engine:
                 std = post.variance.reshape(-1).clamp_min(0).sqrt()
             out.append({"j": j, "x": xs, "mean": mean, "std": std})
         return out
+
+
+def _tail(link: _Link) -> PreferenceGP:
+    assert link.model is not None, "only the chain's tail keeps its model"
+    return link.model
 
 
 class _Line(LineCoSpar):

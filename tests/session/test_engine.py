@@ -80,3 +80,25 @@ def test_coactive_target_moves_one_parameter_by_grid_steps():
 def test_trial_seeds_differ_by_trial_and_session_seed():
     seeds = {trial_seed(s, t) for s in range(3) for t in range(1, 50)}
     assert len(seeds) == 3 * 49
+
+
+@pytest.mark.parametrize("config", ["cospar-2d", "exo-gait"])
+def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
+    tmp_path: Path, config: str, monkeypatch: pytest.MonkeyPatch
+):
+    import prefopt.session.engine as engine_module
+    from prefopt.session.replay import replay_session
+
+    monkeypatch.setattr(engine_module, "_RECENT", 2)
+    monkeypatch.setattr(engine_module, "_CHECKPOINT", 3)
+    svc, sid = _session(tmp_path, config, 10)
+    undone = [svc.undo(sid)["undone"] for _ in range(7)]
+    svc.restore(sid, undone[-1])
+    for k in range(3):
+        t = svc.open_trial(sid)
+        svc.answer(sid, t["trial"], {"kind": "preference", "winner": 1}, f"again{k}")
+    chain = svc._get(sid).engine._chain
+    assert sum(link.model is not None for link in chain) == 1  # only the tail keeps a model
+    assert any(link.state is None for link in chain)  # some modes were dropped and refitted
+    assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
+    svc.close()
