@@ -19,9 +19,19 @@ from fastapi.templating import Jinja2Templates
 from prefopt.session.web.api import Gateway, history_version, session_id
 from prefopt.session.web.plots import slice_svg
 
-__all__ = ["add_filters", "describe_answer", "page_context", "pages", "posterior_plots"]
+__all__ = [
+    "HISTORY_SHOWN",
+    "add_filters",
+    "describe_answer",
+    "page_context",
+    "pages",
+    "posterior_plots",
+]
 
 pages = APIRouter(include_in_schema=False)
+
+#: Answers listed on the page, newest first (the API's history has all of them).
+HISTORY_SHOWN = 25
 
 
 def _number(value: Any) -> str:
@@ -154,7 +164,8 @@ def page_context(gw: Gateway, sid: int, *, with_plots: bool = True) -> dict[str,
         "gaits": _gaits(trial),
         "parameters": trial.get("parameters", []),
         "coactive": _coactive_limits(trial),
-        "history": list(reversed(history)),
+        "history": list(reversed(history[-HISTORY_SHOWN:])),
+        "history_hidden": max(0, len(history) - HISTORY_SHOWN),
         "labels": labels,
         "version": history_version(history),
         "can_undo": bool(active),

@@ -15,6 +15,7 @@ from playwright.sync_api import Page, expect
 
 from prefopt.session.service import SessionService
 from prefopt.session.web import create_app
+from prefopt.session.web.pages import HISTORY_SHOWN
 from prefopt.session.web.server import serve_in_thread
 
 from .conftest import chromium_or_skip
@@ -68,7 +69,7 @@ def check_page_against_store(page: Page, store: SessionService) -> dict:
                     expect(button).to_be_disabled()
                 else:
                     expect(button).to_be_enabled()
-    history = store.history(SID)
+    history = store.history(SID)[-HISTORY_SHOWN:]
     undo = page.get_by_role("button", name="Undo last")
     active = any(not e["undone"] for e in history)
     if active:
@@ -77,6 +78,8 @@ def check_page_against_store(page: Page, store: SessionService) -> dict:
         expect(undo).to_be_disabled()
     items = page.locator("#history-list li[data-event]")
     expect(items).to_have_count(len(history))
+    if history:  # newest first
+        expect(items.first).to_have_attribute("data-event", str(history[-1]["event"]))
     undone = [str(e["event"]) for e in history if e["undone"]]
     expect(page.locator("#history-list li.undone")).to_have_count(len(undone))
     rec = store.recommendation(SID)

@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 
 from prefopt.session.service import SessionService
 from prefopt.session.web import create_app
+from prefopt.session.web import pages as pages_module
 from prefopt.session.web.pages import describe_answer
 from prefopt.session.web.server import serve
 
@@ -64,6 +65,20 @@ def test_panel_defers_its_plots_to_their_own_fragment(client, service):
     plots = client.get(f"/sessions/{SID}/plots").text
     assert re.findall(r'<svg class="slice"[^>]* data-parameter="([^"]+)"', plots) == names
     assert client.get("/sessions/99/plots").status_code == 404
+
+
+def test_page_lists_the_newest_answers_and_counts_the_others(client, service, monkeypatch):
+    monkeypatch.setattr(pages_module, "HISTORY_SHOWN", 2)
+    for i in range(4):
+        trial = service.open_trial(SID)
+        kind = "continue" if "continue" in trial["answers"] else "skip"
+        service.answer(SID, trial["trial"], {"kind": kind}, f"hist-{i}")
+    history = service.history(SID)
+    html = client.get(f"/sessions/{SID}/panel").text
+    shown = [int(e) for e in re.findall(r'<li data-event="(\d+)"', html)]
+    assert shown == [e["event"] for e in reversed(history[-2:])]
+    assert f"and {len(history) - 2} earlier answers" in html
+    assert f'start="{len(history)}"' in html
 
 
 def test_picker_lists_every_subject_and_session(client, service):
