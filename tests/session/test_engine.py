@@ -96,7 +96,8 @@ def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
     svc.restore(sid, undone[-1])
     for k in range(3):
         t = svc.open_trial(sid)
-        svc.answer(sid, t["trial"], {"kind": "preference", "winner": 1}, f"again{k}")
+        ans = {"kind": "preference", "winner": 1} if t["pairs"] else {"kind": "continue"}
+        svc.answer(sid, t["trial"], ans, f"again{k}")
     chain = svc._get(sid).engine._chain
     assert sum(link.model is not None for link in chain) == 1  # only the tail keeps a model
     assert any(link.state is None for link in chain)  # some modes were dropped and refitted
