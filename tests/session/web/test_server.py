@@ -61,3 +61,29 @@ def test_listening_socket_is_tcp_so_asyncio_disables_nagle_on_connections():
             assert accepted.proto == socket.IPPROTO_TCP
     finally:
         sock.close()
+
+
+def test_serve_command_refuses_an_unknown_session_with_exit_status_2(store_path):
+    from typer.testing import CliRunner
+
+    from prefopt.cli import app
+
+    args = ["session", "serve", "--store", str(store_path), "--session", "99", "--port", "0"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2
+    assert "99" in result.output
+
+
+def test_serve_command_prints_the_address_and_runs_the_server(store_path, monkeypatch):
+    import uvicorn
+    from typer.testing import CliRunner
+
+    from prefopt.cli import app
+
+    ran = []
+    monkeypatch.setattr(uvicorn.Server, "run", lambda self, sockets=None: ran.append(sockets))
+    args = ["session", "serve", "--store", str(store_path), "--session", "1", "--port", "0"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "serving" in result.output and "http://127.0.0.1:" in result.output
+    assert len(ran) == 1 and len(ran[0]) == 1
