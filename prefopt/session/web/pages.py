@@ -140,16 +140,17 @@ def page_context(gw: Gateway, sid: int, *, with_plots: bool = True) -> dict[str,
             them after showing the next trial, which then appears sooner).
 
     Returns:
-        The template context: ``session, status, trial, gaits, parameters, history,
-        version, last_active, recommendation, plots, sessions``.
+        The template context: ``session, status, trial, answers, gaits, parameters,
+        coactive, history (newest first), history_hidden, labels, version,
+        can_undo, recommendation, plots (None without), sessions``.
 
     Raises:
         SessionNotFoundError: If the session does not exist.
     """
     with gw.locked():
         svc = gw.service
+        trial = svc.open_trial(sid)  # first: it may propose the next trial
         status = svc.status(sid)
-        trial = svc.open_trial(sid)
         history = svc.history(sid)
         recommendation = trial.get("recommendation") or svc.recommendation(sid)
         sessions = svc.sessions()
