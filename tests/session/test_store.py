@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 from pathlib import Path
 
@@ -152,3 +153,42 @@ def test_an_expired_lease_is_taken_over(tmp_path: Path):
     b.acquire_lease(sid, "owner-b", ttl=30)
     row = b.conn.execute("SELECT owner FROM leases WHERE session = ?", (sid,)).fetchone()
     assert row[0] == "owner-b"
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_two_processes_racing_for_one_trial_record_one_answer(tmp_path: Path):
+    path = tmp_path / "race.db"
+    store = EventStore(path)
+    sid, _ = store.create_session("S01", {})
+    store.close()
+    go_r, go_w = os.pipe()
+    pids = []
+    for who in range(4):
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - the children
+            code = 3
+            try:
+                os.close(go_w)
+                mine = EventStore(path)
+                os.read(go_r, 1)  # wait for the start
+
+                def only_one(new: list) -> bool:
+                    if any(e.type == "answer" and e.trial == 1 for e in new):
+                        raise SessionConflictError("trial 1 is closed")
+                    return False
+
+                try:
+                    mine.append(sid, "answer", 1, {"who": who}, token=f"c{who}", check=only_one)
+                    code = 0
+                except SessionConflictError:
+                    code = 1
+            finally:
+                os._exit(code)
+        pids.append(pid)
+    os.close(go_r)
+    os.write(go_w, b"x" * 4)
+    codes = sorted(os.WEXITSTATUS(os.waitpid(p, 0)[1]) for p in pids)
+    os.close(go_w)
+    assert codes == [0, 1, 1, 1]
+    answers = [e for e in EventStore(path).events(sid) if e.type == "answer"]
+    assert len(answers) == 1
