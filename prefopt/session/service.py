@@ -81,6 +81,7 @@ class SessionService:
         self.controller_dir = Path(controller_dir) if controller_dir is not None else None
         self._sessions: dict[int, _Session] = {}
         self._written: set[tuple[int, int]] = set()
+        self._action_cache: dict[int, list[dict[str, float]]] = {}  # proposal event -> actions
         self._lock = threading.RLock()
 
     # internals ----------------------------------------------------------------------
@@ -142,7 +143,7 @@ class SessionService:
             "subject": s.subject,
             "trial": prop.trial,
             "event": prop.event,
-            "actions": [self._action(s, it) for it in prop.items],
+            "actions": self._actions(s, prop),
             "points": prop.items,
             "num_new": prop.num_new,
             "pairs": prop.pairs,
@@ -411,11 +412,16 @@ class SessionService:
                 "last_event": st.last_event,
             }
 
-    def history(self, session_id: int) -> list[dict[str, Any]]:
-        """Every response in log order: ``event, trial, time, kind, answer, text, undone, token,
-        actions``."""
+    def history(self, session_id: int, last: int | None = None) -> list[dict[str, Any]]:
+        """Every response (or the ``last`` ones) in log order: ``event, trial, time, kind,
+        answer, text, undone, token, actions, pairs, num_new``."""
+        if last is not None and (isinstance(last, bool) or not isinstance(last, int) or last < 0):
+            raise InputDataError(f"last must be an int >= 0 or None, got {last!r}")
         with self._lock:
             s = self._get(session_id)
+            responses = s.state.responses if last is None else s.state.responses[-last:]
+            if last == 0:
+                responses = []
             return [
                 {
                     "event": r.event,
@@ -426,12 +432,19 @@ class SessionService:
                     "text": describe(r.kind, r.answer),
                     "undone": r.undone,
                     "token": r.token,
-                    "actions": [self._action(s, it) for it in r.proposal.items],
+                    "actions": self._actions(s, r.proposal),
                     "pairs": r.proposal.pairs,
                     "num_new": r.proposal.num_new,
                 }
-                for r in s.state.responses
+                for r in responses
             ]
+
+    def _actions(self, s: _Session, prop: Proposal) -> list[dict[str, float]]:
+        cached = self._action_cache.get(prop.event)
+        if cached is None:
+            cached = [self._action(s, it) for it in prop.items]
+            self._action_cache[prop.event] = cached
+        return [dict(a) for a in cached]
 
     def recommendation(self, session_id: int) -> dict[str, Any]:
         """Posterior-mean argmax: ``{"action": {name: value}, "point", "mean", "std"}``."""

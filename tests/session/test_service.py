@@ -312,3 +312,13 @@ def test_proposals_do_not_touch_the_global_rng(svc: SessionService):
     _answer_open(svc, sid, {"kind": "continue"}, "a")
     svc.open_trial(sid)
     assert torch.equal(torch.random.get_rng_state(), state)
+
+
+def test_history_last_gives_the_newest_responses(svc: SessionService):
+    sid = _mixed_session(svc, "cospar-2d", None, 6)
+    full = svc.history(sid)
+    assert svc.history(sid, last=3) == full[-3:]
+    assert svc.history(sid, last=0) == []
+    assert svc.history(sid, last=10_000) == full
+    with pytest.raises(InputDataError):
+        svc.history(sid, last=-1)
