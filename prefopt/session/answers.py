@@ -13,8 +13,8 @@ import math
 from typing import Any
 
 from prefopt.exceptions import InputDataError
+from prefopt.session.chain import coactive_target
 from prefopt.session.config import ANSWER_KINDS, SessionConfig
-from prefopt.session.engine import coactive_target
 from prefopt.session.log import Proposal
 
 __all__ = ["allowed_answers", "check_against_trial", "describe", "event_type", "normalize_answer"]

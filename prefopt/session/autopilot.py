@@ -31,8 +31,9 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
+from prefopt.session.chain import coactive_target
 from prefopt.session.config import SessionConfig
-from prefopt.session.engine import coactive_target, trial_seed
+from prefopt.session.engine import trial_seed
 from prefopt.simulation.users import SimulatedUser
 
 __all__ = ["AutopilotSubject", "make_subject", "run_autopilot"]

@@ -2,10 +2,12 @@ r"""The one service layer of live sessions, used by the CLI, the autopilot and t
 
 Every front end talks to :class:`SessionService`; it owns the store (the event
 log, the source of truth) and the engine (the model and the next proposal as a
-pure function of that log). Every method returns plain JSON-ready ``dict`` or
-``list`` values; every error is a :class:`~prefopt.exceptions.PrefoptError`
-subclass (:class:`~prefopt.session.errors.SessionError` and its children) that a
-web layer maps to a 4xx status.
+pure function of that log). Its methods return plain JSON-ready ``dict`` or
+``list`` values (but for the DataFrame of :meth:`SessionService.export_frame`
+and the model of :meth:`SessionService.model_at`); every error is a
+:class:`~prefopt.exceptions.PrefoptError` subclass
+(:class:`~prefopt.session.errors.SessionError` and its children) that a web
+layer maps to a 4xx status.
 
 Answer shapes accepted by :meth:`SessionService.answer`::
 
@@ -14,7 +16,12 @@ Answer shapes accepted by :meth:`SessionService.answer`::
     {"kind": "skip"}                             # recorded, not modelled
     {"kind": "invalid"}                          # recorded, not modelled
     {"kind": "coactive", "parameter": NAME, "direction": "more" | "less",
-     "size": "little" | "lot"}
+     "size": "little" | "lot"}                   # or "value": a value of NAME
+    {"kind": "continue"}                         # a trial that asks no question
+
+A trial asks at most one question: ``open_trial()["pairs"]`` is ``[[i, j]]``
+(``winner`` 0 is ``actions[i]``, shown as A) or ``[]`` (the first trial of an
+``n = 1, b = 1`` config, or a proposal that repeats the last action).
 """
 
 from __future__ import annotations

@@ -86,11 +86,11 @@ def test_trial_seeds_differ_by_trial_and_session_seed():
 def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
     tmp_path: Path, config: str, monkeypatch: pytest.MonkeyPatch
 ):
-    import prefopt.session.engine as engine_module
+    import prefopt.session.chain as chain_module
     from prefopt.session.replay import replay_session
 
-    monkeypatch.setattr(engine_module, "_RECENT", 2)
-    monkeypatch.setattr(engine_module, "_CHECKPOINT", 3)
+    monkeypatch.setattr(chain_module, "_RECENT", 2)
+    monkeypatch.setattr(chain_module, "_CHECKPOINT", 3)
     svc, sid = _session(tmp_path, config, 10)
     undone = [svc.undo(sid)["undone"] for _ in range(7)]
     svc.restore(sid, undone[-1])
