@@ -197,6 +197,33 @@ def test_a_second_page_answering_a_closed_trial_is_told_and_records_nothing(
     check_page_against_store(other, store)  # the refused page shows the store's state again
 
 
+def test_restore_brings_an_undone_answer_back_and_the_picker_switches_sessions(
+    page: Page, live: str, store: SessionService
+):
+    page.set_default_timeout(15_000)
+    other = store.new_session("cospar-2d", "S02")["session"]
+    page.goto(f"{live}/sessions/{SID}")
+    version = page.locator("#panel").get_attribute("data-version") or ""
+    page.keyboard.press("c")  # "Walked: next"
+    _after(page, version)
+    event = store.history(SID)[-1]["event"]
+    version = page.locator("#panel").get_attribute("data-version") or ""
+    page.get_by_role("button", name="Undo last").click()
+    _after(page, version)
+    assert store.history(SID)[-1]["undone"] is True
+    version = page.locator("#panel").get_attribute("data-version") or ""
+    page.locator(f'#history-list li[data-event="{event}"]').get_by_role(
+        "button", name="restore"
+    ).click()
+    _after(page, version)
+    assert store.history(SID)[-1]["undone"] is False
+    check_page_against_store(page, store)
+    page.get_by_label("subject and session").select_option(str(other))
+    expect(page).to_have_url(f"{live}/sessions/{other}")
+    expect(page.locator("#subject")).to_have_text("S02")
+    expect(page.locator("#trial-number")).to_have_text(str(store.status(other)["open_trial"]))
+
+
 def test_a_token_protected_page_works_once_opened_with_its_token(
     page: Page, store_path: Path, store: SessionService
 ):
