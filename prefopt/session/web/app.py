@@ -34,6 +34,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from prefopt.exceptions import InputDataError, PrefoptError, UnsupportedError
 from prefopt.session.errors import SessionConflictError, SessionNotFoundError, StoreError
@@ -89,6 +90,21 @@ def _error_response(request: Request, status: int, name: str, message: str) -> R
 
 async def _prefopt_error(request: Request, error: Exception) -> Response:
     return _error_response(request, status_for(error), type(error).__name__, str(error))
+
+
+async def _http_error(request: Request, error: Exception) -> Response:
+    """Routing errors (no such route, method not allowed) in the same shape as the rest."""
+    assert isinstance(error, StarletteHTTPException)
+    name = {404: "NotFound", 405: "MethodNotAllowed"}.get(error.status_code, "HTTPError")
+    message = str(error.detail)
+    if error.status_code == 404:
+        message = f"no page or API route at {request.url.path!r}"
+    elif error.status_code == 405:
+        message = f"{request.method} is not allowed on {request.url.path!r}"
+    response = _error_response(request, error.status_code, name, message)
+    for key, value in (error.headers or {}).items():
+        response.headers[key] = value
+    return response
 
 
 def _location(loc: tuple[Any, ...] | list[Any]) -> str:
@@ -173,6 +189,7 @@ def create_app(
     app.state.token_required = token is not None
     app.add_exception_handler(PrefoptError, _prefopt_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.include_router(router)
     app.include_router(pages)
     app.mount("/static", StaticFiles(directory=str(package / "static")), name="static")

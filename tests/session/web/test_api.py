@@ -249,3 +249,21 @@ def test_token_protected_app_refuses_requests_without_the_token(store_path, serv
         assert page.status_code == 200
         assert f'<span id="trial-number">{trial["trial"]}</span>' in page.text
         assert _post(client, f"/api/sessions/{SID}/answers", body).json()["recorded"] is True
+
+
+def test_unknown_route_and_wrong_method_answer_in_the_error_shape(client, store_path):
+    before = dump_store(store_path)
+    missing = client.get("/api/nothing")
+    assert missing.status_code == 404 and missing.json()["error"] == "NotFound"
+    wrong = client.delete(f"/api/sessions/{SID}/answers")
+    assert wrong.status_code == 405 and "DELETE is not allowed" in wrong.json()["message"]
+    assert "allow" in wrong.headers
+    assert dump_store(store_path) == before
+
+
+def test_app_opened_from_a_path_closes_its_store_at_shutdown(store_path):
+    app = create_app(store_path)
+    with TestClient(app) as c:
+        assert c.get(f"/api/sessions/{SID}/status").status_code == 200
+    with pytest.raises(Exception, match="closed"):
+        app.state.gateway.service.status(SID)
