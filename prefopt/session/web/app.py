@@ -95,9 +95,13 @@ async def _prefopt_error(request: Request, error: Exception) -> Response:
 async def _http_error(request: Request, error: Exception) -> Response:
     """Routing errors (no such route, method not allowed) in the same shape as the rest."""
     assert isinstance(error, StarletteHTTPException)
-    name = {404: "NotFound", 405: "MethodNotAllowed"}.get(error.status_code, "HTTPError")
+    name = {400: "MalformedJSON", 404: "NotFound", 405: "MethodNotAllowed"}.get(
+        error.status_code, "HTTPError"
+    )
     message = str(error.detail)
-    if error.status_code == 404:
+    if error.status_code == 400:  # FastAPI could not parse the body (e.g. nested too deep)
+        message = f"the body must be valid JSON of a reasonable depth: {error.detail}"
+    elif error.status_code == 404:
         message = f"no page or API route at {request.url.path!r}"
     elif error.status_code == 405:
         message = f"{request.method} is not allowed on {request.url.path!r}"

@@ -174,8 +174,9 @@ def test_refused_answer_gets_its_status_and_leaves_the_store_unchanged(
         (b'{"trial": 3}', "text/plain", 415, "application/json"),
         (b"trial=3", "application/x-www-form-urlencoded", 415, "application/json"),
         (b'{"pad": "' + b"x" * 20_000 + b'"}', "application/json", 413, "at most"),
+        (b'{"answer": ' + b"[" * 7000 + b"]" * 7000 + b"}", "application/json", 400, "valid JSON"),
     ],
-    ids=["truncated-json", "not-utf8", "text-plain", "form", "oversized"],
+    ids=["truncated-json", "not-utf8", "text-plain", "form", "oversized", "nested-too-deep"],
 )
 def test_malformed_body_is_refused_and_leaves_the_store_unchanged(
     client, store_path, content, content_type, status, fragment
