@@ -177,6 +177,13 @@ class ModelChain:
             self._sizes = [p.grid_size for p in config.parameters]
         self._chain: list[_Link] = []
         self._empty: _Link | None = None
+        # rows of the pair Gram matrix (and, on the grid, of A K(X, grid)) kept in
+        # growing buffers, keyed by what each comparison compares
+        self._keys: list[tuple] = []
+        self._G = torch.zeros(0, 0, dtype=_F64)
+        self._R: Tensor | None = (
+            None if self.grid is None else torch.zeros(0, self.grid.shape[0], dtype=_F64)
+        )
 
     # data ---------------------------------------------------------------------------
     def grid_index(self, x: list[float] | tuple[float, ...]) -> int:
@@ -195,6 +202,7 @@ class ModelChain:
         kinds: list,
         warm: LaplaceState | None,
         gram: Tensor | None = None,
+        rows: Tensor | None = None,
     ) -> PreferenceGP:
         C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
         W = torch.tensor(weights, dtype=_F64)
@@ -210,6 +218,8 @@ class ModelChain:
         if self.prior is not None:
             options["candidate_prior"] = self.prior
             options["candidate_index"] = torch.arange(X.shape[0])
+            if rows is not None and rows.shape[0] <= rows.shape[1]:
+                options["candidate_rows"] = rows  # (the model would gather them itself)
         return PreferenceGP(
             X,
             C,
@@ -302,8 +312,8 @@ class ModelChain:
         assert K is not None
         if self.grid is None:
             K = K[: X.shape[0], : X.shape[0]]  # the registry is a prefix of K's
-        gram = self._pair_gram(K, link.comps, link.kinds)
-        return self._model(X, link.comps, link.weights, link.kinds, warm, gram)
+        gram, rows = self._pair_gram(K, link)
+        return self._model(X, link.comps, link.weights, link.kinds, warm, gram, rows)
 
     def _state_at(self, i: int, K_box: Tensor | None) -> LaplaceState:
         """The mode of chain link ``i`` (-1: no data), refitted from a checkpoint if dropped."""
@@ -359,14 +369,51 @@ class ModelChain:
         out[:n0, n0:] = cross[:, :n0].transpose(-1, -2)
         return out
 
-    def _pair_gram(self, K: Tensor, comps: list, kinds: list) -> Tensor:
-        r""":math:`\tilde A K \tilde A^\top` of the comparisons (rows scaled by ``1 / s_k``)."""
-        C = torch.tensor(comps, dtype=torch.long).view(-1, 2)
-        inv = 1.0 / self.likelihood.scale(torch.tensor(kinds, dtype=torch.long)).to(K)  # m
-        w, l = C[:, 0], C[:, 1]
-        Kw, Kl = K[w], K[l]  # m x n
-        G = Kw[:, w] - Kw[:, l] - Kl[:, w] + Kl[:, l]  # m x m
-        return G * inv.unsqueeze(-1) * inv.unsqueeze(0)
+    def _pair_gram(self, K: Tensor, link: _Link) -> tuple[Tensor, Tensor | None]:
+        r""":math:`\tilde A K \tilde A^\top` of ``link``'s comparisons (rows scaled by
+        ``1 / s_k``) and, on the grid, :math:`\tilde A K(X, X_{grid})`.
+
+        Rows are cached in growing buffers keyed by the compared actions, so a
+        link that extends the previous one computes only its new rows.
+        """
+        m = len(link.comps)
+        keys = [
+            (self._key(link, w), self._key(link, l), k) for (w, l), k in zip(link.comps, link.kinds)
+        ]
+        valid = 0
+        limit = min(m, len(self._keys))
+        while valid < limit and self._keys[valid] == keys[valid]:
+            valid += 1
+        if m > self._G.shape[0]:
+            cap = max(16, 2 * m)
+            G = self._G.new_zeros(cap, cap)
+            G[: self._G.shape[0], : self._G.shape[0]] = self._G
+            self._G = G
+            if self._R is not None:
+                R = self._R.new_zeros(cap, self._R.shape[-1])
+                R[: self._R.shape[0]] = self._R
+                self._R = R
+        if valid < m:
+            C = torch.tensor(link.comps, dtype=torch.long).view(-1, 2)
+            inv = 1.0 / self.likelihood.scale(torch.tensor(link.kinds, dtype=torch.long)).to(K)
+            w, l = C[:, 0], C[:, 1]
+            for i in range(valid, m):  # row by row: the same bits however many are new
+                Kw, Kl = K[w[i]], K[l[i]]  # n
+                c = slice(0, i + 1)
+                row = (Kw[w[c]] - Kw[l[c]] - Kl[w[c]] + Kl[l[c]]) * inv[i] * inv[c]  # i + 1
+                self._G[i, c] = row
+                self._G[c, i] = row
+                if self._R is not None:
+                    self._R[i] = (Kw - Kl) * inv[i]
+            self._keys = keys  # else they extend these (a longer branch): keep them
+        cand_rows = self._R[:m].clone() if self._R is not None else None
+        return self._G[:m, :m].clone(), cand_rows
+
+    def _key(self, link: _Link, i: int) -> int | tuple[float, ...]:
+        """What index ``i`` stands for: a grid row, or a visited action (slot 0: none)."""
+        if self.grid is not None:
+            return i
+        return link.points[i - 1] if i > 0 else ()
 
     @torch.no_grad()
     def link(self, responses: list[Response]) -> _Link:
