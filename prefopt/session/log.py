@@ -90,6 +90,8 @@ class LogState:
     proposals: dict[int, Proposal] = field(default_factory=dict)
     last_event: int = 0
     _active: list[Response] | None = field(default=None, repr=False)
+    _by_event: dict[int, Response] = field(default_factory=dict, repr=False)
+    _answered: int | None = field(default=None, repr=False)
 
     @property
     def active(self) -> list[Response]:
@@ -109,18 +111,14 @@ class LogState:
     @property
     def trials_answered(self) -> int:
         """Active responses that are answers (not skip, invalid or continue)."""
-        return sum(
-            1
-            for r in self.responses
-            if not r.undone and r.kind not in ("skip", "invalid", "continue")
-        )
+        if self._answered is None:
+            skipped = ("skip", "invalid", "continue")
+            self._answered = sum(1 for r in self.active if r.kind not in skipped)
+        return self._answered
 
     def response(self, event_id: int) -> Response | None:
         """The response recorded by event ``event_id`` (None if there is none)."""
-        for r in self.responses:
-            if r.event == event_id:
-                return r
-        return None
+        return self._by_event.get(event_id)
 
     def last_active(self) -> Response | None:
         """The response that ``undo`` removes: the active one of the highest trial."""
@@ -133,7 +131,7 @@ def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
     state = state or LogState()
     for e in events:
         state.last_event = e.id
-        state._active = None
+        state._active, state._answered = None, None
         if e.type == "proposal":
             prop = Proposal.from_event(e)
             state.proposals[prop.trial] = prop
@@ -142,7 +140,9 @@ def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
             assert e.trial is not None
             prop = state.open if state.open is not None else state.proposals[e.trial]
             kind = e.payload.get("kind", e.type)
-            state.responses.append(Response(e.id, e.trial, kind, e.payload, e.time, e.token, prop))
+            response = Response(e.id, e.trial, kind, e.payload, e.time, e.token, prop)
+            state.responses.append(response)
+            state._by_event[e.id] = response
             state.open = None
         elif e.type == "undo":
             target = state.response(int(e.payload["target"]))
