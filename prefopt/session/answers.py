@@ -61,7 +61,7 @@ def normalize_answer(answer: object) -> dict[str, Any]:
         )
     if kind == "preference":
         winner = answer.get("winner")
-        if isinstance(winner, bool) or winner not in (0, 1):
+        if isinstance(winner, bool) or not isinstance(winner, int) or winner not in (0, 1):
             raise InputDataError(f"a preference needs 'winner' 0 (A) or 1 (B), got {winner!r}")
     if kind == "coactive":
         if "value" in answer and ("direction" in answer or "size" in answer):

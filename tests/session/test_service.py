@@ -209,6 +209,10 @@ def test_controller_files_hold_each_trials_action(tmp_path: Path):
         (lambda s, sid: s.answer(sid, 99, {"kind": "tie"}, "x"), SessionNotFoundError),
         (lambda s, sid: s.answer(sid, 1, {"kind": "tie"}, "x"), SessionConflictError),
         (lambda s, sid: s.answer(sid, 2, {"kind": "preference", "winner": 2}, "x"), InputDataError),
+        (
+            lambda s, sid: s.answer(sid, 2, {"kind": "preference", "winner": 1.0}, "x"),
+            InputDataError,
+        ),
         (lambda s, sid: s.answer(sid, 2, {"kind": "love"}, "x"), InputDataError),
         (lambda s, sid: s.answer(sid, 2, ["tie"], "x"), InputDataError),  # type: ignore[arg-type]
         (lambda s, sid: s.answer(sid, 2, {"kind": "tie", "extra": 1}, "x"), InputDataError),
