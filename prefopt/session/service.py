@@ -95,14 +95,15 @@ class SessionService(SessionViews):
             if s.state.open is not None:
                 return s.state.open
             trial = s.state.next_trial
+            basis = [r.event for r in s.state.active]
             payload = s.engine.propose(s.state.active, trial)
 
-            def check(new: list[Event], trial: int = trial) -> bool:
+            def check(new: list[Event], trial: int = trial, basis: list[int] = basis) -> bool:
                 self._catch_up(s, new)
                 if s.state.open is not None:
                     return True  # another process proposed it meanwhile
-                if s.state.next_trial != trial:
-                    raise _Retry
+                if s.state.next_trial != trial or [r.event for r in s.state.active] != basis:
+                    raise _Retry  # the log moved on while the proposal was computed
                 return False
 
             try:
@@ -119,7 +120,11 @@ class SessionService(SessionViews):
                 continue
             if event is not None:
                 fold([event], s.state)
-        assert s.state.open is not None
+        if s.state.open is None:
+            raise SessionConflictError(
+                f"session {s.id} keeps changing under this process (another client is "
+                "answering); try again"
+            )
         return s.state.open
 
     def _write_controller(self, s: _Session, trial: dict[str, Any]) -> None:

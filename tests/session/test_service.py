@@ -15,6 +15,7 @@ from prefopt.session.autopilot import run_autopilot
 from prefopt.session.errors import SessionConflictError, SessionNotFoundError
 from prefopt.session.replay import replay_session
 from prefopt.session.service import SessionService
+from prefopt.session.store import EventStore
 
 
 def _dump(path: Path) -> list[tuple]:
@@ -326,3 +327,33 @@ def test_history_last_gives_the_newest_responses(svc: SessionService):
     assert svc.history(sid, last=10_000) == full
     with pytest.raises(InputDataError):
         svc.history(sid, last=-1)
+
+
+def test_a_proposal_computed_while_another_process_changes_the_log_is_recomputed(
+    tmp_path: Path,
+):
+    a = SessionService(tmp_path / "s.db")
+    sid = a.new_session("cospar-2d", "S01")["session"]
+    _answer_open(a, sid, {"kind": "continue"}, "a1")
+    _answer_open(a, sid, {"kind": "preference", "winner": 0}, "a2")
+    third = a.open_trial(sid)
+    other = EventStore(tmp_path / "s.db")  # another process that dies before proposing
+    ev, _ = other.append(sid, "answer", third["trial"], {"kind": "preference", "winner": 0})
+    engine = a._get(sid).engine
+    real = engine.propose
+    calls = []
+
+    def interleaved(active, trial):
+        calls.append(trial)
+        if len(calls) == 1:  # meanwhile: undo that answer and answer the other way
+            assert ev is not None
+            other.append(sid, "undo", third["trial"], {"target": ev.id})
+            other.append(sid, "answer", third["trial"], {"kind": "preference", "winner": 1})
+        return real(active, trial)
+
+    engine.propose = interleaved  # type: ignore[method-assign]
+    fourth = a.open_trial(sid)
+    assert fourth["trial"] == third["trial"] + 1 and len(calls) == 2
+    assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
+    a.close()
+    other.close()
