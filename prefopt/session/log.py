@@ -22,6 +22,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from prefopt.session.errors import StoreError
 from prefopt.session.store import Event
 
 __all__ = ["RESPONSE_TYPES", "LogState", "Proposal", "Response", "fold"]
@@ -127,7 +128,12 @@ class LogState:
 
 
 def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
-    """Fold events (in log order) into a :class:`LogState` (continuing ``state``)."""
+    """Fold events (in log order) into a :class:`LogState` (continuing ``state``).
+
+    Raises:
+        StoreError: On a log no session can have written (a response to a trial
+            that is not open, an undo or restore of no response).
+    """
     state = state or LogState()
     for e in events:
         state.last_event = e.id
@@ -137,23 +143,33 @@ def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
             state.proposals[prop.trial] = prop
             state.open = prop
         elif e.type in RESPONSE_TYPES:
-            assert e.trial is not None
-            prop = state.open if state.open is not None else state.proposals[e.trial]
+            if state.open is None or e.trial != state.open.trial:
+                open_trial = None if state.open is None else state.open.trial
+                raise StoreError(
+                    f"corrupt log: event {e.id} answers trial {e.trial}, but the open trial "
+                    f"is {open_trial}"
+                )
+            prop = state.open
             kind = e.payload.get("kind", e.type)
             response = Response(e.id, e.trial, kind, e.payload, e.time, e.token, prop)
             state.responses.append(response)
             state._by_event[e.id] = response
             state.open = None
         elif e.type == "undo":
-            target = state.response(int(e.payload["target"]))
-            assert target is not None
+            target = _target(state, e)
             target.undone, target.undo_event = True, e.id
             state.open = target.proposal
             state.proposals[target.trial] = target.proposal
         elif e.type == "restore":
-            target = state.response(int(e.payload["target"]))
-            assert target is not None
+            target = _target(state, e)
             target.undone, target.undo_event = False, None
             if state.open is not None and state.open.trial == target.trial:
                 state.open = None
     return state
+
+
+def _target(state: LogState, e: Event) -> Response:
+    target = state.response(int(e.payload.get("target", -1)))
+    if target is None:
+        raise StoreError(f"corrupt log: event {e.id} ({e.type}) names no response")
+    return target
