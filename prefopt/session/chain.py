@@ -7,8 +7,9 @@ so a live session pays one warm-started fit per answer, an undo returns to
 the previous link, and a replay of the same log from scratch walks the same
 chain and reproduces every model bit for bit.
 
-Memory stays bounded: only the tail keeps its model (and, in a box, the
-prior covariance of the visited actions); the links behind it keep their
+Memory stays bounded: only the tail and the link before it (an undo's target)
+keep their model (and, in a box, the prior covariance of the visited
+actions); the links behind them keep their
 Laplace mode for a while and then only at checkpoints, from which a deeper
 undo refits (deterministically, so with the same bits).
 
@@ -123,7 +124,7 @@ class _Link:
     weights: list[float]
     kinds: list[int]
     buffer: list[tuple[float, ...]]
-    model: PreferenceGP | None  # kept on the chain's tail only
+    model: PreferenceGP | None  # kept on the tail and the link before it (for an undo)
     K: Tensor | None = None  # box, tail only: prior covariance of the registry (placeholder first)
     mean: Tensor | None = None  # box: posterior mean on the registry
     recommendation: tuple[Tensor, float, float] | None = None
@@ -433,7 +434,7 @@ class ModelChain:
         for r in records[keep:]:
             prev = self._step(prev, r)
             self._chain.append(prev)
-            self._retire(len(self._chain) - 2)
+            self._retire(len(self._chain) - 3)  # the tail and the link before it keep theirs
         return prev
 
     @torch.no_grad()

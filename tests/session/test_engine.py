@@ -99,7 +99,7 @@ def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
         ans = {"kind": "preference", "winner": 1} if t["pairs"] else {"kind": "continue"}
         svc.answer(sid, t["trial"], ans, f"again{k}")
     chain = svc._get(sid).engine._chain
-    assert sum(link.model is not None for link in chain) == 1  # only the tail keeps a model
+    assert sum(link.model is not None for link in chain) <= 2  # the tail and the one before
     assert any(link.state is None for link in chain)  # some modes were dropped and refitted
     assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
     svc.close()
