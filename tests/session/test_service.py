@@ -357,3 +357,24 @@ def test_a_proposal_computed_while_another_process_changes_the_log_is_recomputed
     assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
     a.close()
     other.close()
+
+
+def test_duel_schedule_n2_b0_asks_about_two_new_actions(tmp_path: Path):
+    path = tmp_path / "duel.toml"
+    path.write_text(
+        'name = "duel"\nseed = 5\n[strategy]\nkind = "linecospar"\nn = 2\nb = 0\n'
+        '[model]\npreset = "linecospar"\n'
+        '[[parameters]]\nname = "a"\nlower = 0\nupper = 1\nstep = 0.05\n'
+        '[[parameters]]\nname = "b"\nunit = "s"\nlower = 1\nupper = 3\nstep = 0.1\n'
+    )
+    svc = SessionService(tmp_path / "s.db")
+    sid = svc.new_session(path, "S01")["session"]
+    for k in range(6):
+        t = svc.open_trial(sid)
+        assert len(t["actions"]) == 2 and t["num_new"] == 2
+        ans = {"kind": "preference", "winner": k % 2} if t["pairs"] else {"kind": "continue"}
+        assert t["pairs"] in ([[0, 1]], [])
+        svc.answer(sid, t["trial"], ans, f"d{k}")
+    assert all(1 <= a["b"] <= 3 for h in svc.history(sid) for a in h["actions"])
+    assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
+    svc.close()
