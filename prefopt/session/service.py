@@ -139,7 +139,14 @@ class SessionService(SessionViews):
 
     # API ----------------------------------------------------------------------------
     def new_session(self, config: str | Path | SessionConfig, subject: str) -> dict[str, Any]:
-        """Create a session; returns ``{"session": id, "subject", "config", "open_trial"}``.
+        """Create a session, record its first proposal, and write it for the controller.
+
+        Args:
+            config: A TOML file, the name of a shipped config or a :class:`SessionConfig`.
+            subject: The subject's name (e.g. ``S01``).
+
+        Returns:
+            ``{"session": id, "subject", "config": name, "open_trial": 1}``.
 
         Raises:
             InputDataError: On a bad config or an empty subject.
@@ -158,6 +165,9 @@ class SessionService(SessionViews):
 
     def open_trial(self, session_id: int) -> dict[str, Any]:
         """The open trial (proposed, recorded and written for the controller when due).
+
+        Args:
+            session_id: The session.
 
         Returns:
             ``{"session", "subject", "trial", "event", "actions": [{name: value}, ...],
@@ -181,6 +191,12 @@ class SessionService(SessionViews):
 
         The answer is acknowledged (this returns) only after its commit is
         durable; the next trial is then proposed.
+
+        Args:
+            session_id: The session.
+            trial: The trial answered (must be the open one).
+            answer: See the module docstring.
+            token: Client token: a retry with the same token and answer records nothing.
 
         Returns:
             ``{"session", "trial", "event", "recorded": bool (False for a repeated
@@ -240,13 +256,20 @@ class SessionService(SessionViews):
             }
 
     def undo(self, session_id: int, token: str | None = None) -> dict[str, Any]:
-        """Undo the last active response; its trial is open again.
+        """Undo the last active response; its trial is open again, with the same proposal.
+
+        Args:
+            session_id: The session.
+            token: Optional client token (a double click undoes once).
 
         Returns:
-            ``{"session", "undone": event id, "trial", "open_trial", "event"}``.
+            ``{"session", "event", "undone": event id of the response, "trial",
+            "recorded", "open_trial"}``.
 
         Raises:
-            SessionConflictError: If there is nothing to undo.
+            SessionNotFoundError: If there is no such session.
+            SessionConflictError: If there is nothing to undo, or the last answer
+                changed meanwhile.
         """
         with self._lock:
             s = self._get(session_id)
@@ -284,7 +307,15 @@ class SessionService(SessionViews):
             }
 
     def restore(self, session_id: int, event_id: int, token: str | None = None) -> dict[str, Any]:
-        """Restore an undone response (event ``event_id``).
+        """Restore an undone response.
+
+        Args:
+            session_id: The session.
+            event_id: The event of the undone response (see :meth:`history`).
+            token: Optional client token.
+
+        Returns:
+            ``{"session", "event", "restored": event_id, "recorded", "open_trial"}``.
 
         Raises:
             SessionNotFoundError: If the event is not a response of the session.
@@ -338,6 +369,12 @@ class SessionService(SessionViews):
         The lease is renewed in the background and given back on exit; a
         holder that died is taken over once its lease expires (at once on the
         same host).
+
+        Args:
+            session_id: The session served, or None for the store.
+
+        Returns:
+            A context manager.
 
         Raises:
             SessionConflictError: If another live process holds the lease.

@@ -80,12 +80,27 @@ class SessionViews:
         }
 
     def config(self, session_id: int) -> SessionConfig:
-        """The config a session was created with."""
+        """The config a session was created with.
+
+        Args:
+            session_id: The session.
+
+        Returns:
+            Its :class:`~prefopt.session.config.SessionConfig`.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+        """
         with self._lock:
             return self._get(session_id).config
 
     def sessions(self) -> list[dict[str, Any]]:
-        """Every session of the store: ``session, subject, config, created, trials_answered``."""
+        """Every session of the store (the subject/session picker).
+
+        Returns:
+            ``[{"session", "subject", "config", "created", "trials_answered",
+            "open_trial"}]`` in creation order.
+        """
         with self._lock:
             out = []
             for row in self.store.sessions():
@@ -103,8 +118,19 @@ class SessionViews:
             return out
 
     def status(self, session_id: int) -> dict[str, Any]:
-        """``{"session", "subject", "config", "trials_answered", "open_trial", "responses",
-        "undone", "skipped", "invalid", "last_event"}``."""
+        """Where a session stands.
+
+        Args:
+            session_id: The session.
+
+        Returns:
+            ``{"session", "subject", "config", "trials_answered" (answers not
+            undone, skips and continues not counted), "open_trial", "responses",
+            "undone", "skipped", "invalid", "last_event"}``.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+        """
         with self._lock:
             s = self._get(session_id)
             st = s.state
@@ -123,8 +149,20 @@ class SessionViews:
             }
 
     def history(self, session_id: int, last: int | None = None) -> list[dict[str, Any]]:
-        """Every response (or the ``last`` ones) in log order: ``event, trial, time, kind,
-        answer, text, undone, token, actions, pairs, num_new``."""
+        """Every response (or the ``last`` ones) in log order.
+
+        Args:
+            session_id: The session.
+            last: Only the newest ``last`` responses (None: all).
+
+        Returns:
+            ``[{"event", "trial", "time", "kind", "answer", "text", "undone",
+            "token", "actions", "pairs", "num_new"}]``.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+            InputDataError: If ``last`` is negative.
+        """
         if last is not None and (isinstance(last, bool) or not isinstance(last, int) or last < 0):
             raise InputDataError(f"last must be an int >= 0 or None, got {last!r}")
         with self._lock:
@@ -157,16 +195,35 @@ class SessionViews:
         return [dict(a) for a in cached]
 
     def recommendation(self, session_id: int) -> dict[str, Any]:
-        """Posterior-mean argmax: ``{"action": {name: value}, "point", "mean", "std"}``."""
+        """The current recommendation: the posterior-mean argmax and its uncertainty.
+
+        Args:
+            session_id: The session.
+
+        Returns:
+            ``{"action": {name: value}, "point" (normalized), "mean", "std",
+            "trials_answered"}``.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+        """
         with self._lock:
             return self._recommendation(self._get(session_id))
 
     def posterior_slices(self, session_id: int, points: int = 41) -> dict[str, Any]:
         """Posterior mean and std along each parameter through the recommendation.
 
+        Args:
+            session_id: The session.
+            points: Points per slice (parameters with fewer grid values get those).
+
         Returns:
             ``{"session", "recommendation", "slices": [{"name", "unit", "lower",
             "upper", "x", "mean", "std", "at"}]}`` in physical units.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+            InputDataError: If ``points`` is not an int in [2, 500].
         """
         if isinstance(points, bool) or not isinstance(points, int) or not 2 <= points <= 500:
             raise InputDataError(f"points must be an int in [2, 500], got {points!r}")
@@ -197,9 +254,18 @@ class SessionViews:
         """Tidy responses as a pandas DataFrame (one session or all).
 
         One row per response (undone ones too): ``subject, session, trial, event,
-        time`` (UTC, ISO 8601), the executed action's parameters, ``other_<name>``
-        for the action it was compared with, ``answer`` (A, B, no preference,
-        ...), ``kind``, ``undone``.
+        time`` (UTC), the executed action's parameters, ``other_<name>`` for the
+        action it was compared with, ``answer`` (A, B, no preference, ...),
+        ``kind``, ``undone``.
+
+        Args:
+            session_id: One session, or None for every session of the store.
+
+        Returns:
+            The ``pandas.DataFrame``.
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
         """
         from prefopt.session.export import export_frame
 
@@ -209,7 +275,19 @@ class SessionViews:
             return export_frame([(s.id, s.subject, s.config, self.history(s.id)) for s in sessions])
 
     def model_at(self, session_id: int, trial: int | None = None) -> Any:
-        """The model fitted on the active responses to trials before ``trial`` (None: all)."""
+        """The model of a session fitted on the active responses to trials before ``trial``.
+
+        Args:
+            session_id: The session.
+            trial: The first trial left out (None: every active response).
+
+        Returns:
+            The :class:`~prefopt.models.preference_gp.PreferenceGP` (normalized actions).
+
+        Raises:
+            SessionNotFoundError: If there is no such session.
+            InputDataError: If ``trial`` is not an int >= 1.
+        """
         with self._lock:
             s = self._get(session_id)
             active = s.state.active
