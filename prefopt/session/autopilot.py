@@ -60,7 +60,15 @@ class AutopilotSubject:
     skip_rate: float = 0.02
 
     def answer(self, config: SessionConfig, trial: dict[str, Any]) -> dict[str, Any]:
-        """The answer to an open trial (a dict of :meth:`SessionService.open_trial`)."""
+        """The answer to an open trial.
+
+        Args:
+            config: The session's config.
+            trial: A dict of :meth:`SessionService.open_trial`.
+
+        Returns:
+            An answer dict for :meth:`SessionService.answer`.
+        """
         g = torch.Generator().manual_seed(trial_seed(self.seed, int(trial["event"])))
         u = torch.rand(2, generator=g, dtype=torch.float64).tolist()
         kinds = trial["answers"]
@@ -106,6 +114,13 @@ class AutopilotSubject:
 
 def make_subject(spec: str, config: SessionConfig) -> AutopilotSubject:
     """Build the subject ``exo:SEED`` or ``cospar-2d:FUNCTION`` for ``config``.
+
+    Args:
+        spec: ``exo:SEED`` or ``cospar-2d:FUNCTION`` (0-99).
+        config: The session's config (the subject must be able to judge it).
+
+    Returns:
+        The :class:`AutopilotSubject`.
 
     Raises:
         InputDataError: On an unknown kind, a bad value, or a config whose

@@ -333,6 +333,12 @@ def shipped_configs() -> tuple[str, ...]:
 def load_config(config: str | Path | SessionConfig) -> SessionConfig:
     """A config from a TOML file, a shipped name (``exo-gait``, ``cospar-2d``) or as is.
 
+    Args:
+        config: A path to a TOML file, a shipped config's name, or a config.
+
+    Returns:
+        The :class:`SessionConfig`.
+
     Raises:
         InputDataError: If the file does not exist or is not a valid config.
     """

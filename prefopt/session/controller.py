@@ -23,6 +23,13 @@ __all__ = ["inside", "write_json_atomic"]
 def inside(folder: str | Path, name: str | Path) -> Path:
     """``folder / name`` resolved, refusing anything outside ``folder``.
 
+    Args:
+        folder: The permitted folder (must exist).
+        name: A path relative to it.
+
+    Returns:
+        The resolved path.
+
     Raises:
         InputDataError: If the folder does not exist or the path leaves it.
     """
@@ -40,6 +47,11 @@ def inside(folder: str | Path, name: str | Path) -> Path:
 
 def write_json_atomic(folder: str | Path, name: str | Path, payload: dict[str, Any]) -> Path:
     """Write ``payload`` as JSON to ``folder / name`` atomically and durably.
+
+    Args:
+        folder: The permitted folder.
+        name: The file name inside it.
+        payload: JSON-ready data.
 
     Returns:
         The path written.

@@ -29,7 +29,15 @@ __all__ = ["Engine", "coactive_target", "trial_seed"]
 
 
 def trial_seed(seed: int, trial: int) -> int:
-    """The generator seed of trial ``trial`` of a session seeded ``seed``."""
+    """The generator seed of a trial: a pure function of the session seed and the trial.
+
+    Args:
+        seed: The session's seed.
+        trial: The trial number.
+
+    Returns:
+        A seed in ``[0, 2^63 - 1)``.
+    """
     return (int(seed) * 1_000_003 + int(trial) * 7_919 + 17) % (2**63 - 1)
 
 
@@ -55,6 +63,10 @@ class Engine(ModelChain):
     @torch.no_grad()
     def propose(self, responses: list[Response], trial: int) -> dict[str, Any]:
         """The proposal of ``trial`` after the active ``responses``.
+
+        Args:
+            responses: The active responses, in trial order (``LogState.active``).
+            trial: The trial proposed (it seeds the generator).
 
         Returns:
             The payload of a ``proposal`` event: ``items`` (normalized, new ones
@@ -107,7 +119,15 @@ class Engine(ModelChain):
 
     @torch.no_grad()
     def recommendation(self, responses: list[Response]) -> tuple[Tensor, float, float]:
-        """Posterior-mean argmax: `d` normalized action, its mean and standard deviation."""
+        """Posterior-mean argmax over the candidates (grid, or visited actions).
+
+        Args:
+            responses: The active responses, in trial order.
+
+        Returns:
+            ``(x, mean, std)``: the `d` normalized action, its posterior mean and
+            standard deviation.
+        """
         link = self.link(responses)
         if link.recommendation is None:
             link.recommendation = self._recommend(link, responses)

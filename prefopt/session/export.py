@@ -18,12 +18,17 @@ EXPORT_COLUMNS = ("subject", "session", "trial", "event", "time")
 def export_frame(
     sessions: list[tuple[int, str, SessionConfig, list[dict[str, Any]]]],
 ) -> pd.DataFrame:
-    """Rows ``subject, session, trial, event, time, <params>, other_<params>, answer, kind,
-    undone`` from ``(session id, subject, config, history)`` tuples.
+    """Tidy rows of responses, one per response (undone ones too).
 
-    ``time`` is the UTC commit time (``datetime64[ns, UTC]``); the parameters are
-    those of the trial's (first) new action, ``other_<name>`` those of the
-    action it was compared with (NaN when the trial asked no question).
+    Args:
+        sessions: ``(session id, subject, config, history)`` per session, the
+            history as :meth:`SessionService.history` returns it.
+
+    Returns:
+        A DataFrame with columns ``subject, session, trial, event, time`` (UTC),
+        the parameters of the trial's (first) new action, ``other_<name>`` of the
+        action it was compared with (NaN when none), ``answer``, ``kind``,
+        ``undone``.
     """
     rows: list[dict[str, Any]] = []
     names: list[str] = []

@@ -130,6 +130,13 @@ class LogState:
 def fold(events: Iterable[Event], state: LogState | None = None) -> LogState:
     """Fold events (in log order) into a :class:`LogState` (continuing ``state``).
 
+    Args:
+        events: Events of one session, in log order.
+        state: A state to continue (None: a new one).
+
+    Returns:
+        The state after the events.
+
     Raises:
         StoreError: On a log no session can have written (a response to a trial
             that is not open, an undo or restore of no response).

@@ -20,6 +20,10 @@ __all__ = ["replay_session"]
 def replay_session(service: Any, session_id: int) -> dict[str, Any]:
     """Recompute the proposals of ``session_id`` and compare them with the log.
 
+    Args:
+        service: A :class:`~prefopt.session.service.SessionService` on the store.
+        session_id: The session.
+
     Returns:
         ``{"session", "proposals": count, "identical": bool, "mismatches": [event ids]}``.
     """

@@ -198,6 +198,12 @@ class EventStore:
     def session(self, session_id: int) -> dict[str, Any]:
         """One session's row.
 
+        Args:
+            session_id: The session id.
+
+        Returns:
+            ``{"id", "subject", "config" (dict), "created"}``.
+
         Raises:
             SessionNotFoundError: If there is no such session.
         """
@@ -215,7 +221,15 @@ class EventStore:
         return {"id": row[0], "subject": row[1], "config": json.loads(row[2]), "created": row[3]}
 
     def events(self, session_id: int, after: int = 0) -> list[Event]:
-        """The events of a session with ``id > after``, in log order."""
+        """The events of a session with ``id > after``, in log order.
+
+        Args:
+            session_id: The session id.
+            after: Only events after this id (0: all).
+
+        Returns:
+            The :class:`Event` list.
+        """
         with self._lock:
             rows = self.conn.execute(
                 "SELECT id, session, trial, type, payload, time, token FROM events "
@@ -226,7 +240,15 @@ class EventStore:
 
     # writes -------------------------------------------------------------------------
     def create_session(self, subject: str, config: dict[str, Any]) -> tuple[int, Event]:
-        """Add a session and its ``created`` event (one transaction)."""
+        """Add a session and its ``created`` event (one durable transaction).
+
+        Args:
+            subject: The subject's name.
+            config: The session config as JSON-ready data.
+
+        Returns:
+            ``(session id, the created event)``.
+        """
         now = time.time()
         text = json.dumps(config, sort_keys=True)
         with self._lock:
@@ -334,6 +356,11 @@ class EventStore:
         A lease whose holder expired, or whose holder process on this host is
         gone, is taken over; one held by ``owner`` is renewed.
 
+        Args:
+            key: Session id, or 0 for the store.
+            owner: A token naming the holder (unique per holder).
+            ttl: Seconds until the lease expires unless renewed.
+
         Raises:
             SessionConflictError: If another live holder has it.
         """
@@ -364,7 +391,12 @@ class EventStore:
                 raise
 
     def release_lease(self, key: int, owner: str) -> None:
-        """Give the lease ``key`` back if ``owner`` holds it."""
+        """Give the lease ``key`` back if ``owner`` holds it.
+
+        Args:
+            key: Session id, or 0 for the store.
+            owner: The holder's token.
+        """
         with self._lock:
             self.conn.execute("DELETE FROM leases WHERE session = ? AND owner = ?", (key, owner))
 
