@@ -277,6 +277,7 @@ def export(
     out: Path = typer.Option(..., "--out", help="CSV file to write."),
     session: int = typer.Option(None, "--session", help="One session (default: all)."),
     root: Path = typer.Option(None, "--root", help="Refuse --out outside this folder."),
+    as_json: bool = JSON,
 ) -> None:
     """Tidy CSV: subject, session, trial, time, parameters, answer, kind, undone."""
     with _service(store) as svc:
@@ -290,7 +291,8 @@ def export(
             raise InputDataError(f"the folder of --out {str(out)!r} does not exist")
         frame = svc.export_frame(session)
         frame.to_csv(target, index=False)
-    console.print(f"wrote {len(frame)} rows to {target}")
+    out_info = {"rows": len(frame), "out": str(target)}
+    _emit(out_info, as_json, lambda o: console.print(f"wrote {o['rows']} rows to {o['out']}"))
 
 
 @session_app.command()

@@ -101,8 +101,11 @@ def test_export_csv_is_tidy_and_equals_the_frame(store: Path, tmp_path: Path):
     _run("undo", *s)
     out = tmp_path / "out" / "rows.csv"
     out.parent.mkdir()
-    res = _run("export", "--store", str(store), "--out", str(out), "--root", str(out.parent))
+    res = _run(
+        "export", "--store", str(store), "--out", str(out), "--root", str(out.parent), "--json"
+    )
     assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["out"] == str(out.resolve())
     frame = pd.read_csv(out)
     expected = SessionService(store).export_frame()
     assert list(frame.columns) == list(expected.columns)
