@@ -1,17 +1,23 @@
 r"""The model chain of a session: the data and model after each active response.
 
-The model of a list of responses is defined as a chain: the model of each
-prefix is the Newton mode warm-started from the model of the prefix one
-shorter (as the simulated loop does). :class:`ModelChain` caches the chain,
-so a live session pays one warm-started fit per answer, an undo returns to
-the previous link, and a replay of the same log from scratch walks the same
-chain and reproduces every model bit for bit.
+:class:`ModelChain` keeps one link per active response: the comparisons,
+weights and kinds so far, the visited actions (box), the buffer. The rows of
+the pair Gram matrix :math:`\tilde A K \tilde A^\top` (and, on the grid, of
+:math:`\tilde A K(X, X_{grid})`) are computed once, row by row, and kept in
+growing buffers, so an answer adds one row.
 
-Memory stays bounded: only the tail and the link before it (an undo's target)
-keep their model (and, in a box, the prior covariance of the visited
-actions); the links behind them keep their
-Laplace mode for a while and then only at checkpoints, from which a deeper
-undo refits (deterministically, so with the same bits).
+The model of the first ``k`` responses is a pure function of them: every
+``_CHECKPOINT`` responses it is fitted from scratch (a checkpoint), and in
+between the Newton mode is warm-started from the last checkpoint's mode
+(whose factor, bordered with the newer rows, drives cheap chord steps). So a
+live session pays one warm-started fit per answer, an undo is a step back
+along the chain, a session resumed in a new process needs two fits whatever
+its length, and a replay from scratch reproduces every model bit for bit.
+
+Memory stays bounded: models are fitted when asked for and kept only on the
+tail and the link before it (an undo's target), with the prior covariance of
+the visited actions (box); the modes of the newest checkpoints are kept, older
+ones are refitted when an undo goes back that far.
 
 What each response contributes (``w ≻ l`` rows; ``kinds`` per
 :class:`~prefopt.data.ComparisonKind`):
@@ -124,17 +130,16 @@ class _Link:
     weights: list[float]
     kinds: list[int]
     buffer: list[tuple[float, ...]]
-    model: PreferenceGP | None  # kept on the tail and the link before it (for an undo)
+    model: PreferenceGP | None  # fitted when needed; kept on the tail and the link before it
     K: Tensor | None = None  # box, tail only: prior covariance of the registry (placeholder first)
     mean: Tensor | None = None  # box: posterior mean on the registry
     recommendation: tuple[Tensor, float, float] | None = None
-    state: LaplaceState | None = None  # the mode, kept for recent links and checkpoints
-    changed: bool = True  # False: same data as the previous link (same model)
 
 
-#: Links behind the tail that keep their Laplace state, and the checkpoint spacing
-#: beyond them: an undo deeper than that refits from the nearest checkpoint.
-_RECENT, _CHECKPOINT = 20, 25
+#: Every ``_CHECKPOINT`` responses the model is fitted from scratch (a checkpoint);
+#: the models between are warm-started from the last checkpoint's mode. The modes
+#: of the newest ``_ANCHORS_KEPT`` checkpoints are kept (older ones are refitted).
+_CHECKPOINT, _ANCHORS_KEPT = 10, 3
 
 
 class ModelChain:
@@ -177,6 +182,7 @@ class ModelChain:
             self.prior = CandidatePrior.compute(self._probe, self.grid)
             self._sizes = [p.grid_size for p in config.parameters]
         self._chain: list[_Link] = []
+        self._anchors: dict[int, LaplaceState] = {}  # checkpoint link -> its mode
         self._empty: _Link | None = None
         # rows of the pair Gram matrix (and, on the grid, of A K(X, grid)) kept in
         # growing buffers, keyed by what each comparison compares
@@ -290,24 +296,16 @@ class ModelChain:
             link.weights.append(1.0)
             link.kinds.append(int(ComparisonKind.COACTIVE))
         link.buffer = (link.buffer + new)[-max(self.config.buffer_size, 1) :]
-        link.changed = len(link.comps) != len(prev.comps) or len(link.points) != len(prev.points)
-        if link.changed:
-            if self.grid is None and len(link.points) > len(prev.points):
-                link.K = self._bordered(prev.K, self._registry(link.points))
-            link.model = self._fit(link, link.K, self._state(prev))
-            link.mean = None
-        else:
-            link.state = prev.state
+        if self.grid is None and len(link.points) > len(prev.points):
+            link.K = self._bordered(prev.K, self._registry(link.points))
+        link.model, link.mean, link.recommendation = None, None, None
         return link
 
     def _state(self, link: _Link) -> LaplaceState:
-        if link.state is None:
-            assert link.model is not None
-            link.state = link.model.laplace_state()
-        return link.state
+        return _tail(link).laplace_state()
 
     def _fit(self, link: _Link, K_box: Tensor | None, warm: LaplaceState | None) -> PreferenceGP:
-        """The model of ``link``'s data, warm-started from the previous link's mode."""
+        """The model of ``link``'s data, warm-started from ``warm`` (None: from scratch)."""
         X = self.grid if self.grid is not None else self._registry(link.points)
         K = self.prior.covariance if self.prior is not None else K_box
         assert K is not None
@@ -316,48 +314,38 @@ class ModelChain:
         gram, rows = self._pair_gram(K, link)
         return self._model(X, link.comps, link.weights, link.kinds, warm, gram, rows)
 
-    def _state_at(self, i: int, K_box: Tensor | None) -> LaplaceState:
-        """The mode of chain link ``i`` (-1: no data), refitted from a checkpoint if dropped."""
-        if i < 0:
-            return self._state(self._root())
-        link = self._chain[i]
-        if link.state is None:
-            if not link.changed:
-                link.state = self._state_at(i - 1, K_box)
-            else:
-                model = self._fit(link, K_box, self._state_at(i - 1, K_box))
-                link.state = model.laplace_state()
-        return link.state
+    def _anchor(self, c: int, K_box: Tensor | None) -> LaplaceState:
+        """The mode of checkpoint link ``c``, fitted from scratch (cached)."""
+        state = self._anchors.get(c)
+        if state is None:
+            state = self._fit(self._chain[c], K_box, None).laplace_state()
+            self._keep_anchor(c, state)
+        return state
 
-    def _revive(self, i: int, K_box: Tensor | None) -> None:
-        """Make link ``i`` a complete tail again (model, and K for the box)."""
+    def _keep_anchor(self, c: int, state: LaplaceState) -> None:
+        self._anchors[c] = state
+        for old in sorted(self._anchors)[:-_ANCHORS_KEPT]:
+            del self._anchors[old]
+
+    def _fitted(self, i: int, K_box: Tensor | None) -> PreferenceGP:
+        """The model of chain link ``i``: from scratch at a checkpoint (and before the
+        first), else warm-started from the last checkpoint's mode."""
         link = self._chain[i]
-        if link.model is not None:
-            return
-        if self.grid is None:
-            assert K_box is not None
-            n = 1 + len(link.points)
-            link.K = K_box[:n, :n].clone()
-        j = i
-        while j >= 0 and not self._chain[j].changed:
-            j -= 1
-        if j < 0:
-            link.model = self._root().model
-        else:
-            link.model = self._fit(self._chain[j], K_box, self._state_at(j - 1, K_box))
-        if link.state is None:
-            link.state = _tail(link).laplace_state()
+        if link.model is None:
+            c = (i + 1) // _CHECKPOINT * _CHECKPOINT - 1  # the last checkpoint <= i
+            if c == i:
+                link.model = self._fit(link, K_box, None)
+                self._keep_anchor(c, link.model.laplace_state())
+            else:
+                warm = self._anchor(c, K_box) if c >= 0 else None
+                link.model = self._fit(link, K_box, warm)
+        return link.model
 
     def _retire(self, i: int) -> None:
-        """Link ``i`` is no longer the tail: keep its mode, drop its model and covariance."""
-        if i < 0:
-            return
-        link = self._chain[i]
-        self._state(link)
-        link.model, link.K, link.mean, link.recommendation = None, None, None, None
-        j = i - _RECENT
-        if j >= 0 and j % _CHECKPOINT != _CHECKPOINT - 1:
-            self._chain[j].state = None
+        """Link ``i`` is no longer near the tail: drop its model and covariance."""
+        if i >= 0:
+            link = self._chain[i]
+            link.model, link.K, link.mean, link.recommendation = None, None, None, None
 
     def _bordered(self, K: Tensor | None, X: Tensor) -> Tensor:
         """The prior covariance of ``X`` (`n x d`) from that of its leading rows."""
@@ -428,13 +416,19 @@ class ModelChain:
         if keep < len(self._chain):
             K_box = self._chain[-1].K  # the tail's registry extends every other one
             del self._chain[keep:]
-            if self._chain:
-                self._revive(len(self._chain) - 1, K_box)
+            for c in [c for c in self._anchors if c >= keep]:
+                del self._anchors[c]
+            if self._chain and self.grid is None and self._chain[-1].K is None:
+                assert K_box is not None
+                n = 1 + len(self._chain[-1].points)
+                self._chain[-1].K = K_box[:n, :n].clone()
         prev = self._chain[-1] if self._chain else self._root()
         for r in records[keep:]:
             prev = self._step(prev, r)
             self._chain.append(prev)
             self._retire(len(self._chain) - 3)  # the tail and the link before it keep theirs
+        if self._chain:
+            self._fitted(len(self._chain) - 1, prev.K)
         return prev
 
     @torch.no_grad()

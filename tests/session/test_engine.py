@@ -83,14 +83,14 @@ def test_trial_seeds_differ_by_trial_and_session_seed():
 
 
 @pytest.mark.parametrize("config", ["cospar-2d", "exo-gait"])
-def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
+def test_deep_undo_past_checkpoints_replays_bit_for_bit(
     tmp_path: Path, config: str, monkeypatch: pytest.MonkeyPatch
 ):
     import prefopt.session.chain as chain_module
     from prefopt.session.replay import replay_session
 
-    monkeypatch.setattr(chain_module, "_RECENT", 2)
     monkeypatch.setattr(chain_module, "_CHECKPOINT", 3)
+    monkeypatch.setattr(chain_module, "_ANCHORS_KEPT", 1)
     svc, sid = _session(tmp_path, config, 10)
     undone = [svc.undo(sid)["undone"] for _ in range(7)]
     svc.restore(sid, undone[-1])
@@ -100,6 +100,6 @@ def test_deep_undo_past_dropped_modes_replays_bit_for_bit(
         svc.answer(sid, t["trial"], ans, f"again{k}")
     chain = svc._get(sid).engine._chain
     assert sum(link.model is not None for link in chain) <= 2  # the tail and the one before
-    assert any(link.state is None for link in chain)  # some modes were dropped and refitted
+    assert len(svc._get(sid).engine._anchors) == 1  # older checkpoints were refitted
     assert replay_session(SessionService(tmp_path / "s.db"), sid)["identical"]
     svc.close()
