@@ -63,9 +63,9 @@ def drive(svc: SessionService, sid: int, trials: int) -> None:
     while svc.status(sid)["trials_answered"] < trials:
         t = svc.open_trial(sid)
         try:
-            svc.answer(sid, t["trial"], scripted_answer(t, k), f"bench-{k}")
+            svc.answer(sid, t["trial"], scripted_answer(t, k), f"bench-{t['event']}")
         except Exception:  # a coactive move past a bound: answer the pair instead
-            svc.answer(sid, t["trial"], scripted_answer(t, 0), f"bench-{k}")
+            svc.answer(sid, t["trial"], scripted_answer(t, 0), f"bench-{t['event']}")
         k += 1
 
 
