@@ -235,7 +235,7 @@ def test_the_previous_problem_itself_reuses_its_factor(batch, monkeypatch):
     old = laplace.find_mode(M, lik, w)
     calls = []
     factor = laplace._cholesky_B
-    monkeypatch.setattr(laplace, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
+    monkeypatch.setattr(laplace.solver, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
     again = laplace.find_mode(M.clone(), lik, w, init=old.beta, previous=old)
     assert not calls and again.chol is old.chol  # no factorization
     assert torch.equal(again.beta, old.beta) and torch.equal(again.z, old.z)
@@ -262,7 +262,7 @@ def test_float32_newton_directions_reach_the_float64_mode(batch, monkeypatch):
     M, lik, w = _padded_probit_problem(batch)
     low = []
     factor = laplace._cholesky_B_low
-    monkeypatch.setattr(laplace, "_cholesky_B_low", lambda *a: low.append(factor(*a)) or low[-1])
+    monkeypatch.setattr(laplace.solver, "_cholesky_B_low", lambda *a: low.append(factor(*a)) or low[-1])
     exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)
     assert not low  # below reuse_factor_above every factor is float64
     mixed = laplace.find_mode(M, lik, w, reuse_factor_above=0)
@@ -318,7 +318,7 @@ def test_appended_comparisons_reach_the_same_mode_from_the_bordered_factor(batch
     exact = laplace.find_mode(M, lik, w, tol=1e-14)
     calls = []
     factor = laplace._cholesky_B
-    monkeypatch.setattr(laplace, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
+    monkeypatch.setattr(laplace.solver, "_cholesky_B", lambda *a: calls.append(1) or factor(*a))
     laplace.find_mode(M, lik, w, init=init)
     newton = len(calls)
     calls.clear()
