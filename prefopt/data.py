@@ -5,9 +5,16 @@ r"""The one container for preference feedback.
 ``[w, l]`` meaning item ``w`` was preferred to item ``l``: BoTorch's
 convention), a weight per comparison (0 marks padding in batched runs) and a
 kind per comparison (:class:`ComparisonKind`: an answered preference or a
-coactive suggestion, so that the two can carry different noise).
+coactive suggestion, so that the two can carry different noise), and an answer
+per row (:class:`AnswerType`: a strict preference, a tie, a graded preference
+or an ordinal label of one action, with its ``level`` on the labelling scale).
 
-Appending re-indexes in exactly one place (:meth:`PreferenceData.append`).
+A row ``[i, j]`` of a tie is symmetric in ``i, j`` and stored once; an ordinal
+label of item ``i`` is the row ``[i, i]`` (it observes one latent value).
+
+Appending re-indexes in exactly one place (:meth:`PreferenceData.append`);
+:meth:`PreferenceData.append_tie` and :meth:`PreferenceData.append_label` add
+one answer of those types in one call.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from torch import Tensor
 from prefopt.exceptions import InputDataError, InputDataWarning
 
 __all__ = [
+    "AnswerType",
     "ComparisonKind",
     "PreferenceData",
     "equal_points",
@@ -40,6 +48,71 @@ class ComparisonKind(IntEnum):
 
 
 NUM_KINDS = len(ComparisonKind)
+
+
+class AnswerType(IntEnum):
+    """What a person answered on a row (the outcome its likelihood observes)."""
+
+    STRICT = 0
+    """``w`` is preferred to ``l`` (no grade)."""
+    TIE = 1
+    """No preference between the two items (symmetric)."""
+    SLIGHT = 2
+    """``w`` is a little better than ``l`` (graded)."""
+    CLEAR = 3
+    """``w`` is a lot better than ``l`` (graded)."""
+    LABEL = 4
+    """An ordinal label (``level``) of the single item of the row ``[i, i]``."""
+
+
+NUM_ANSWERS = len(AnswerType)
+
+
+def check_answers(
+    comparisons: Tensor, answers: Tensor, levels: Tensor, weights: Tensor | None = None
+) -> None:
+    """Validate the answer type and label level of each row.
+
+    Args:
+        comparisons: `batch_shape x m x 2` long rows.
+        answers: `batch_shape x m` long :class:`AnswerType` values.
+        levels: `batch_shape x m` long label levels (``>= 0`` on label rows).
+        weights: `batch_shape x m` weights; rows of weight 0 (padding) are not checked
+            for their items.
+
+    Raises:
+        InputDataError: On unknown answer types, a label row whose two items differ,
+            a negative level on a label row, or a row other than a label that
+            compares an item with itself.
+    """
+    shape = comparisons.shape[:-1]
+    for name, t in (("answers", answers), ("levels", levels)):
+        if not isinstance(t, Tensor) or t.is_floating_point() or t.dtype == torch.bool:
+            raise InputDataError(f"{name} must be a long tensor of shape {tuple(shape)}")
+        if t.shape != shape:
+            raise InputDataError(
+                f"{name} must have shape {tuple(shape)} (one per row), got {tuple(t.shape)}"
+            )
+    if answers.numel() == 0:
+        return
+    if int(answers.min()) < 0 or int(answers.max()) >= NUM_ANSWERS:
+        raise InputDataError(
+            f"answers must be AnswerType values in [0, {NUM_ANSWERS}), got "
+            f"[{int(answers.min())}, {int(answers.max())}]"
+        )
+    live = torch.ones_like(answers, dtype=torch.bool) if weights is None else weights > 0
+    label = answers == AnswerType.LABEL
+    same = comparisons[..., 0] == comparisons[..., 1]
+    if bool((label & ~same & live).any()):
+        raise InputDataError("a label row must be [i, i] (it observes one item)")
+    if bool((label & (levels < 0)).any()):
+        raise InputDataError(f"label rows need a level >= 0, got {levels[label].min().item()}")
+    if bool((~label & same & live).any()):
+        kind = "a tie" if bool((same & live & (answers == AnswerType.TIE)).any()) else "a row"
+        raise InputDataError(
+            f"{kind} compares an item with itself ({int((~label & same & live).sum())} "
+            "row(s)); only label rows are [i, i]"
+        )
 
 
 def equal_points(A: Tensor, B: Tensor) -> Tensor:
@@ -157,12 +230,17 @@ class PreferenceData:
         weights: `m` float64, the weight of each comparison's log-likelihood
             (0 marks padding).
         kinds: `m` long, a :class:`ComparisonKind` per comparison.
+        answers: `m` long, an :class:`AnswerType` per row (default all strict).
+        levels: `m` long, the label level of each label row (ignored elsewhere;
+            default 0).
     """
 
     datapoints: Tensor
     comparisons: Tensor = field(default_factory=lambda: torch.zeros(0, 2, dtype=torch.long))
     weights: Tensor | None = None
     kinds: Tensor | None = None
+    answers: Tensor | None = None
+    levels: Tensor | None = None
 
     def __post_init__(self) -> None:
         X = validate_points(self.datapoints)
@@ -178,9 +256,17 @@ class PreferenceData:
             self.weights = torch.ones(m, dtype=X.dtype, device=X.device)
         if self.kinds is None:
             self.kinds = torch.zeros(m, dtype=torch.long, device=X.device)
+        if self.answers is None:
+            self.answers = torch.zeros(m, dtype=torch.long, device=X.device)
+        if self.levels is None:
+            self.levels = torch.zeros(m, dtype=torch.long, device=X.device)
         self.weights = per_comparison(self.weights, (m,), "weights").to(X).contiguous()
         self.kinds = per_comparison(self.kinds, (m,), "kinds").long().contiguous()
-        self.comparisons = validate_comparisons(self.comparisons, X.shape[0], self.weights)
+        self.answers = per_comparison(self.answers, (m,), "answers").contiguous()
+        self.levels = per_comparison(self.levels, (m,), "levels").contiguous()
+        check_answers(self.comparisons, self.answers, self.levels, self.weights)
+        pairs = self.weights * (self.answers != AnswerType.LABEL)  # label rows are [i, i]
+        self.comparisons = validate_comparisons(self.comparisons, X.shape[0], pairs)
         check_weights_and_kinds(self.weights, self.kinds, self.comparisons.shape[:-1])
 
     @property
@@ -200,6 +286,8 @@ class PreferenceData:
         *,
         weights: Tensor | None = None,
         kinds: Tensor | ComparisonKind | None = None,
+        answers: Tensor | AnswerType | None = None,
+        levels: Tensor | None = None,
     ) -> PreferenceData:
         r"""Return new data with ``new_points`` appended and comparisons re-indexed.
 
@@ -210,6 +298,9 @@ class PreferenceData:
             weights: `p` weights (default 1).
             kinds: `p` kinds or one :class:`ComparisonKind` for all (default
                 preference).
+            answers: `p` answer types or one :class:`AnswerType` for all (default
+                strict).
+            levels: `p` label levels (default 0; read on label rows only).
 
         Returns:
             A new :class:`PreferenceData`; ``self`` is unchanged.
@@ -226,12 +317,22 @@ class PreferenceData:
         p = new_comparisons.shape[0]
         if isinstance(kinds, ComparisonKind | int):
             kinds = torch.full((p,), int(kinds), dtype=torch.long)
+        if isinstance(answers, AnswerType | int):
+            answers = torch.full((p,), int(answers), dtype=torch.long)
         X = torch.cat([self.datapoints, new_points.to(self.datapoints)], dim=0)
         assert self.weights is not None and self.kinds is not None
+        assert self.answers is not None and self.levels is not None
+        zeros = torch.zeros(p, dtype=torch.long)
+        answers = zeros if answers is None else answers
+        levels = zeros if levels is None else levels
+        check_answers(new_comparisons, answers, levels, weights)
+        pairs = None if weights is None else weights * (answers != AnswerType.LABEL)
+        if pairs is None:
+            pairs = (answers != AnswerType.LABEL).to(torch.float64)
         return PreferenceData(
             datapoints=X,
             comparisons=torch.cat(
-                [self.comparisons, validate_comparisons(new_comparisons, len(X), None)], dim=0
+                [self.comparisons, validate_comparisons(new_comparisons, len(X), pairs)], dim=0
             ),
             weights=torch.cat(
                 [self.weights, torch.ones(p).to(self.weights) if weights is None else weights]
@@ -239,6 +340,86 @@ class PreferenceData:
             kinds=torch.cat(
                 [self.kinds, torch.zeros(p, dtype=torch.long) if kinds is None else kinds]
             ),
+            answers=torch.cat([self.answers, answers.long()]),
+            levels=torch.cat([self.levels, levels.long()]),
+        )
+
+    def _item(self, item: int | Tensor) -> tuple[Tensor, int]:
+        """``(points to append, index)`` of an item given by index or as a `d` point."""
+        d = self.datapoints.shape[-1]
+        if isinstance(item, Tensor) and item.is_floating_point():
+            if item.shape != (d,):
+                raise InputDataError(f"a point must have shape ({d},), got {tuple(item.shape)}")
+            found = self.index_of(item.to(self.datapoints))
+            if found is not None:
+                return self.datapoints.new_zeros(0, d), found
+            return item.reshape(1, d), self.num_points
+        index = int(item)
+        if not 0 <= index < self.num_points:
+            raise InputDataError(f"item index must be in [0, {self.num_points}), got {index}")
+        return self.datapoints.new_zeros(0, d), index
+
+    def append_answer(
+        self,
+        first: int | Tensor,
+        second: int | Tensor,
+        answer: AnswerType = AnswerType.STRICT,
+        *,
+        weight: float = 1.0,
+        kind: ComparisonKind = ComparisonKind.PREFERENCE,
+    ) -> PreferenceData:
+        r"""One answer about two items: ``first`` vs ``second`` (strict, tie or graded).
+
+        Args:
+            first: The preferred item (any item for a tie): an index, or a `d` point
+                (appended unless an equal datapoint exists).
+            second: The other item, likewise.
+            answer: :attr:`AnswerType.STRICT`, ``TIE``, ``SLIGHT`` or ``CLEAR``.
+            weight: The row's weight.
+            kind: The row's :class:`ComparisonKind`.
+
+        Raises:
+            InputDataError: For a label answer (use :meth:`append_label`) or an item
+                compared with itself.
+        """
+        if AnswerType(answer) == AnswerType.LABEL:
+            raise InputDataError("a label observes one item: use append_label")
+        new_a, i = self._item(first)
+        data = self.append(new_a, torch.zeros(0, 2, dtype=torch.long))
+        new_b, j = data._item(second)
+        return data.append(
+            new_b,
+            torch.tensor([[i, j]]),
+            weights=torch.tensor([float(weight)]),
+            kinds=torch.tensor([int(kind)]),
+            answers=torch.tensor([int(answer)]),
+        )
+
+    def append_tie(
+        self, first: int | Tensor, second: int | Tensor, **kwargs: object
+    ) -> PreferenceData:
+        """One tie (no preference) between two items; see :meth:`append_answer`."""
+        return self.append_answer(first, second, AnswerType.TIE, **kwargs)  # type: ignore[arg-type]
+
+    def append_label(
+        self, item: int | Tensor, level: int, *, weight: float = 1.0
+    ) -> PreferenceData:
+        r"""One ordinal label ``level`` (``0 .. K - 1`` on the labelling scale) of one item.
+
+        Args:
+            item: An index, or a `d` point (appended unless an equal datapoint exists).
+            level: The label, an int ``>= 0`` (the likelihood checks it against its scale).
+            weight: The row's weight.
+        """
+        if isinstance(level, bool) or not isinstance(level, int) or level < 0:
+            raise InputDataError(f"a label level must be an int >= 0, got {level!r}")
+        new, i = self._item(item)
+        return self.append(
+            new,
+            torch.tensor([[i, i]]),
+            weights=torch.tensor([float(weight)]),
+            answers=torch.tensor([int(AnswerType.LABEL)]),
+            levels=torch.tensor([level]),
         )
 
     def index_of(self, x: Tensor, atol: float = 0.0) -> int | None:

@@ -40,7 +40,12 @@ from prefopt.models.laplace.evidence import (
     laplace_evidence,
     log_evidence,
 )
-from prefopt.models.laplace.observations import DenseObservations, PairObservations, _bcast
+from prefopt.models.laplace.observations import (
+    DenseObservations,
+    PairObservations,
+    RowObservations,
+    _bcast,
+)
 from prefopt.models.laplace.predict import (
     _FLAT_SHARE,
     curved_rows,
@@ -87,6 +92,7 @@ __all__ = [
     "DenseObservations",
     "LaplaceState",
     "PairObservations",
+    "RowObservations",
     "WhiteningCount",
     "chol_inverse",
     "chol_solve",

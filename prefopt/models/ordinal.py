@@ -1,0 +1,398 @@
+r"""Ties, graded preferences and ordinal labels: interval likelihoods on the latent utility.
+
+Every answer observes a noisy latent value falling in an interval. For a pair
+row with :math:`d = f_i - f_j` and scale :math:`s` (:math:`\sqrt 2 c` for the
+probit link, :math:`c` for the logistic one), :math:`z = d / s` and
+
+- strict ``i ≻ j``: :math:`P = G(z - t_1)`;
+- tie: :math:`P = G(z + t_1) - G(z - t_1)` (symmetric in :math:`i, j`);
+- graded "a little better": :math:`G(z - t_1) - G(z - t_2)`, "a lot better":
+  :math:`G(z - t_2)`,
+
+with :math:`t_k = \tau_k / s` (the band :math:`\tau_1 \ge 0` and the cut
+:math:`\tau_2 > \tau_1`, in latent units). :math:`G = \Phi` is the ordered probit
+(:math:`P(\text{tie}) = \Phi((\tau - d)/s) - \Phi((-\tau - d)/s)`); :math:`G =
+\sigma` is Rao-Kupper (:math:`P(\text{tie}) = 1 - \sigma(z - \eta) - \sigma(-z -
+\eta)`). With :math:`\tau_1 = 0` the strict rows are exactly today's
+:class:`~prefopt.models.likelihoods.ProbitLikelihood` /
+:class:`~prefopt.models.likelihoods.LogisticLikelihood` rows and tie rows carry
+no information (they are dropped, as a strict model drops them).
+
+An ordinal label :math:`k` of item :math:`i` (row :math:`a = e_i`, :math:`z = f_i`)
+has :math:`P = G((b_{k+1} - z)/c_o) - G((b_k - z)/c_o)` with ordered thresholds
+:math:`-\infty = b_0 < b_1 < \dots < b_{K-1} < b_K = \infty` and its own noise
+:math:`c_o`.
+
+All of these are :math:`P(z) = \int_l^u \rho\, g(\rho (y - z))\,dy`, a log-concave
+density :math:`g` integrated over an interval, hence log-concave in :math:`z`
+(Prékopa) and in :math:`f`: the Laplace mode stays unique and Newton with a line
+search converges. Everything is evaluated in log space: ``log G(a) +
+log1mexp(log G(b) - log G(a))`` on the side of the interval where both tails are
+small, so no probability is formed by subtracting two numbers near 1.
+
+.. [Agresti2010] A. Agresti. Analysis of Ordinal Categorical Data, ch. 3 and 9.
+   Wiley, 2010.
+.. [RaoKupper1967] P. V. Rao and L. L. Kupper. Ties in paired-comparison
+   experiments: a generalization of the Bradley-Terry model. JASA 62, 1967.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from gpytorch.module import Module as GPyTorchModule
+from gpytorch.priors import GammaPrior, NormalPrior
+from torch import Tensor
+from torch.nn import Parameter
+
+from prefopt.data import AnswerType
+from prefopt.exceptions import InputDataError
+from prefopt.models.likelihoods import (
+    ComparisonLikelihood,
+    LogisticLikelihood,
+    ProbitLikelihood,
+)
+
+__all__ = ["AnswerLikelihood", "RowLink", "interval_terms"]
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def _log_cdf(x: Tensor, family: str) -> Tensor:
+    return torch.special.log_ndtr(x) if family == "probit" else torch.nn.functional.logsigmoid(x)
+
+
+def _log_pdf(x: Tensor, family: str) -> Tensor:
+    if family == "probit":
+        return -0.5 * x * x - _LOG_SQRT_2PI
+    return torch.nn.functional.logsigmoid(x) + torch.nn.functional.logsigmoid(-x)
+
+
+def _h1(x: Tensor, family: str) -> Tensor:
+    """:math:`g'(x) / g(x)`."""
+    return -x if family == "probit" else -torch.tanh(0.5 * x)
+
+
+def _h2(x: Tensor, family: str) -> Tensor:
+    """:math:`g''(x) / g(x)`."""
+    if family == "probit":
+        return x * x - 1.0
+    return torch.tanh(0.5 * x).square() - 2.0 * torch.sigmoid(x) * torch.sigmoid(-x)
+
+
+def _log1mexp(x: Tensor) -> Tensor:
+    r""":math:`\log(1 - e^x)` for :math:`x \le 0` (Mächler's two branches)."""
+    x = x.clamp(max=0.0)
+    return torch.where(x > -math.log(2.0), torch.log(-torch.expm1(x)), torch.log1p(-torch.exp(x)))
+
+
+def interval_terms(
+    z: Tensor, lower: Tensor, upper: Tensor, rho: Tensor, family: str
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    r"""Log-probability of a finite interval and its derivatives in :math:`z`.
+
+    :math:`P(z) = G(a) - G(b)` with :math:`a = \rho (z - l)`, :math:`b = \rho (z - u)`,
+    :math:`l < u` finite.
+
+    Args:
+        z: `batch x m` standardized values; lower, upper, rho: broadcastable to it.
+        family: ``"probit"`` (:math:`G = \Phi`) or ``"logistic"`` (:math:`G = \sigma`).
+
+    Returns:
+        ``(log P, d log P / dz, -d^2 log P / dz^2, d/dz (-d^2 log P / dz^2))``.
+    """
+    a, b = rho * (z - lower), rho * (z - upper)  # a > b
+    flip = (a + b) > 0  # both in the upper tail: P = G(-b) - G(-a)
+    hi, lo = torch.where(flip, -b, a), torch.where(flip, -a, b)
+    log_hi = _log_cdf(hi, family)
+    log_p = log_hi + _log1mexp(_log_cdf(lo, family) - log_hi)
+    ra = rho * torch.exp(_log_pdf(a, family) - log_p)  # rho g(a) / P
+    rb = rho * torch.exp(_log_pdf(b, family) - log_p)
+    r1 = ra - rb
+    q2 = rho * (_h1(a, family) * ra - _h1(b, family) * rb)  # P'' / P
+    q3 = rho * rho * (_h2(a, family) * ra - _h2(b, family) * rb)  # P''' / P
+    curv = (r1 * r1 - q2).clamp_min(0.0)
+    if family == "probit":  # the variance of a truncated normal is below the normal's
+        curv = torch.minimum(curv, rho * rho)
+    d_curv = -2.0 * r1 * curv - q3 + q2 * r1
+    return log_p, r1, curv, d_curv
+
+
+class RowLink(ComparisonLikelihood):
+    r"""The likelihood of given rows: each row's interval :math:`(l_k, u_k)` and slope.
+
+    Made by :meth:`AnswerLikelihood.bind`; it is what the Laplace solver calls
+    (:meth:`link_terms`, :meth:`curvature_terms` on `batch x m` values). Rows of
+    one-sided intervals use the strict link's own formulas (so a zero band gives
+    exactly the strict model); rows that carry no information (ties under a zero
+    band) return zeros, which acts as a weight of 0.
+    """
+
+    def __init__(
+        self,
+        base: ComparisonLikelihood,
+        lower: Tensor,
+        upper: Tensor,
+        rho: Tensor,
+        active: Tensor,
+    ) -> None:
+        r"""Create the bound link.
+
+        Args:
+            base: The strict link (its ``link_terms`` serve one-sided rows).
+            lower: `batch x m` interval lower ends in :math:`z` units (may be ``-inf``).
+            upper: `batch x m` upper ends (may be ``inf``), ``> lower``.
+            rho: `batch x m` slopes :math:`\rho > 0` (1 for pairs, :math:`1/c_o` for labels).
+            active: `batch x m` bool, rows that carry information.
+        """
+        super().__init__()
+        self.base, self.family = base, base.name
+        self.active = active
+        low_inf, up_inf = torch.isinf(lower), torch.isinf(upper)
+        self.one_sided = (low_inf | up_inf) & active
+        # one-sided rows: P = G(sign rho (z - edge))
+        self.sign = torch.where(up_inf, 1.0, -1.0).to(rho)
+        self.edge = torch.where(up_inf, lower, upper)
+        self.edge = torch.where(torch.isinf(self.edge), 0.0, self.edge)
+        # two-sided rows, with finite stand-ins elsewhere (no inf in any branch)
+        self.two_sided = ~(low_inf | up_inf) & active
+        self.lower = torch.where(self.two_sided, lower, -1.0)
+        self.upper = torch.where(self.two_sided, upper, 1.0)
+        self.rho = rho
+
+    def _one_sided(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        s, rho = self.sign, self.rho
+        x = s * rho * (z - self.edge)
+        log_g, r, curv = self.base.link_terms(x)
+        d_curv_x = self.base.curvature_terms(x)[1]
+        return log_g, s * rho * r, rho * rho * curv, s * rho**3 * d_curv_x
+
+    def _all_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        one = self._one_sided(z)
+        two = interval_terms(z, self.lower, self.upper, self.rho, self.family)
+        zero = torch.zeros((), dtype=z.dtype, device=z.device)
+        out = []
+        for o, t in zip(one, two):
+            v = torch.where(self.two_sided, t, o)
+            out.append(torch.where(self.active, v, zero))
+        return out[0], out[1], out[2], out[3]
+
+    def link_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if not bool(self.two_sided.any()):  # strict rows only: the base link's cost
+            log_g, g1, g2 = self._one_sided(z)[:3]
+            zero = torch.zeros((), dtype=z.dtype, device=z.device)
+            return tuple(torch.where(self.active, t, zero) for t in (log_g, g1, g2))  # type: ignore[return-value]
+        log_p, g1, g2, _ = self._all_terms(z)
+        return log_p, g1, g2
+
+    def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        _, _, curv, d_curv = self._all_terms(z)
+        return curv, d_curv
+
+
+class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
+    r"""Strict, tie, graded and label answers with fitted bands, cuts and thresholds.
+
+    The band :math:`\tau_1`, the grade cut :math:`\tau_2 = \tau_1 + \delta`, the
+    label thresholds :math:`b_1 < \dots < b_{K-1}` (:math:`b_{k+1} = b_k +
+    \delta_k`) and the label noise :math:`c_o` are hyperparameters on the log
+    scale of their positive parts (so they stay ordered), with Gamma priors whose
+    mode is the initial value (a normal prior on :math:`b_1`): fitted by
+    ``fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))``, or fixed by
+    :meth:`fix` (a preset). The pair noise :math:`c` per kind is a fixed buffer,
+    as in :class:`~prefopt.models.likelihoods.ComparisonLikelihood`.
+    """
+
+    def __init__(
+        self,
+        link: str = "probit",
+        noise: float = 1.0,
+        coactive_noise: float | None = None,
+        *,
+        band: float = 0.0,
+        grade_gap: float | None = None,
+        thresholds: list[float] | tuple[float, ...] | Tensor | None = None,
+        label_noise: float = 1.0,
+        sqrt2: bool = True,
+    ) -> None:
+        r"""Create the likelihood.
+
+        Args:
+            link: ``"probit"`` (ordered probit) or ``"logistic"`` (Rao-Kupper).
+            noise: Pair noise :math:`c > 0` of answered preferences.
+            coactive_noise: Pair noise of coactive suggestions (default ``noise``).
+            band: Indifference band :math:`\tau_1 \ge 0` in latent units (0: ties
+                carry no information and are dropped; not fitted).
+            grade_gap: :math:`\tau_2 - \tau_1 > 0` for graded answers (None: no
+                graded rows allowed).
+            thresholds: ``K - 1`` increasing label thresholds (None: no labels).
+            label_noise: :math:`c_o > 0` of labels.
+            sqrt2: Probit pair scale :math:`\sqrt 2 c` (as :class:`ProbitLikelihood`).
+
+        Raises:
+            InputDataError: On an unknown link, a negative or non-finite band,
+                a non-positive gap or label noise, or thresholds that are not
+                strictly increasing and finite.
+        """
+        if link not in ("probit", "logistic"):
+            raise InputDataError(f"link must be 'probit' or 'logistic', got {link!r}")
+        ComparisonLikelihood.__init__(self, noise, coactive_noise)
+        self.base = (
+            ProbitLikelihood(noise, coactive_noise, sqrt2=sqrt2)
+            if link == "probit"
+            else LogisticLikelihood(noise, coactive_noise)
+        )
+        self.name, self.scale_factor = self.base.name, self.base.scale_factor
+        f64 = torch.float64
+        if not (isinstance(band, int | float) and math.isfinite(band) and band >= 0):
+            raise InputDataError(f"band must be a finite float >= 0, got {band!r}")
+        self.has_band = band > 0
+        if self.has_band:
+            self.raw_band = Parameter(torch.tensor(math.log(band), dtype=f64))
+            GPyTorchModule.register_prior(
+                self, "band_prior", GammaPrior(2.0, 1.0 / band), lambda m: m.band
+            )
+        self.has_grades = grade_gap is not None
+        if grade_gap is not None:
+            if not (math.isfinite(grade_gap) and grade_gap > 0):
+                raise InputDataError(f"grade_gap must be a positive float, got {grade_gap!r}")
+            if not self.has_band:
+                raise InputDataError("graded answers need a band > 0 below their cut")
+            self.raw_gap = Parameter(torch.tensor(math.log(grade_gap), dtype=f64))
+            GPyTorchModule.register_prior(
+                self, "gap_prior", GammaPrior(2.0, 1.0 / grade_gap), lambda m: m.gap
+            )
+        self.num_levels = 0
+        if thresholds is not None:
+            b = torch.as_tensor(thresholds, dtype=f64).reshape(-1)
+            if b.numel() < 1 or not bool(torch.isfinite(b).all()):
+                raise InputDataError(
+                    f"thresholds must be >= 1 finite values, got {b.tolist()} "
+                    f"(shape {tuple(b.shape)})"
+                )
+            steps = b[1:] - b[:-1]
+            if bool((steps <= 0).any()):
+                raise InputDataError(f"thresholds must be strictly increasing, got {b.tolist()}")
+            if not (math.isfinite(label_noise) and label_noise > 0):
+                raise InputDataError(f"label_noise must be a positive float, got {label_noise!r}")
+            self.num_levels = b.numel() + 1
+            spread = float(b[-1] - b[0]) if b.numel() > 1 else 1.0
+            self.raw_first = Parameter(b[:1].clone())
+            self.raw_steps = Parameter(steps.log())
+            self.raw_label_noise = Parameter(torch.tensor(math.log(label_noise), dtype=f64))
+            GPyTorchModule.register_prior(
+                self, "first_prior", NormalPrior(float(b[0]), spread), lambda m: m.raw_first
+            )
+            if steps.numel():
+                GPyTorchModule.register_prior(
+                    self, "steps_prior", GammaPrior(2.0, 1.0 / steps), lambda m: m.raw_steps.exp()
+                )
+            GPyTorchModule.register_prior(
+                self,
+                "label_noise_prior",
+                GammaPrior(2.0, 1.0 / label_noise),
+                lambda m: m.label_noise,
+            )
+
+    # ----------------------------------------------------------- hyperparameters
+    @property
+    def band(self) -> Tensor:
+        r"""The indifference band :math:`\tau_1` (latent units)."""
+        if not self.has_band:
+            return torch.zeros((), dtype=self.noise.dtype, device=self.noise.device)
+        return self.raw_band.exp()
+
+    @property
+    def gap(self) -> Tensor:
+        r""":math:`\tau_2 - \tau_1`."""
+        if not self.has_grades:
+            raise InputDataError("this likelihood has no graded answers (grade_gap=None)")
+        return self.raw_gap.exp()
+
+    @property
+    def thresholds(self) -> Tensor:
+        """`K - 1` increasing label thresholds."""
+        if not self.num_levels:
+            raise InputDataError("this likelihood has no labelling scale (thresholds=None)")
+        return torch.cat([self.raw_first, self.raw_first + self.raw_steps.exp().cumsum(0)])
+
+    @property
+    def label_noise(self) -> Tensor:
+        r"""The label noise :math:`c_o`."""
+        if not self.num_levels:
+            raise InputDataError("this likelihood has no labelling scale (thresholds=None)")
+        return self.raw_label_noise.exp()
+
+    def fix(self) -> AnswerLikelihood:
+        """Freeze every hyperparameter (a preset: nothing is fitted); returns ``self``."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self
+
+    # --------------------------------------------------------------------- links
+    def link_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The strict link (the rows of a plain preference)."""
+        return self.base.link_terms(z)
+
+    def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        return self.base.curvature_terms(z)
+
+    def row_scale(self, kinds: Tensor, answers: Tensor) -> Tensor:
+        """`batch x m` scales of the observation rows: the pair scale, 1 on label rows."""
+        s = self.scale(kinds)
+        return torch.where(answers == AnswerType.LABEL, torch.ones_like(s), s)
+
+    def bind(self, answers: Tensor, levels: Tensor, kinds: Tensor) -> RowLink:
+        """The likelihood of rows with these answers, label levels and kinds.
+
+        Args:
+            answers: `batch x m` long :class:`~prefopt.data.AnswerType` values.
+            levels: `batch x m` long label levels (read on label rows).
+            kinds: `batch x m` long kinds (pair noise).
+
+        Raises:
+            InputDataError: On graded rows without a grade cut, label rows without a
+                scale, or a level outside ``[0, K)``.
+        """
+        graded = (answers == AnswerType.SLIGHT) | (answers == AnswerType.CLEAR)
+        label = answers == AnswerType.LABEL
+        if bool(graded.any()) and not self.has_grades:
+            raise InputDataError("graded answers need a likelihood with a grade_gap")
+        if bool(label.any()):
+            if not self.num_levels:
+                raise InputDataError("label rows need a likelihood with thresholds")
+            lv = levels[label]
+            if int(lv.min()) < 0 or int(lv.max()) >= self.num_levels:
+                raise InputDataError(
+                    f"label levels must lie in [0, {self.num_levels}), got "
+                    f"[{int(lv.min())}, {int(lv.max())}]"
+                )
+        s = self.scale(kinds)
+        dtype = s.dtype
+        inf = torch.tensor(math.inf, dtype=dtype, device=s.device)
+        t1 = self.band / s
+        t2 = (self.band + self.gap) / s if self.has_grades else inf.expand_as(s)
+        lower = torch.where(answers == AnswerType.TIE, -t1, t1)
+        lower = torch.where(answers == AnswerType.CLEAR, t2, lower)
+        upper = torch.where(answers == AnswerType.TIE, t1, inf)
+        upper = torch.where(answers == AnswerType.SLIGHT, t2, upper)
+        rho = torch.ones_like(s)
+        if self.num_levels:
+            ext = torch.cat([-inf.reshape(1), self.thresholds.to(s), inf.reshape(1)])
+            k = torch.where(label, levels, 0).clamp(0, self.num_levels - 1)
+            lower = torch.where(label, ext[k], lower)
+            upper = torch.where(label, ext[k + 1], upper)
+            rho = torch.where(label, 1.0 / self.label_noise.to(s), rho)
+        active = (answers != AnswerType.TIE) | torch.tensor(self.has_band, device=s.device)
+        return RowLink(self.base, lower, upper, rho, active)
+
+    def extra_repr(self) -> str:
+        parts = [f"link={self.name}", f"noise={self.noise.tolist()}"]
+        if self.has_band:
+            parts.append(f"band={float(self.band.detach()):.4g}")
+        if self.has_grades:
+            parts.append(f"gap={float(self.gap.detach()):.4g}")
+        if self.num_levels:
+            parts.append(f"thresholds={[round(v, 4) for v in self.thresholds.detach().tolist()]}")
+        return ", ".join(parts)
