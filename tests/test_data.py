@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from prefopt.data import equal_points
+from prefopt.data import AnswerType, PreferenceData, equal_points
 from prefopt.exceptions import InputDataError
 
 
@@ -56,3 +56,33 @@ def test_preference_data_refuses_comparisons_that_are_not_a_tensor():
 
     with pytest.raises(InputDataError, match="m x 2"):
         PreferenceData(torch.rand(3, 2, dtype=torch.float64), [[0, 1]])  # type: ignore[arg-type]
+
+
+def test_appending_a_tie_or_a_label_is_one_call():
+    X = torch.rand(3, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    data = PreferenceData(X, torch.tensor([[0, 1]]))
+    data = data.append_tie(1, 2).append_label(0, 3)
+    new_point = torch.tensor([0.5, 0.5], dtype=torch.float64)
+    data = data.append_answer(new_point, 0, AnswerType.SLIGHT).append_label(new_point, 1)
+    assert data.comparisons.tolist() == [[0, 1], [1, 2], [0, 0], [3, 0], [3, 3]]
+    assert data.answers.tolist() == [0, 1, 4, 2, 4]
+    assert data.levels.tolist() == [0, 0, 3, 0, 1]
+    assert data.num_points == 4  # the new point appended once, then found again
+    assert data.weights.tolist() == [1.0] * 5
+
+
+def test_bad_answers_raise_input_data_error():
+    X = torch.rand(3, 2, dtype=torch.float64)
+    data = PreferenceData(X)
+    with pytest.raises(InputDataError, match="itself"):
+        data.append_tie(1, 1)
+    with pytest.raises(InputDataError, match="level"):
+        data.append_label(0, -1)
+    with pytest.raises(InputDataError, match="append_label"):
+        data.append_answer(0, 1, AnswerType.LABEL)
+    with pytest.raises(InputDataError, match="index"):
+        data.append_tie(0, 5)
+    with pytest.raises(InputDataError, match="label row"):
+        PreferenceData(X, torch.tensor([[0, 1]]), answers=torch.tensor([4]))
+    with pytest.raises(InputDataError, match="AnswerType"):
+        PreferenceData(X, torch.tensor([[0, 1]]), answers=torch.tensor([9]))

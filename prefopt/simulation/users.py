@@ -25,6 +25,17 @@ Every call draws one `batch_shape x p x 3` block of uniforms from the
 generator, so a batched call equals a loop of per-run calls on the same
 generator, run after run.
 
+Ties, graded answers and ordinal labels come from a known generative model
+(:meth:`SimulatedUser.answer_values`, :meth:`SimulatedUser.label_values`): the
+person perceives :math:`y = \Delta + e` with the link's noise :math:`e`
+(:math:`N(0, 2c^2)` for ``"probit"``, logistic of scale :math:`c` for
+``"logistic"``, none for ``"deterministic"``) and answers "no preference" when
+:math:`|y| \le` ``band``, "a lot better" when :math:`|y| >` ``grade_cut``, and
+"a little better" in between; a label of action :math:`x` is the number of
+``label_thresholds`` below :math:`u(x) + e_o`, :math:`e_o \sim N(0,`
+``label_noise`` :math:`^2)`. These are the likelihoods of
+:class:`~prefopt.models.ordinal.AnswerLikelihood`.
+
 References: docs/algorithms.md §1.2, §2.2, §5.4; K. Lee, L. Smith, A. Dragan,
 P. Abbeel, "B-Pref: Benchmarking preference-based reinforcement learning",
 NeurIPS Datasets and Benchmarks 2021.
@@ -34,14 +45,14 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import torch
 from torch import Tensor
 
-from prefopt.data import ComparisonKind
+from prefopt.data import AnswerType, ComparisonKind
 from prefopt.exceptions import InputDataError, InputDataWarning, UnsupportedError
 from prefopt.random import GeneratorLike
 from prefopt.random import rand as prand
@@ -132,10 +143,18 @@ class SimulatedUser:
         coactive: Optional coactive rule (e.g. a
             :class:`~prefopt.simulation.coactive.CoSparGradientFeedback`) used by
             :meth:`suggest`.
+        band: Indifference band of :meth:`answer_values` (on the perceived
+            difference; 0: never indifferent).
+        grade_cut: Perceived difference above which :meth:`answer_values` says
+            "a lot better" (None: no grades).
+        label_thresholds: Increasing thresholds of :meth:`label_values` (the
+            labelling scale has one more level).
+        label_noise: Noise sd of the perceived utility behind a label (>= 0).
 
     Raises:
-        InputDataError: On an unknown link, a non-positive noise or
-            probabilities outside [0, 1].
+        InputDataError: On an unknown link, a non-positive noise,
+            probabilities outside [0, 1], a negative band or label noise, a grade
+            cut not above the band, or thresholds not strictly increasing.
     """
 
     def __init__(
@@ -149,6 +168,10 @@ class SimulatedUser:
         skip_probability: float = 0.0,
         skip_below: float | None = None,
         coactive: CoactiveRule | None = None,
+        band: float = 0.0,
+        grade_cut: float | None = None,
+        label_thresholds: Sequence[float] | None = None,
+        label_noise: float = 0.0,
     ) -> None:
         if not callable(utility):
             raise InputDataError(
@@ -170,6 +193,28 @@ class SimulatedUser:
             raise InputDataError(
                 f"tie_tolerance must be >= 0 or None, got {tie_tolerance!r}"
             )
+        if not (math.isfinite(band) and band >= 0):
+            raise InputDataError(f"band must be a finite float >= 0, got {band!r}")
+        if grade_cut is not None and not (math.isfinite(grade_cut) and grade_cut > band):
+            raise InputDataError(f"grade_cut must exceed the band {band}, got {grade_cut!r}")
+        if not (math.isfinite(label_noise) and label_noise >= 0):
+            raise InputDataError(f"label_noise must be a finite float >= 0, got {label_noise!r}")
+        thresholds = None
+        if label_thresholds is not None:
+            thresholds = torch.as_tensor(label_thresholds, dtype=torch.float64).reshape(-1)
+            if (
+                thresholds.numel() < 1
+                or not bool(torch.isfinite(thresholds).all())
+                or bool((thresholds[1:] <= thresholds[:-1]).any())
+            ):
+                raise InputDataError(
+                    f"label_thresholds must be finite and strictly increasing, got "
+                    f"{thresholds.tolist()}"
+                )
+        self.band = float(band)
+        self.grade_cut = grade_cut
+        self.label_thresholds = thresholds
+        self.label_noise = float(label_noise)
         self.utility = utility
         self.link = link
         self.noise = float(noise)
@@ -289,6 +334,79 @@ class SimulatedUser:
         answered = ~(skipped | tied)
         comparisons = torch.where(answered.unsqueeze(-1), oriented, pairs)
         return ComparisonResult(comparisons, answered, tied, skipped, prob)
+
+    def perceived_difference(self, delta: Tensor, uniforms: Tensor) -> Tensor:
+        r""":math:`y = \Delta + e`, the link's noise drawn by inversion of ``uniforms``.
+
+        Args:
+            delta: Utility differences, any shape.
+            uniforms: Uniforms in (0, 1) of the same shape.
+        """
+        u = uniforms.clamp(1e-300, 1.0 - 1e-16)
+        if self.link == "probit":
+            return delta + math.sqrt(2.0) * self.noise * torch.special.ndtri(u)
+        if self.link == "logistic":
+            return delta + self.noise * torch.logit(u)
+        if self.link == "linear-clipped":
+            return delta + self.noise * (u - 0.5)  # P(y > 0) = 1/2 + delta / c, clipped
+        return delta
+
+    def answer_values(
+        self, values: Tensor, pairs: Tensor, *, generator: GeneratorLike = None
+    ) -> tuple[Tensor, Tensor]:
+        r"""Strict, tie and graded answers to pairwise queries (the generative model above).
+
+        Args:
+            values: `batch_shape x k` utilities of the items.
+            pairs: `batch_shape x p x 2` long indices (`p x 2` is broadcast).
+            generator: The random generator (one `batch_shape x p x 2` block of
+                uniforms per call: a batched call equals a loop over runs).
+
+        Returns:
+            ``(comparisons, answers)``: `batch_shape x p x 2` rows ``[winner, loser]``
+            (a tie in the asked order) and `batch_shape x p` long
+            :class:`~prefopt.data.AnswerType` values: ``TIE``, and ``STRICT`` (no
+            ``grade_cut``) or ``SLIGHT`` / ``CLEAR``.
+        """
+        values = self._check_values(values)
+        pairs = self._check_pairs(pairs, values)
+        batch = values.shape[:-1]
+        pairs = pairs.expand(*batch, *pairs.shape[-2:])
+        delta = values.gather(-1, pairs[..., 0]) - values.gather(-1, pairs[..., 1])
+        u = prand((*pairs.shape[:-1], 2), generator, dtype=values.dtype)
+        y = self.perceived_difference(delta, u[..., 0])
+        y = torch.where(y == 0, u[..., 1] - 0.5, y)  # an exact 0 outside a band: a coin
+        tie = y.abs() <= self.band
+        first = y > 0
+        oriented = torch.where((first | tie).unsqueeze(-1), pairs, pairs.flip(-1))
+        strict = torch.full_like(pairs[..., 0], int(AnswerType.STRICT))
+        if self.grade_cut is not None:
+            strict = torch.where(
+                y.abs() > self.grade_cut, int(AnswerType.CLEAR), int(AnswerType.SLIGHT)
+            )
+        answers = torch.where(tie, int(AnswerType.TIE), strict)
+        return oriented, answers
+
+    def label_values(self, values: Tensor, *, generator: GeneratorLike = None) -> Tensor:
+        r"""Ordinal labels ``0 .. K - 1`` of items with utilities ``values``.
+
+        Args:
+            values: `batch_shape x k` utilities.
+            generator: The random generator (one `batch_shape x k` block of normals).
+
+        Returns:
+            `batch_shape x k` long levels.
+
+        Raises:
+            UnsupportedError: If the user has no ``label_thresholds``.
+        """
+        if self.label_thresholds is None:
+            raise UnsupportedError("this SimulatedUser has no label_thresholds")
+        values = self._check_values(values)
+        u = prand(values.shape, generator, dtype=values.dtype).clamp(1e-300, 1.0 - 1e-16)
+        y = values + self.label_noise * torch.special.ndtri(u)
+        b = self.label_thresholds.to(y)
+        return (y.unsqueeze(-1) > b).sum(-1)
 
     @staticmethod
     def _check_values(values: Tensor) -> Tensor:

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from prefopt.data import ComparisonKind
+from prefopt.data import AnswerType, ComparisonKind
 from prefopt.exceptions import InputDataError
 from prefopt.simulation import SimulatedUser, hartmann
 
@@ -223,3 +223,80 @@ def test_user_coactive_rule_and_float32_warning():
         SimulatedUser(h).suggest(X)
     with pytest.warns(InputDataWarning):
         user.compare_values(torch.rand(3), torch.tensor([[0, 1]]), generator=_gen(0))
+
+
+def _answer_frequencies(user, delta, n=20000, seed=0):
+    values = torch.stack([delta, torch.zeros_like(delta)], -1)  # k = 2 per batch row
+    values = values.unsqueeze(-2).expand(delta.shape[0], n, 2).reshape(-1, 2)
+    pairs = torch.tensor([[0, 1]])
+    comps, answers = user.answer_values(
+        values, pairs, generator=torch.Generator().manual_seed(seed)
+    )
+    first = (comps[..., 0, 0] == 0).reshape(delta.shape[0], n)
+    answers = answers[..., 0].reshape(delta.shape[0], n)
+    return first, answers
+
+
+@pytest.mark.parametrize("link", ["probit", "logistic"])
+def test_ties_and_grades_follow_the_answer_likelihood(link):
+    from prefopt.models.ordinal import AnswerLikelihood
+
+    c, band, cut = 0.5, 0.3, 0.9
+    user = SimulatedUser(lambda v: v, link=link, noise=c, band=band, grade_cut=cut)
+    delta = torch.tensor([-1.0, 0.0, 0.4, 1.5], dtype=torch.float64)
+    first, answers = _answer_frequencies(user, delta)
+    lik = AnswerLikelihood(link, noise=c, band=band, grade_gap=cut - band)
+    z = delta / lik.scale(torch.zeros(4, dtype=torch.long))
+    for answer in (AnswerType.TIE, AnswerType.SLIGHT, AnswerType.CLEAR):
+        row = lik.bind(torch.full((4,), int(answer)), torch.zeros(4, dtype=torch.long),
+                       torch.zeros(4, dtype=torch.long))
+        expected = row.link_terms(z)[0].exp()
+        seen = ((answers == answer) & (first | (answers == AnswerType.TIE))).double().mean(-1)
+        torch.testing.assert_close(seen, expected.detach(), rtol=0, atol=0.015)
+
+
+def test_labels_follow_their_thresholds_and_noise():
+    user = SimulatedUser(lambda v: v, label_thresholds=[-0.5, 0.5], label_noise=0.4)
+    values = torch.tensor([[-1.0, 0.0, 0.7]], dtype=torch.float64).expand(20000, 3)
+    levels = user.label_values(values, generator=torch.Generator().manual_seed(1))
+    nd = torch.special.ndtr
+    v = values[0]
+    expected = torch.stack(
+        [nd((-0.5 - v) / 0.4), nd((0.5 - v) / 0.4) - nd((-0.5 - v) / 0.4), 1 - nd((0.5 - v) / 0.4)]
+    )  # levels x items
+    seen = torch.stack([(levels == k).double().mean(0) for k in range(3)])
+    torch.testing.assert_close(seen, expected, rtol=0, atol=0.015)
+
+
+def test_a_batched_answer_call_equals_a_loop_of_runs():
+    user = SimulatedUser(lambda v: v, noise=0.2, band=0.1, grade_cut=0.5)
+    g = torch.Generator().manual_seed(2)
+    values = torch.rand(3, 5, dtype=torch.float64, generator=g)
+    pairs = torch.tensor([[0, 1], [2, 3], [4, 0]])
+    comps, answers = user.answer_values(values, pairs, generator=torch.Generator().manual_seed(3))
+    loop = torch.Generator().manual_seed(3)
+    for r in range(3):
+        c, a = user.answer_values(values[r], pairs, generator=loop)
+        assert torch.equal(c, comps[r]) and torch.equal(a, answers[r])
+
+
+def test_the_deterministic_user_ties_inside_the_band_only():
+    user = SimulatedUser(lambda v: v, link="deterministic", band=0.2)
+    values = torch.tensor([[0.0, 0.1, 0.5]], dtype=torch.float64)
+    comps, answers = user.answer_values(values, torch.tensor([[0, 1], [2, 0], [0, 2]]))
+    assert answers.tolist() == [[int(AnswerType.TIE), 0, 0]]
+    assert comps[0, 1:].tolist() == [[2, 0], [2, 0]]
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"band": -0.1},
+        {"band": 0.5, "grade_cut": 0.4},
+        {"label_thresholds": [1.0, 0.0]},
+        {"label_noise": -1.0},
+    ],
+)
+def test_bad_answer_models_raise_input_data_error(kwargs):
+    with pytest.raises(InputDataError):
+        SimulatedUser(lambda v: v, **kwargs)
