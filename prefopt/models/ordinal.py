@@ -343,13 +343,17 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
         s = self.scale(kinds)
         return torch.where(answers == AnswerType.LABEL, torch.ones_like(s), s)
 
-    def bind(self, answers: Tensor, levels: Tensor, kinds: Tensor) -> RowLink:
+    def bind(
+        self, answers: Tensor, levels: Tensor, kinds: Tensor, band: Tensor | None = None
+    ) -> RowLink:
         """The likelihood of rows with these answers, label levels and kinds.
 
         Args:
             answers: `batch x m` long :class:`~prefopt.data.AnswerType` values.
             levels: `batch x m` long label levels (read on label rows).
             kinds: `batch x m` long kinds (pair noise).
+            band: `batch` positive bands, one per problem, in place of :attr:`band`
+                (e.g. to compare the evidence of several bands in one batch).
 
         Raises:
             InputDataError: On graded rows without a grade cut, label rows without a
@@ -371,8 +375,11 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
         s = self.scale(kinds)
         dtype = s.dtype
         inf = torch.tensor(math.inf, dtype=dtype, device=s.device)
-        t1 = self.band / s
-        t2 = (self.band + self.gap) / s if self.has_grades else inf.expand_as(s)
+        if band is not None and not bool((band > 0).all()):
+            raise InputDataError(f"bands must be positive, got min {float(band.min())}")
+        tau = self.band if band is None else band.unsqueeze(-1)
+        t1 = tau / s
+        t2 = (tau + self.gap) / s if self.has_grades else inf.expand_as(s)
         lower = torch.where(answers == AnswerType.TIE, -t1, t1)
         lower = torch.where(answers == AnswerType.CLEAR, t2, lower)
         upper = torch.where(answers == AnswerType.TIE, t1, inf)
@@ -384,7 +391,8 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
             lower = torch.where(label, ext[k], lower)
             upper = torch.where(label, ext[k + 1], upper)
             rho = torch.where(label, 1.0 / self.label_noise.to(s), rho)
-        active = (answers != AnswerType.TIE) | torch.tensor(self.has_band, device=s.device)
+        tied = self.has_band or band is not None
+        active = (answers != AnswerType.TIE) | torch.tensor(tied, device=s.device)
         return RowLink(self.base, lower, upper, rho, active)
 
     def extra_repr(self) -> str:
