@@ -20,7 +20,14 @@ app = typer.Typer(
 )
 console = Console()
 
-PREFERENCE_STUDIES = ("cospar-2d", "compass-gait", "linecospar-hartmann", "exo-polynomials")
+PREFERENCE_STUDIES = (
+    "cospar-2d",
+    "compass-gait",
+    "linecospar-hartmann",
+    "exo-polynomials",
+    "ties",
+    "ordinal",
+)
 RL_STUDIES = tuple(
     f"{method}-{env}"
     for method in ("dps", "epmc", "psrl")

@@ -33,6 +33,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pandas as pd
 import torch
@@ -48,7 +49,17 @@ from prefopt.random import rand as prand
 from prefopt.random import randn as prandn
 from prefopt.simulation import SimulatedUser, hartmann, load_cospar_2d_objectives
 
-__all__ = ["BAND_GRID", "DEFAULT_BANDS", "REFIT_EVERY", "run_answer_study"]
+if TYPE_CHECKING:
+    from prefopt.experiments.studies import StudyResult
+
+__all__ = [
+    "BAND_GRID",
+    "DEFAULT_BANDS",
+    "REFIT_EVERY",
+    "ordinal_study",
+    "run_answer_study",
+    "ties_study",
+]
 
 Progress = Callable[[int, int], None]
 
@@ -143,6 +154,7 @@ def _select_band(runs: _Runs, lik: AnswerLikelihood, K: Tensor, scale: float) ->
     rep.weights, rep.beta = runs.weights.repeat(J, 1), runs.beta.repeat(J, 1)
     band = grid.repeat_interleave(R)
     state, _, link = _mode(rep, lik, K.repeat(J, 1, 1), band)
+    assert state.gram is not None
     evidence = laplace.log_evidence(state.gram, state, link, rep.weights)  # J R
     return grid[evidence.reshape(J, R).argmax(0)]
 
@@ -437,3 +449,39 @@ def run_answer_study(
             )
     frame.attrs["summary"] = summary
     return frame
+
+
+def _study(
+    name: str, runs: int, trials: int, seed: int, out: Path | None, progress: Progress | None
+) -> StudyResult:
+    from prefopt.experiments.studies import StudyResult
+
+    frame = run_answer_study(name, runs, trials=trials, seed=seed, out=out, progress=progress)
+    files: list[Path] = []
+    if out is not None:
+        files = sorted(Path(out).iterdir())
+    return StudyResult(frame, frame.attrs["summary"], files)
+
+
+def ties_study(
+    runs: int = 100,
+    *,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """``prefopt study ties``: ties dropped vs modelled over :data:`DEFAULT_BANDS`."""
+    return _study("ties", runs, trials, seed, out, progress)
+
+
+def ordinal_study(
+    runs: int = 100,
+    *,
+    trials: int = 150,
+    seed: int = 0,
+    out: Path | None = None,
+    progress: Progress | None = None,
+) -> StudyResult:
+    """``prefopt study ordinal``: labels ignored vs used."""
+    return _study("ordinal", runs, trials, seed, out, progress)

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
+from prefopt.experiments.answer_studies import ordinal_study, ties_study
 from prefopt.experiments.loop import BoxDomain, GridDomain, history_frame, run_preference_loop
 from prefopt.experiments.results import (
     DEFAULT_TRIALS,
@@ -401,6 +402,8 @@ STUDIES: dict[str, Callable[..., StudyResult]] = {
     "compass-gait": compass_gait,
     "linecospar-hartmann": linecospar_hartmann,
     "exo-polynomials": exo_polynomials,
+    "ties": ties_study,
+    "ordinal": ordinal_study,
 }
 
 
