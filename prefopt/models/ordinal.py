@@ -58,6 +58,19 @@ __all__ = ["AnswerLikelihood", "RowLink", "interval_terms"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
+# a fitted band, gap, threshold step or label noise stays within this factor of
+# its initial value (on the log scale, e^8 ~ 3000): an optimizer's trial step to a
+# noise of 1e-50 would make B = I + S M S too ill-conditioned to factor
+_LOG_RANGE = 8.0
+
+
+_REACH = 1e6
+
+
+def _bounded_exp(raw: Tensor, center: Tensor) -> Tensor:
+    """``exp(raw)`` with ``raw`` clamped to ``center ± _LOG_RANGE``."""
+    return torch.minimum(torch.maximum(raw, center - _LOG_RANGE), center + _LOG_RANGE).exp()
+
 
 def _log_cdf(x: Tensor, family: str) -> Tensor:
     return torch.special.log_ndtr(x) if family == "probit" else torch.nn.functional.logsigmoid(x)
@@ -102,6 +115,10 @@ def interval_terms(
     Returns:
         ``(log P, d log P / dz, -d^2 log P / dz^2, d/dz (-d^2 log P / dz^2))``.
     """
+    # beyond 1e6 scaled units the tails are e^{-5e11}: evaluated there, so that no
+    # difference of two such exponents loses every digit
+    reach = _REACH / rho
+    z = torch.maximum(torch.minimum(z, upper + reach), lower - reach)
     a, b = rho * (z - lower), rho * (z - upper)  # a > b
     flip = (a + b) > 0  # both in the upper tail: P = G(-b) - G(-a)
     hi, lo = torch.where(flip, -b, a), torch.where(flip, -a, b)
@@ -198,7 +215,8 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
     label thresholds :math:`b_1 < \dots < b_{K-1}` (:math:`b_{k+1} = b_k +
     \delta_k`) and the label noise :math:`c_o` are hyperparameters on the log
     scale of their positive parts (so they stay ordered), with Gamma priors whose
-    mode is the initial value (a normal prior on :math:`b_1`): fitted by
+    mode is the initial value (a normal prior on :math:`b_1`), each kept within a
+    factor :math:`e^8` of that value: fitted by
     ``fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))``, or fixed by
     :meth:`fix` (a preset). The pair noise :math:`c` per kind is a fixed buffer,
     as in :class:`~prefopt.models.likelihoods.ComparisonLikelihood`.
@@ -250,6 +268,7 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
         self.has_band = band > 0
         if self.has_band:
             self.raw_band = Parameter(torch.tensor(math.log(band), dtype=f64))
+            self.register_buffer("band_center", self.raw_band.detach().clone())
             GPyTorchModule.register_prior(
                 self, "band_prior", GammaPrior(2.0, 1.0 / band), lambda m: m.band
             )
@@ -260,6 +279,7 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
             if not self.has_band:
                 raise InputDataError("graded answers need a band > 0 below their cut")
             self.raw_gap = Parameter(torch.tensor(math.log(grade_gap), dtype=f64))
+            self.register_buffer("gap_center", self.raw_gap.detach().clone())
             GPyTorchModule.register_prior(
                 self, "gap_prior", GammaPrior(2.0, 1.0 / grade_gap), lambda m: m.gap
             )
@@ -281,12 +301,17 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
             self.raw_first = Parameter(b[:1].clone())
             self.raw_steps = Parameter(steps.log())
             self.raw_label_noise = Parameter(torch.tensor(math.log(label_noise), dtype=f64))
+            self.register_buffer("steps_center", steps.log())
+            self.register_buffer("label_noise_center", self.raw_label_noise.detach().clone())
             GPyTorchModule.register_prior(
                 self, "first_prior", NormalPrior(float(b[0]), spread), lambda m: m.raw_first
             )
             if steps.numel():
                 GPyTorchModule.register_prior(
-                    self, "steps_prior", GammaPrior(2.0, 1.0 / steps), lambda m: m.raw_steps.exp()
+                    self,
+                    "steps_prior",
+                    GammaPrior(2.0, 1.0 / steps),
+                    lambda m: _bounded_exp(m.raw_steps, m.steps_center),
                 )
             GPyTorchModule.register_prior(
                 self,
@@ -301,28 +326,29 @@ class AnswerLikelihood(ComparisonLikelihood, GPyTorchModule):
         r"""The indifference band :math:`\tau_1` (latent units)."""
         if not self.has_band:
             return torch.zeros((), dtype=self.noise.dtype, device=self.noise.device)
-        return self.raw_band.exp()
+        return _bounded_exp(self.raw_band, self.band_center)
 
     @property
     def gap(self) -> Tensor:
         r""":math:`\tau_2 - \tau_1`."""
         if not self.has_grades:
             raise InputDataError("this likelihood has no graded answers (grade_gap=None)")
-        return self.raw_gap.exp()
+        return _bounded_exp(self.raw_gap, self.gap_center)
 
     @property
     def thresholds(self) -> Tensor:
         """`K - 1` increasing label thresholds."""
         if not self.num_levels:
             raise InputDataError("this likelihood has no labelling scale (thresholds=None)")
-        return torch.cat([self.raw_first, self.raw_first + self.raw_steps.exp().cumsum(0)])
+        steps = _bounded_exp(self.raw_steps, self.steps_center)
+        return torch.cat([self.raw_first, self.raw_first + steps.cumsum(0)])
 
     @property
     def label_noise(self) -> Tensor:
         r"""The label noise :math:`c_o`."""
         if not self.num_levels:
             raise InputDataError("this likelihood has no labelling scale (thresholds=None)")
-        return self.raw_label_noise.exp()
+        return _bounded_exp(self.raw_label_noise, self.label_noise_center)
 
     def fix(self) -> AnswerLikelihood:
         """Freeze every hyperparameter (a preset: nothing is fitted); returns ``self``."""
