@@ -162,17 +162,28 @@ def _select_band(runs: _Runs, lik: AnswerLikelihood, K: Tensor, scale: float) ->
 def _draw(
     state: laplace.LaplaceState,
     obs: laplace.RowObservations,
-    K_cx: Tensor,
+    K_cx: Tensor | None,
     f0_c: Tensor,
     f0_x: Tensor,
     generator: torch.Generator,
+    grid_index: Tensor | None = None,
+    prior: tuple[Tensor, Tensor] | None = None,
 ) -> Tensor:
-    r"""One Laplace posterior draw on the candidates (`R x N`), pathwise."""
+    r"""One Laplace posterior draw on the candidates (`R x N`), pathwise.
+
+    ``K_cx`` is `R x N x n`; or ``None`` on a grid, whose shared `N x N` covariance
+    (``prior[0]``) multiplies the dual vector scattered onto the grid points
+    ``grid_index`` (`R x n`).
+    """
     s = state.sqrt_lam
     eps = prandn(s.shape, generator)
     rhs = s * obs.apply(f0_x) + eps
     u = state.beta - s * laplace.chol_solve(rhs.unsqueeze(-1), state.chol).squeeze(-1)
     v = obs.adjoint(u, f0_x.shape[-1])  # R x n
+    if K_cx is None:
+        assert grid_index is not None and prior is not None
+        on_grid = v.new_zeros(f0_c.shape).scatter_add_(-1, grid_index, v)
+        return f0_c + on_grid @ prior[0]
     return f0_c + (K_cx @ v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -215,7 +226,7 @@ def _next_actions(
         C = problem.grid.expand(R, -1, -1)  # type: ignore[union-attr]
         f0_c = prandn((R, Kg.shape[0]), gen) @ Lg.T
         f0_x = f0_c.gather(-1, data.grid_index)
-        K_cx = Kg[:, data.grid_index].permute(1, 0, 2)  # R x N x n
+        K_cx = None  # K(C, X) v as K_grid (v scattered onto the grid)
     else:  # the visited actions and a random line through the best of them
         mean_x = (K @ obs.adjoint(state.beta, n).unsqueeze(-1)).squeeze(-1)
         best = data.X[torch.arange(R), mean_x.argmax(-1)]
@@ -225,7 +236,7 @@ def _next_actions(
         L_cc = torch.linalg.cholesky(K_cc + 1e-9 * problem.preset.outputscale * eye)
         f0_c = (L_cc @ prandn((R, C.shape[1], 1), gen)).squeeze(-1)
         f0_x, K_cx = f0_c[:, :n], K_cc[:, :, :n]
-    f = _draw(state, obs, K_cx, f0_c, f0_x, gen)
+    f = _draw(state, obs, K_cx, f0_c, f0_x, gen, data.grid_index, prior)
     return C[torch.arange(R), f.argmax(-1)]
 
 

@@ -89,3 +89,16 @@ def test_bad_study_options_raise_input_data_error():
         studies.run_answer_study("ties", runs=101, trials=2)
     with pytest.raises(InputDataError):
         studies.run_answer_study("ties", runs=1, trials=2, bands=(1.5,))
+
+
+@pytest.mark.parametrize("name", ["ties", "ordinal"])
+def test_the_study_command_runs_the_answer_studies(name, tmp_path):
+    from typer.testing import CliRunner
+
+    from prefopt.cli import app
+
+    args = ["study", name, "--runs", "1", "--trials", "3", "--out", str(tmp_path)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "results.csv").exists() and (tmp_path / "summary.txt").exists()
+    assert (tmp_path / "learning_curves_linecospar-h6.png").exists()
