@@ -30,7 +30,8 @@ from prefopt.data import (
 )
 from prefopt.exceptions import InputDataError
 from prefopt.models import laplace
-from prefopt.models.ordinal import AnswerLikelihood, RowLink
+from prefopt.models.intervals import RowLink
+from prefopt.models.ordinal import AnswerLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
 from prefopt.models.preference_gp import PreferenceGP
 

@@ -262,7 +262,9 @@ def test_float32_newton_directions_reach_the_float64_mode(batch, monkeypatch):
     M, lik, w = _padded_probit_problem(batch)
     low = []
     factor = laplace._cholesky_B_low
-    monkeypatch.setattr(laplace.solver, "_cholesky_B_low", lambda *a: low.append(factor(*a)) or low[-1])
+    monkeypatch.setattr(
+        laplace.solver, "_cholesky_B_low", lambda *a: low.append(factor(*a)) or low[-1]
+    )
     exact = laplace.find_mode(M, lik, w, tol=1e-14, reuse_factor_above=10**9)
     assert not low  # below reuse_factor_above every factor is float64
     mixed = laplace.find_mode(M, lik, w, reuse_factor_above=0)
