@@ -30,6 +30,7 @@ from prefopt.data import (
 )
 from prefopt.exceptions import InputDataError
 from prefopt.models import laplace
+from prefopt.models.candidates import CandidateCache
 from prefopt.models.intervals import RowLink
 from prefopt.models.ordinal import AnswerLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance
@@ -74,15 +75,20 @@ class AnswerGP(PreferenceGP):
                 (default probit, unit noise, no band).
             **kwargs: As :class:`~prefopt.models.PreferenceGP` (kinds,
                 covar_module, nugget, input_transform, newton_tol, ...), except
-                the pair-only caches (``prior_gram``, ``candidate_rows``).
+                a ``candidates`` cache's pair-only parts (``gram``, ``rows``).
 
         Raises:
             InputDataError: On bad rows (see :func:`~prefopt.data.check_answers`),
                 levels outside the likelihood's scale, or graded rows without a cut.
         """
-        for key in ("prior_gram", "candidate_rows", "candidate_prior"):
-            if kwargs.get(key) is not None:
-                raise InputDataError(f"AnswerGP does not take {key}")
+        cache = kwargs.get("candidates")
+        if cache is not None and (cache.gram is not None or cache.rows is not None):
+            raise InputDataError(
+                "AnswerGP takes no precomputed pair Gram matrix or candidate rows "
+                "(CandidateCache.gram, CandidateCache.rows): its rows are not all pairs"
+            )
+        # the datapoints are kept as given (no consolidation): label rows observe them
+        kwargs["candidates"] = cache if cache is not None else CandidateCache()
         if comparisons.dim() < 2:
             raise InputDataError(
                 f"comparisons must be `batch_shape x m x 2`, got {tuple(comparisons.shape)}"
@@ -111,9 +117,9 @@ class AnswerGP(PreferenceGP):
                 f"AnswerGP needs an AnswerLikelihood, got {type(self.likelihood).__name__}"
             )
         batch = self.batch_shape
-        m = self._comparisons.shape[-2]
+        m = self._data[1].shape[-2]
         self.__dict__.update(
-            _weights=weights.to(self._datapoints).expand(*batch, m),
+            _weights=weights.to(self._data[0]).expand(*batch, m),
             _answers=answers.long().expand(*batch, m),
             _levels=levels.long().expand(*batch, m),
         )
@@ -142,20 +148,25 @@ class AnswerGP(PreferenceGP):
         """`batch_shape x m` label levels."""
         return self._levels
 
+    @property
+    def _data(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(datapoints, comparisons, weights, kinds)`` (an AnswerGP always has data)."""
+        return self._require_data("AnswerGP")
+
     # ------------------------------------------------------------ observations
     def _link(self) -> RowLink:
         lik = self.likelihood
         assert isinstance(lik, AnswerLikelihood)
-        return lik.bind(self._answers, self._levels, self._kinds)
+        return lik.bind(self._answers, self._levels, self._data[3])
 
     def _observations(self) -> laplace.RowObservations:  # type: ignore[override]
         lik = self.likelihood
         assert isinstance(lik, AnswerLikelihood)
-        scale = lik.row_scale(self._kinds, self._answers).to(self._datapoints)
-        return laplace.RowObservations(self._comparisons, scale, self._answers != AnswerType.LABEL)
+        scale = lik.row_scale(self._data[3], self._answers).to(self._data[0])
+        return laplace.RowObservations(self._data[1], scale, self._answers != AnswerType.LABEL)
 
     def _gram(self) -> tuple[Tensor, Tensor, laplace.RowObservations]:  # type: ignore[override]
-        X = self._transform(self._datapoints)
+        X = self._transform(self._data[0])
         obs = self._observations()
         if self._candidate_index is not None and not torch.is_grad_enabled():
             Kc = self._candidate_prior.covariance
@@ -200,7 +211,7 @@ class AnswerGP(PreferenceGP):
                 self._state = laplace.find_mode(
                     M.detach(),
                     link,
-                    self._weights,
+                    self._data[2],
                     init=self._warm_beta,
                     tol=self.newton_tol,
                     max_iter=self.max_newton_iter,
@@ -210,13 +221,13 @@ class AnswerGP(PreferenceGP):
             self._cache_key = key
         assert self._state is not None
         if differentiable:
-            return laplace.differentiable_state(M, self._state, link, self._weights), M, link
+            return laplace.differentiable_state(M, self._state, link, self._data[2]), M, link
         return self._state, M, link
 
     def log_marginal_likelihood(self) -> Tensor:
         """Laplace log evidence (`batch_shape`), differentiable in every hyperparameter."""
         state, M, link = self._mode(torch.is_grad_enabled())
-        return laplace.log_evidence(M, state, link, self._weights)
+        return laplace.log_evidence(M, state, link, self._data[2])
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> AnswerGP:
         self = super()._apply(fn, *args, **kwargs)  # type: ignore[assignment]
@@ -227,7 +238,7 @@ class AnswerGP(PreferenceGP):
     def forward(self, X: Tensor) -> MultivariateNormal:
         """The Laplace posterior at ``X`` (`batch x q x d`) as a MultivariateNormal."""
         Xt = self._transform(X)
-        Xtrain = self._transform(self._datapoints)
+        Xtrain = self._transform(self._data[0])
         state = self.laplace_state(differentiable=self.training)
         cross = self._observations().cross(self.prior_covariance(Xtrain, Xt))  # batch x m x q
         mean, V = laplace.posterior_root(state, cross)
@@ -247,13 +258,13 @@ class AnswerGP(PreferenceGP):
                 "AnswerGP.condition_on_observations expects `... x m x 2` long rows "
                 f"into X, got {Y.dtype} of shape {tuple(Y.shape)}"
             )
-        check_new_observations(X, Y, self._datapoints.shape[-1])
-        n = self._datapoints.shape[-2]
+        check_new_observations(X, Y, self._data[0].shape[-1])
+        n = self._data[0].shape[-2]
         batch = torch.broadcast_shapes(Y.shape[:-2], X.shape[:-2], self.batch_shape)
         X_all = torch.cat(
             [
-                self._datapoints.expand(*batch, *self._datapoints.shape[-2:]),
-                X.to(self._datapoints).expand(*batch, *X.shape[-2:]),
+                self._data[0].expand(*batch, *self._data[0].shape[-2:]),
+                X.to(self._data[0]).expand(*batch, *X.shape[-2:]),
             ],
             dim=-2,
         )
@@ -269,7 +280,7 @@ class AnswerGP(PreferenceGP):
             new = per_comparison(new, shape, name).to(old.dtype)
             rows[name] = torch.cat([old.expand(*batch, -1), new], -1)
         comps = torch.cat(
-            [self._comparisons.expand(*batch, -1, 2), (Y.long() + n).expand(*shape, 2)], -2
+            [self._data[1].expand(*batch, -1, 2), (Y.long() + n).expand(*shape, 2)], -2
         )
         new_model = AnswerGP(
             X_all,
