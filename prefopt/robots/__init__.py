@@ -57,7 +57,14 @@ from prefopt.robots.gait_parameters import (
     normalized_to_indices,
     snap_normalized,
 )
-from prefopt.robots.impact import HeelStrike, contact_jacobian, heel_strike, kinetic_energy
+from prefopt.robots.impact import (
+    HeelStrike,
+    contact_jacobian,
+    heel_strike,
+    kinetic_energy,
+    point_jacobian,
+    rigid_heel_strike,
+)
 from prefopt.robots.kinematics import IKTarget, leg_ik, whole_body_ik
 from prefopt.robots.model import (
     ExoskeletonModel,
@@ -111,6 +118,8 @@ __all__ = [
     "kinetic_energy",
     "leg_ik",
     "normalized_to_indices",
+    "point_jacobian",
+    "rigid_heel_strike",
     "snap_normalized",
     "split_contact_wrench",
     "whole_body_ik",

@@ -5,11 +5,19 @@ single support the stance-sole wrench :math:`\lambda` (6, in the sole frame,
 ``LOCAL``) is unique: the base rows give :math:`J_{c,b}^\top \lambda =
 \tau_b`. In double support the two sole wrenches are split by the
 non-negative least squares of :mod:`prefopt.robots.contact` (unilateral corner
-forces inside friction pyramids), with the load share moving linearly from the
-trailing to the leading foot (weight transfer). The joint torques are
-:math:`\tau_j = \tau_{6:} - \sum_i J_{i,j}^\top \lambda_i`. The heel strike at
-the end of the step is the plastic impulse of :mod:`prefopt.robots.impact` on
-both soles.
+forces inside friction pyramids). The weight transfer comes from the motion:
+the generator's ZMP ramps from the trailing to the leading foot, so the
+balance itself moves the load (the trailing foot carries about ``m g`` when
+double support starts and nothing when it ends); the split's load shares,
+moving linearly the same way, only choose among the exact splits. The joint
+torques are :math:`\tau_j = \tau_{6:} - \sum_i J_{i,j}^\top \lambda_i`. The
+heel strike at the end of the step is the plastic impulse of
+:func:`prefopt.robots.impact.rigid_heel_strike`: the body, its joints held
+rigid over the impact, pivots about the landing sole's centre (a point
+contact, bilateral: the test suite checks that its normal impulse pushes),
+and the trailing foot lifts off, as in the compass-gait collision of Kuo
+(2002) and Donelan, Kram & Kuo (2002); the loss follows from the centre of
+mass's velocity and the leg's angle.
 
 **Energy of a step** (trapezoidal rule over the knots; joint power
 :math:`P_j = \tau_j \dot q_j`):
@@ -69,7 +77,7 @@ from prefopt.exceptions import InputDataError, ModelFittingError
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
 from prefopt.robots.gait_parameters import GaitParameters
-from prefopt.robots.impact import HeelStrike, heel_strike
+from prefopt.robots.impact import HeelStrike, point_jacobian, rigid_heel_strike
 from prefopt.robots.margins import gait_margins
 from prefopt.robots.model import ExoskeletonModel
 from prefopt.validation import check_numbers
@@ -302,6 +310,9 @@ class GaitEvaluator:
         self.regeneration = float(regeneration)
         spec = exo.spec
         self._pyramid = friction_pyramid(spec.foot_length, spec.foot_width, spec.friction)
+        # the landing point: the sole's centre, under the ankle (with steps of
+        # 8-18 cm a heel point would land behind the centre of mass)
+        self._landing_point = np.zeros(3)
         self.data = exo.model.createData()
         self.min_clearance = float(min_clearance)
         self.min_foot_gap = float(min_foot_gap)
@@ -362,13 +373,13 @@ class GaitEvaluator:
             - (Jt[:, 0, 6:] @ wrench[..., None])[..., 0]
             - (Jt[:, 1, 6:] @ trailing[..., None])[..., 0] * ds[:, None]
         )  # K x 12
-        # heel strike at the end of the step: both soles held at once
+        # heel strike at the end of the step: the body, its joints held rigid,
+        # pivots about the landing foot (the trailing foot lifts off)
         impact: HeelStrike | None = None
         if not broken and np.isfinite(gait.v[-1]).all():
+            landing = point_jacobian(J[-1, 1], self._landing_point)
             try:
-                impact = heel_strike(
-                    model, data, gait.q[-1], gait.v[-1], J[-1].reshape(12, model.nv)
-                )
+                impact = rigid_heel_strike(model, data, gait.q[-1], gait.v[-1], landing)
             except ModelFittingError:  # singular contacts: a NaN COT flags it
                 impact = None
         f_z = wrench[:, 2] + trailing[:, 2]
@@ -436,7 +447,12 @@ class GaitEvaluator:
             (w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1)
             + (w * late) @ np.maximum(power[:, lead], 0.0).sum(-1)
         )
-        collision = float("nan") if impact is None else max(impact.energy_loss, 0.0)
+        collision = float("nan") if impact is None else impact.energy_loss
+        if collision < -1e-9:  # a plastic impact never adds energy
+            raise ModelFittingError(
+                f"The heel strike added {-collision:.3g} J of kinetic energy; expected a "
+                "non-negative loss."
+            )
         eta_p, eta_n, r = (
             self.positive_efficiency, self.negative_efficiency, self.regeneration
         )

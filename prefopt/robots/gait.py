@@ -15,10 +15,13 @@ pelvis roll ``phi`` and pelvis pitch ``theta`` the step has two phases:
   :math:`z = A\,64\tau^3(1-\tau)^3 + v_{td} T_{ss}\,\tau^3(1 - \tau)`,
   ``tau = (t - T_ds) / T_ss``, with ``A`` set so the peak height is ``h``.
 * **Centre of mass**: horizontally the periodic linear-inverted-pendulum
-  solution (:math:`\omega = \sqrt{g / z_c}`),
-  :math:`x_G = \tfrac{L}{2}\sinh(\omega(t - T/2)) / \sinh(\omega T / 2)`,
-  :math:`y_G = \tfrac{W}{2}(1 - \cosh(\omega(t - T/2)) / \cosh(\omega T / 2))`;
-  vertically it **vaults** over the stance leg, on the arc of a rigid leg of
+  solution (:math:`\omega = \sqrt{g / z_c}`, :math:`\ddot x_G = \omega^2
+  (x_G - p)`) whose ZMP ``p`` ramps linearly from the trailing to the leading
+  foot over double support (``x: -L -> 0``, ``y: -W/2 -> W/2``) and stays on
+  the leading foot in single support, so the load moves from the trailing to
+  the leading foot (weight transfer); closed form per phase, periodic up to
+  the step (``x``) and the mirror (``y``), see :func:`_lipm_axis`. Vertically
+  it **vaults** over the stance leg, on the arc of a rigid leg of
   length ``z_c`` pivoting about the stance foot,
   :math:`z_G = \sqrt{z_c^2 - (x_G - x_f)^2}`. In double support the height
   blends (minimum-jerk weight ``s``) from the trailing foot's arc
@@ -53,10 +56,9 @@ Defaults: double support ``ds = 0.2`` of a step (each double-limb support
 lasts about 10 % of the gait cycle, i.e. 20 % of a step, in unimpaired walking:
 Perry & Burnfield, *Gait Analysis*, 2nd ed., 2010); the touchdown velocity is
 the body's descent along the extended leading leg
-(:meth:`GaitGenerator.landing_speed`), so no parameter is tuned to produce
-the collision; the push-off share ``p = 0.5`` (an assumption: in human walking
-the trailing leg's push-off begins before the leading heel strikes and goes on
-through double support, Perry & Burnfield).
+(:meth:`GaitGenerator.landing_speed`); the push-off share ``p = 0.5`` (an
+assumption: in human walking the trailing leg's push-off begins before the
+leading heel strikes and goes on through double support, Perry & Burnfield).
 """
 
 from __future__ import annotations
@@ -279,13 +281,13 @@ class GaitGenerator:
         h = params.max_foot_clearance
         zc = self.com_height
         omega = math.sqrt(GRAVITY / zc)
-        s = omega * (t - T / 2)
-        com = np.empty((t.size, 3))
-        com[:, 0] = (L / 2) * np.sinh(s) / math.sinh(omega * T / 2)
-        com[:, 1] = (W / 2) * (1 - np.cosh(s) / math.cosh(omega * T / 2))
         t_ds = self.double_support * T
         t_ss = T - t_ds
         ds = t < t_ds - 1e-12
+        com = np.empty((t.size, 3))
+        # ZMP: trailing -> leading foot over double support, then on the leading foot
+        com[:, 0] = _lipm_axis(t, omega, t_ds, T, -L, 0.0, 1.0, L)
+        com[:, 1] = _lipm_axis(t, omega, t_ds, T, -W / 2, W / 2, -1.0, 0.0)
         lead = _arc(com[:, 0], zc)
         if t_ds > 0:
             u = np.clip(t / t_ds, 0.0, 1.0)  # the previous step before t = 0
@@ -299,8 +301,12 @@ class GaitGenerator:
             # heel strike (times of double-support knots count from the previous
             # one) that redirects the share ``push_off`` of the CoM's vertical
             # velocity before the impact; C2 at both ends
-            xdot = (L / 2) * omega / math.tanh(omega * T / 2)
-            rate = self.push_off * L * xdot / math.sqrt(max(zc**2 - L**2 / 4, 1e-12))
+            x_T, xdot = self._strike_state(params)
+            d = L - x_T  # from the CoM to the leading foot at the next strike
+            rate = self.push_off * xdot * (
+                x_T / math.sqrt(max(zc**2 - x_T**2, 1e-12))
+                + d / math.sqrt(max(zc**2 - d**2, 1e-12))
+            )
             since = np.where(ds, t, t - T)
             u = np.clip((since + t_ds) / (2 * t_ds), 0.0, 1.0)
             # d/du u^4 (1 - u)^3 = 1/64 at u = 1/2, the heel strike
@@ -312,7 +318,10 @@ class GaitGenerator:
         swing[:, 1] = -W / 2
         lift = v_td * t_ss
         swing[:, 2] = np.where(ds, 0.0, _swing_height(tau, h, lift))
-        y_max = (W / 2) * (1 - 1 / math.cosh(omega * T / 2))
+        # the lateral excursion peaks at mid single support (time symmetry)
+        y_max = float(
+            _lipm_axis(np.array([t_ds + t_ss / 2]), omega, t_ds, T, -W / 2, W / 2, -1.0, 0.0)[0]
+        )
         roll = -math.radians(params.pelvis_roll) * com[:, 1] / y_max
         pitch = np.full(t.size, math.radians(params.pelvis_pitch))
         return com, swing, roll, pitch
@@ -322,21 +331,31 @@ class GaitGenerator:
 
         The set ``touchdown_velocity`` or, by default, the speed at which the
         body descends along the leading leg at contact: with the centre of mass
-        at ``(L/2, z)`` moving at :math:`(\dot x, \dot z)` and the leading
-        foot at ``L``, a leg that stops shortening just before contact carries
-        the foot down at :math:`v_{td} = L\dot x z / (L^2/4 + z^2)` (its
-        vertical part), which grows as :math:`L^2` at a fixed step frequency;
-        the heel strike then dissipates the CoM's velocity component along the
-        leading leg, as in the rigid-legged walking models (Kuo 2002). A
-        pre-emptive push-off of share ``p`` leaves :math:`(1 - p)` of it.
+        at ``(x_T, z)`` over the stance foot moving at :math:`\dot x` along
+        the stance arc and the leading foot at ``L`` (``d = L - x_T`` ahead),
+        a leg that stops shortening just before contact carries the foot down
+        at :math:`v_{td} = L\dot x z / (d^2 + z^2)` (its vertical part). A
+        pre-emptive push-off of share ``p`` leaves :math:`(1 - p)` of it. It
+        shapes the swing foot's descent only: the collision loss comes from
+        the body's motion (:func:`~prefopt.robots.impact.rigid_heel_strike`).
         """
         if self.touchdown_velocity is not None:
             return self.touchdown_velocity
-        L, T, zc = params.step_length, params.step_duration, self.com_height
-        omega = math.sqrt(GRAVITY / zc)
-        xdot = (L / 2) * omega / math.tanh(omega * T / 2)
-        z = math.sqrt(max(zc**2 - L**2 / 4, 1e-12))
-        return (1 - self.push_off) * L * xdot * z / (L**2 / 4 + z**2)
+        L = params.step_length
+        x_T, xdot = self._strike_state(params)
+        d = L - x_T  # the leading foot lands at x = L
+        z = math.sqrt(max(self.com_height**2 - x_T**2, 1e-12))
+        return (1 - self.push_off) * L * xdot * z / (d**2 + z**2)
+
+    def _strike_state(self, params: GaitParameters) -> tuple[float, float]:
+        """CoM position ``x_G(T)`` over the stance foot and speed at heel strike."""
+        T, L = params.step_duration, params.step_length
+        omega = math.sqrt(GRAVITY / self.com_height)
+        t_ds = self.double_support * T
+        h = 1e-6 * T
+        x = _lipm_axis(np.array([T - h, T, T + h]), omega, t_ds, T, -L, 0.0, 1.0, L)
+        # (x(T + h) continues the single-support formula analytically)
+        return float(x[1]), float((x[2] - x[0]) / (2 * h))
 
     def generate(self, params: GaitParameters) -> Gait:
         """Generate one step of the periodic gait.
@@ -392,6 +411,69 @@ class GaitGenerator:
             touchdown_velocity=self.landing_speed(params),
             push_off=self.push_off,
         )
+
+
+def _lipm_axis(
+    t: np.ndarray,
+    omega: float,
+    t_ds: float,
+    T: float,
+    p0: float,
+    p1: float,
+    sign: float,
+    shift: float,
+) -> np.ndarray:
+    r"""One horizontal CoM axis of the periodic LIPM with a moving ZMP.
+
+    The ZMP :math:`p(t)` ramps linearly from ``p0`` (the trailing foot) to
+    ``p1`` (the leading foot) over double support ``[0, t_ds]`` and stays at
+    ``p1`` in single support, so the load moves from the trailing to the
+    leading foot; :math:`\ddot x = \omega^2 (x - p)` is solved in closed form
+    on each phase,
+
+    .. math::
+
+        x = p_0 + r t + A\cosh\omega t + B\sinh\omega t \;(t < t_{ds}),\quad
+        x = p_1 + C\cosh\omega(t - t_{ds}) + D\sinh\omega(t - t_{ds}),
+
+    (:math:`r = (p_1 - p_0) / t_{ds}`), with ``x`` and :math:`\dot x`
+    continuous at ``t_ds`` and the step periodic up to the mirror:
+    :math:`x(T) = \sigma x(0) + \mathrm{shift}`, :math:`\dot x(T) = \sigma
+    \dot x(0)` (``sigma = 1, shift = L`` forward; ``sigma = -1, shift = 0``
+    sideways). Each formula continues analytically beyond its phase.
+
+    Args:
+        t: ``N`` times (s).
+        omega: LIPM frequency :math:`\sqrt{g / z_c}` (1/s).
+        t_ds: Double-support duration (s), ``0 <= t_ds < T``.
+        T: Step duration (s).
+        p0: ZMP at the start of double support (m).
+        p1: ZMP in single support (m).
+        sign: ``sigma``, ``1`` or ``-1``.
+        shift: Periodic shift (m).
+
+    Returns:
+        ``N`` CoM coordinates (m).
+    """
+    r = (p1 - p0) / t_ds if t_ds > 0 else 0.0
+    ch, sh = math.cosh(omega * t_ds), math.sinh(omega * t_ds)
+    cH, sH = math.cosh(omega * (T - t_ds)), math.sinh(omega * (T - t_ds))
+    system = np.array(
+        [
+            [ch, sh, -1.0, 0.0],
+            [sh, ch, 0.0, -1.0],
+            [-sign, 0.0, cH, sH],
+            [0.0, -sign, sH, cH],
+        ]
+    )
+    rhs = np.array([0.0, -r / omega, sign * p0 + shift - p1, sign * r / omega])
+    A, B, C, D = np.linalg.solve(system, rhs)
+    u = omega * (t - t_ds)
+    single = p1 + C * np.cosh(u) + D * np.sinh(u)
+    if t_ds <= 0:
+        return single
+    double = p0 + r * t + A * np.cosh(omega * t) + B * np.sinh(omega * t)
+    return np.where(t < t_ds - 1e-12, double, single)
 
 
 def _arc(dx: np.ndarray, length: float) -> np.ndarray:

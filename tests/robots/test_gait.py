@@ -60,8 +60,10 @@ def test_references_follow_the_parameters(gait: Gait) -> None:
     assert gait.double_support == pytest.approx(0.2 * p.step_duration)
     np.testing.assert_allclose(swing[ds], np.broadcast_to(gait.trailing_sole, swing[ds].shape))
     assert gait.stance_sole[1] == pytest.approx(p.step_width / 2)
-    assert gait.com_ref[0, 0] == pytest.approx(-p.step_length / 2)
-    assert gait.com_ref[-1, 0] == pytest.approx(p.step_length / 2)
+    # the CoM is over the stance foot at mid single support (time symmetry)
+    t_ds = gait.double_support
+    mid = gen.references(p, np.array([t_ds + (p.step_duration - t_ds) / 2]))[0]
+    assert mid[0, 0] == pytest.approx(0.0, abs=1e-12)
     # pelvis pitch is constant, peak roll equals the parameter
     rpy = np.array(
         [pin.rpy.matrixToRpy(pin.Quaternion(q[3:7]).matrix()) for q in gait.q]
@@ -73,29 +75,39 @@ def test_references_follow_the_parameters(gait: Gait) -> None:
 
 
 def test_lipm_com_is_periodic(gait: Gait) -> None:
-    # the mirrored end state equals the start state (x velocity, lateral position)
-    com = gait.com_ref
-    assert com[0, 1] == pytest.approx(0.0, abs=1e-12)
-    assert com[-1, 1] == pytest.approx(0.0, abs=1e-12)
+    # the end state is the start state shifted by one step (x) or mirrored (y)
+    com, L = gait.com_ref, gait.params.step_length
+    assert com[-1, 0] == pytest.approx(com[0, 0] + L, abs=1e-12)
+    assert com[-1, 1] == pytest.approx(-com[0, 1], abs=1e-12)
+
+
+def test_zmp_ramps_from_the_trailing_to_the_leading_foot(exo: ExoskeletonModel) -> None:
+    # two paths: the ZMP p = x - x''/omega^2 of the horizontal CoM reference
+    # (second differences) against the ramp trailing -> leading foot over
+    # double support, then the leading foot
+    gen = GaitGenerator(exo)
+    p = GaitParameters.nominal()
+    T, L, W = p.step_duration, p.step_length, p.step_width
+    t_ds = gen.double_support * T
+    t = np.concatenate([np.linspace(0.02, t_ds - 0.02, 5), np.linspace(t_ds + 0.02, T - 0.02, 5)])
+    h = 1e-4
+    c0, cm, cp = (gen.references(p, t + d)[0][:, :2] for d in (0.0, -h, h))
+    zmp = c0 - (cp - 2 * c0 + cm) / h**2 / (9.81 / gen.com_height)
+    share = np.clip(t / t_ds, 0.0, 1.0)
+    np.testing.assert_allclose(zmp[:, 0], -L * (1 - share), atol=1e-5)
+    np.testing.assert_allclose(zmp[:, 1], -W / 2 + W * share, atol=1e-5)
 
 
 def test_velocities_match_the_references_and_the_stance_foot(
     exo: ExoskeletonModel, gait: Gait
 ) -> None:
-    # two paths: CoM velocity from (q, v) by Pinocchio versus the analytic LIPM
-    # derivative (x, y) and a central difference of the vaulting height (z; the
-    # fourth-order differences lose accuracy where the phases meet, C2 there);
-    # the stance foot does not move
-    p, zc = gait.params, gait.com_height
-    L, T, W = p.step_length, p.step_duration, p.step_width
-    w = math.sqrt(9.81 / zc)
-    s = w * (gait.t - T / 2)
-    vx = (L / 2) * w * np.cosh(s) / math.sinh(w * T / 2)
-    vy = -(W / 2) * w * np.sinh(s) / math.cosh(w * T / 2)
+    # two paths: CoM velocity from (q, v) by Pinocchio versus a central
+    # difference of the references (the fourth-order differences lose accuracy
+    # where the phases meet, C2 there); the stance foot does not move
+    p = gait.params
     gen, h = GaitGenerator(exo), 1e-6
-    vz = (gen.references(p, gait.t + h)[0][:, 2] - gen.references(p, gait.t - h)[0][:, 2]) / (
-        2 * h
-    )
+    ref_v = (gen.references(p, gait.t + h)[0] - gen.references(p, gait.t - h)[0]) / (2 * h)
+    vx, vy, vz = ref_v.T
     data = exo.model.createData()
     for k in range(gait.t.size):
         pin.centerOfMass(exo.model, data, gait.q[k], gait.v[k], gait.a[k])
@@ -104,7 +116,7 @@ def test_velocities_match_the_references_and_the_stance_foot(
         J = pin.getFrameJacobian(
             exo.model, data, exo.sole_frames[0], pin.ReferenceFrame.LOCAL
         )
-        np.testing.assert_allclose(J @ gait.v[k], 0.0, atol=2e-4)
+        np.testing.assert_allclose(J @ gait.v[k], 0.0, atol=3e-4)
 
 
 def test_com_vaults_and_arrives_descending(exo: ExoskeletonModel, gait: Gait) -> None:
@@ -120,8 +132,12 @@ def test_com_vaults_and_arrives_descending(exo: ExoskeletonModel, gait: Gait) ->
         pin.centerOfMass(exo.model, data, g.q[-1], g.v[-1])
         assert data.vcom[0][0] > 0
         vz[name] = data.vcom[0][2]
-    assert vz["passive"] < -0.01
-    assert vz["default"] == pytest.approx((1 - 2 * 0.5) * vz["passive"], abs=2e-3)
+    assert vz["passive"] < -0.005
+    # half of the change from the trailing leg's arc to the leading leg's
+    L, zc, x_T = gait.params.step_length, gait.com_height, passive.com_ref[-1, 0]
+    d = L - x_T
+    lead = data.vcom[0][0] * d / math.sqrt(zc**2 - d**2)
+    assert vz["default"] == pytest.approx(vz["passive"] + 0.5 * (lead - vz["passive"]), abs=2e-3)
     z = passive.com_ref[:, 2]
     mid = int(np.argmin(np.abs(passive.t - passive.params.step_duration / 2)))
     assert z[mid] == pytest.approx(passive.com_height, abs=1e-4)

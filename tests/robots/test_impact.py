@@ -13,6 +13,8 @@ from prefopt.robots.impact import (  # noqa: E402
     contact_jacobian,
     heel_strike,
     kinetic_energy,
+    point_jacobian,
+    rigid_heel_strike,
 )
 from prefopt.robots.model import ExoskeletonModel  # noqa: E402
 
@@ -55,16 +57,71 @@ def test_compass_heel_strike_closed_form_equals_pinocchio(walker: CompassGait) -
         assert strike.energy_loss >= 0.0
 
 
-def test_exoskeleton_heel_strike_stops_both_feet(
+def test_compass_collision_grows_as_step_length_to_the_fourth() -> None:
+    # Donelan, Kram & Kuo 2002 (J Exp Biol 205:3717): at a fixed step frequency
+    # the collision loss grows as the fourth power of step length; here it
+    # comes out of pin.impulseDynamics on the compass gait (legs rotating
+    # together at the rate that covers the inter-leg angle in one step)
+    walker = CompassGait()
+    model = pin.buildModelFromXML(walker.urdf())
+    data = model.createData()
+    foot = model.getFrameId("swing_foot")
+    alphas = np.linspace(0.05, 0.3, 6)
+    step_time = 0.55
+    lengths, energy = [], []
+    for alpha in alphas:
+        omega = -2 * alpha / step_time
+        q = _TO_URDF @ np.array([0.0, 0.0, alpha, -alpha])
+        v = _TO_URDF @ np.array([0.0, 0.0, omega, omega])
+        J = contact_jacobian(model, data, q, [foot], pin.LOCAL_WORLD_ALIGNED)[[0, 2]]
+        energy.append(heel_strike(model, data, q, v, J).energy_loss)
+        lengths.append(2 * walker.leg_length * np.sin(alpha))
+    slope = np.polyfit(np.log(lengths), np.log(energy), 1)[0]
+    assert 3.0 <= slope <= 5.0
+
+
+def test_exoskeleton_heel_strike_redirects_the_rigid_body(
     exo: ExoskeletonModel, nominal: GaitEvaluation
 ) -> None:
     impact = nominal.impact
     assert impact is not None
+    # the rigid body's landing point comes to rest; the joints keep their speeds
     np.testing.assert_allclose(impact.contact_velocity, 0.0, atol=1e-9)
-    assert impact.impulse.shape == (12,)
-    # the landing foot is pushed up (the impulse in its sole frame, LOCAL)
-    assert impact.impulse[8] > 0
+    np.testing.assert_allclose(impact.v_plus[6:], impact.v_minus[6:], atol=1e-9)
+    assert impact.impulse.shape == (3,)
+    # the (bilateral) impulse pushes the landing foot up: a valid contact
+    assert impact.impulse[2] > 0
     assert nominal.energy["collision_energy"] == impact.energy_loss > 0
+    # two paths: the whole body's kinetic-energy drop equals the rigid body's
+    model, data = exo.model, exo.model.createData()
+    q = nominal.gait.q[-1]
+    before = kinetic_energy(model, data, q, impact.v_minus)
+    after = kinetic_energy(model, data, q, impact.v_plus)
+    assert impact.energy_loss == pytest.approx(before - after, rel=1e-9)
+    # the centre of mass's velocity is redirected
+    pin.centerOfMass(model, data, q, impact.v_minus)
+    v_minus = data.vcom[0].copy()
+    pin.centerOfMass(model, data, q, impact.v_plus)
+    assert np.linalg.norm(data.vcom[0] - v_minus) > 1e-3
+
+
+def test_rigid_impact_never_adds_energy(exo: ExoskeletonModel, nominal: GaitEvaluation) -> None:
+    model, data = exo.model, exo.model.createData()
+    q = nominal.gait.q[-1]
+    J6 = contact_jacobian(model, data, q, [exo.sole_frames[1]])
+    J = point_jacobian(J6, np.array([-0.13, 0.0, 0.0]))
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        v = rng.normal(size=model.nv)
+        strike = rigid_heel_strike(model, data, q, v, J)
+        before = kinetic_energy(model, data, q, v)
+        after = kinetic_energy(model, data, q, strike.v_plus)
+        assert strike.energy_loss >= 0.0
+        assert strike.energy_loss == pytest.approx(before - after, rel=1e-8, abs=1e-9)
+    with pytest.raises(InputDataError, match="Jacobian"):
+        rigid_heel_strike(model, data, q, v, np.vstack([J, J, J]))
+    with pytest.raises(InputDataError, match="offset"):
+        point_jacobian(J6, np.zeros(2))
 
 
 def test_impact_never_adds_energy_and_two_energy_paths_agree(
