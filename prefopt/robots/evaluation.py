@@ -24,9 +24,12 @@ mass's velocity and the leg's angle.
 
 * ``positive_work`` :math:`W^+ = \sum_j\int \max(P_j, 0)\,dt`,
 * ``negative_work`` :math:`W^- = \sum_j\int \max(-P_j, 0)\,dt` (a magnitude),
-* ``push_off_work``: the positive work of the push-off, the stance leg's
-  before heel strike and the trailing leg's in double support (part of
-  :math:`W^+`),
+* ``push_off_work``: the positive joint work in the push-off windows, the
+  trailing (right) leg's in double support plus the stance (left) leg's over
+  the last ``T_ds`` of single support (the same leg, one step apart; part of
+  :math:`W^+`). The windows do not depend on the push-off share ``p``, and the
+  work in them includes supporting the body, not only the push-off: the
+  pre-emptive push-off's own cost is the difference from ``p = 0``.
 * ``collision_energy`` :math:`E_c`: kinetic energy lost at heel strike,
   resupplied by positive actuator work in every step,
 * ``collision_cot``: its share of the COT, and ``step_energy``: the numerator
@@ -439,10 +442,11 @@ class GaitEvaluator:
         w[1:] += dt / 2
         positive = float(w @ np.maximum(power, 0.0).sum(-1))
         negative = float(w @ np.maximum(-power, 0.0).sum(-1))
-        # the push-off: the stance leg's before heel strike and the trailing
-        # leg's in double support (the same leg's, one step apart)
+        # the push-off windows: the stance leg's last T_ds before heel strike and
+        # the trailing leg's double support (the same leg, one step apart)
         lead, trail = self.exo.leg_slice("left"), self.exo.leg_slice("right")
-        ds, late = gait.in_double_support, gait.in_push_off
+        ds = gait.in_double_support
+        late = gait.t > gait.params.step_duration - gait.double_support + 1e-12
         push_off = float(
             (w * ds) @ np.maximum(power[:, trail], 0.0).sum(-1)
             + (w * late) @ np.maximum(power[:, lead], 0.0).sum(-1)

@@ -59,6 +59,9 @@ the body's descent along the extended leading leg
 (:meth:`GaitGenerator.landing_speed`); the push-off share ``p = 0.5`` (an
 assumption: in human walking the trailing leg's push-off begins before the
 leading heel strikes and goes on through double support, Perry & Burnfield).
+At the study box's slow steps the collision it avoids is small, so the
+pre-emptive push-off costs more joint work than it saves and raises the cost
+of transport a little; ``push_off=0`` gives the cheaper gait.
 """
 
 from __future__ import annotations

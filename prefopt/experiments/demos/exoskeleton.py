@@ -8,8 +8,10 @@ grid step per parameter, line points snapped to the grid), ``n = 1``,
 :class:`~prefopt.robots.ExoskeletonUtility`.
 
 Normalization of the utility: :math:`(u - u_0) / (u^* - u_0)`, with
-:math:`u^*` the subject's optimum (:meth:`ExoskeletonUtility.optimum`, a local
-optimum of the exact utility found from a coarse surrogate) and :math:`u_0`
+:math:`u^*` the subject's optimum (:meth:`ExoskeletonUtility.optimum`: by
+default a local optimum of the exact utility found from a coarse surrogate,
+``"hill_climb"``; with a ``prefopt gait lattice`` file the exact best of its
+gaits; the summary and the plots name the source) and :math:`u_0`
 the mean utility of :data:`NUM_REFERENCE_GAITS` uniformly random grid gaits
 (chance level, as "normalized scores" in RL: 0 = a random gait, 1 = the
 optimum). The utility's minimum is not used: a few infeasible gaits are so
@@ -191,6 +193,7 @@ def run_exoskeleton_demo(
     trials: int = 30,
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
+    lattice_file: str | Path | None = None,
 ) -> str:
     """Run the simulated gait-tuning session and write its table, plots and summary.
 
@@ -199,6 +202,8 @@ def run_exoskeleton_demo(
         trials: Gait trials (one LineCoSpar iteration each).
         seed: Seed of the subject and of the session.
         progress: Called as ``progress(done, total)`` after each trial.
+        lattice_file: A ``prefopt gait lattice`` file: the subject's optimum
+            is the exact best of its gaits instead of the hill-climbed one.
 
     Returns:
         The summary text (also written to ``out / "summary.txt"``).
@@ -226,7 +231,9 @@ def run_exoskeleton_demo(
     out.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(seed)
     subject = ExoskeletonUtility(seed)
-    x_star, u_star = subject.optimum()
+    optimum = subject.optimum(lattice_file=lattice_file)
+    x_star, u_star = optimum
+    star_label = f"optimum ({optimum.source})"
     reference = snap_normalized(
         torch.rand(NUM_REFERENCE_GAITS, 6, generator=gen, dtype=torch.float64)
     )
@@ -289,8 +296,11 @@ def run_exoskeleton_demo(
 
     ev = subject.evaluate(_gait(x_rec))
     files = ["trials.csv", "summary.txt"]
-    files.append(plot_parameter_slices(out, subject, history.model, x_rec, x_star))
-    files.append(plot_trial_sequence(out, frame, u_star))
+    files.append(plot_parameter_slices(
+            out, subject, history.model, x_rec, x_star, star_label=star_label
+        )
+    )
+    files.append(plot_trial_sequence(out, frame, u_star, star_label=star_label))
     files.append(plot_gait_trajectories(out, ev))
     files.append(plot_zmp_path(out, ev, subject.evaluator.exo.spec))
     elapsed = time.perf_counter() - start
@@ -301,6 +311,7 @@ def run_exoskeleton_demo(
         u_rec=u_rec,
         x_star=x_star,
         u_star=u_star,
+        star_label=star_label,
         normalize=normalize,
         u_0=u_0,
         history=history,
@@ -347,7 +358,7 @@ def _summary(**kw: Any) -> str:
         f"Simulated exoskeleton gait tuning: LineCoSpar (n = 1, b = 1, coactive), "
         f"{kw['trials']} trials, subject seed {kw['seed']}",
         "",
-        f"  {'parameter':<{width}}  {'recommended':>12}  {'true optimum':>12}",
+        f"  {'parameter':<{width}}  {'recommended':>12}  {kw['star_label']:>12}",
     ]
     for j, name in enumerate(GAIT_PARAMETER_NAMES):
         lines.append(
@@ -359,7 +370,8 @@ def _summary(**kw: Any) -> str:
     n_rec = float(norm(torch.tensor(u_rec)))
     lines += [
         "",
-        f"  true utility: recommended {u_rec:.4f}, optimum {u_star:.4f} (normalized {n_rec:.3f})",
+        f"  true utility: recommended {u_rec:.4f}, {kw['star_label']} {u_star:.4f} "
+        f"(normalized {n_rec:.3f})",
         f"  normalized utility: 0 = mean of {NUM_REFERENCE_GAITS} random gaits "
         f"({kw['u_0']:.4f}), 1 = optimum",
         f"  best executed gait: utility {float(h.values.max()):.4f} "

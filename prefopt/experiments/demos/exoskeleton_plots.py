@@ -26,7 +26,13 @@ _UNITS = ("m", "s", "m", "m", "deg", "deg")
 
 
 def plot_parameter_slices(
-    out: Path, subject: Any, model: Any, x_rec: Tensor, x_star: Tensor
+    out: Path,
+    subject: Any,
+    model: Any,
+    x_rec: Tensor,
+    x_star: Tensor,
+    *,
+    star_label: str = "optimum",
 ) -> str:
     """Utility along each parameter through the recommended gait (true and posterior).
 
@@ -34,7 +40,8 @@ def plot_parameter_slices(
         out: Output folder.
         subject: The :class:`~prefopt.robots.ExoskeletonUtility`.
         model: The final (batch of one) preference model.
-        x_rec: `6` recommended normalized gait; x_star: `6` true optimum.
+        x_rec: `6` recommended normalized gait; x_star: `6` the subject's optimum.
+        star_label: Legend of ``x_star`` (naming how it was found).
 
     Returns:
         The file name.
@@ -63,7 +70,7 @@ def plot_parameter_slices(
         ax.plot(xs, truth, "o-", color="k", ms=3, label="true utility")
         ax.set_xlabel(f"{name} ({_UNITS[j]})")
         ax.axvline(phys(float(x_rec[j]), j), color="tab:red", ls="--", label="recommended")
-        ax.axvline(phys(float(x_star[j]), j), color="tab:green", ls=":", label="true optimum")
+        ax.axvline(phys(float(x_star[j]), j), color="tab:green", ls=":", label=star_label)
         tw = ax.twinx()
         tw.plot(xs, mean, color="tab:blue", label="posterior mean")
         tw.fill_between(xs, mean - sd, mean + sd, color="tab:blue", alpha=0.15)
@@ -83,8 +90,13 @@ def plot_parameter_slices(
     return "utility_by_parameter.png"
 
 
-def plot_trial_sequence(out: Path, frame: pd.DataFrame, u_star: float) -> str:
-    """Utility of each executed gait and of the incumbent against the trial."""
+def plot_trial_sequence(
+    out: Path, frame: pd.DataFrame, u_star: float, *, star_label: str = "optimum"
+) -> str:
+    """Utility of each executed gait and of the incumbent against the trial.
+
+    ``star_label`` is the legend of the subject's optimum ``u_star``.
+    """
     fig = Figure(figsize=(8, 4))
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(frame.trial, frame.utility, "o-", label="executed gait")
@@ -104,7 +116,7 @@ def plot_trial_sequence(out: Path, frame: pd.DataFrame, u_star: float) -> str:
         mfc="none",
         label="subject suggested a change",
     )
-    ax.axhline(u_star, color="tab:green", ls=":", label="true optimum")
+    ax.axhline(u_star, color="tab:green", ls=":", label=star_label)
     ax.set_xlabel("trial")
     ax.set_ylabel("true utility")
     ax.set_title("Gait trials")

@@ -120,7 +120,8 @@ def test_demo_writes_its_outputs(tmp_path) -> None:
         "zmp_path.png",
     ):
         assert (out / name).is_file(), name
-    assert "true optimum" in summary
+    # the optimum is named by how it was found, never called the true one
+    assert "optimum (hill_climb)" in summary and "true optimum" not in summary
     assert (out / "summary.txt").read_text().strip() == summary.strip()
     assert calls[-1] == (6, 6)
     frame = pd.read_csv(out / "trials.csv")
