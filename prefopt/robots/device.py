@@ -13,7 +13,11 @@ hip yaw and ankle roll as the cited ankle, 200 N m).
 
 **Speeds and ranges** are assumptions of this model: 4 rad/s no-load speed at
 every joint (well above the joint speeds of slow exoskeleton walking) and
-ranges that contain the human walking range of motion.
+ranges that contain the human walking range of motion. The infeasible part of
+the study box comes mostly from this assumed speed through the torque-speed
+line below, not from the cited peak torques alone (which few of its gaits
+exceed); the README's "Exoskeleton gait physics" section gives how the
+infeasible share moves with the no-load speed.
 
 **Torque-speed envelope.** Each joint is driven through a gearbox by a motor
 whose available torque falls linearly from the peak (stall) torque at rest to

@@ -10,8 +10,8 @@ preference plus what the wearer feels of the physics
     u(x) = -\sum_i w_i (x_i - p_i)^2
            - w_{cot} \frac{\mathrm{COT}(x) - \mathrm{COT}_0}{\mathrm{COT}_0}
            - w_{c} \frac{E_c(x) - E_{c,0}}{E_{c,0}}
-           + w_{zmp} \frac{\min(m_{zmp}(x), 0.05)}{0.05\,\mathrm{m}}
-           + w_{\tau} \frac{\min(m_\tau(x), 0.3)}{0.3}
+           + w_{zmp} \frac{\max(\min(m_{zmp}(x), 0.05), 0)}{0.05\,\mathrm{m}}
+           + w_{\tau} \frac{\max(\min(m_\tau(x), 0.3), 0)}{0.3}
            - 5 \sum_j \max(0, -m_j(x) / s_j),
 
 * **preference**: the subject's preferred gait ``p`` (uniform in
@@ -19,10 +19,14 @@ preference plus what the wearer feels of the physics
   for step length and duration, which the thesis' subjects disagreed on most);
 * **effort**: the relative cost of transport (``COT_0`` of the nominal gait);
 * **impact**: the relative collision energy of the heel strike ``E_c`` (the jolt
-  felt at every step; ``E_c0`` nominal);
-* **stability**: the ZMP margin, saturating at 5 cm;
+  felt at every step; ``E_c0`` nominal). Relative, like the effort term, is a
+  modelling choice: the subject feels a jolt against the one it is used to,
+  not its size in joules (a small ``E_c`` still weighs as much as its ratio);
+* **stability**: the ZMP margin, saturating at 5 cm (and at 0: a violated
+  margin counts in the infeasibility term instead);
 * **actuator reserve**: the torque margin against the device's torque-speed
-  envelope, saturating at 30 % (a device near its limits tracks poorly);
+  envelope, saturating at 30 % and at 0 (a device near its limits tracks
+  poorly);
 * **infeasibility**: a penalty on every violated margin ``m_j`` (scales ``s_j``).
 
 All weights (``w_cot`` in ``[0.5, 1.5]``, ``w_c`` in ``[0.05, 0.25]``,

@@ -253,7 +253,7 @@ def test_cost_of_transport_has_an_interior_minimum_at_fixed_speed(
     # Kuo 2001: at a fixed speed the cost falls and then rises with step length
     nominal = GaitParameters.nominal()
     speed = nominal.step_length / nominal.step_duration
-    lengths = np.linspace(0.08, 0.21, 14)
+    lengths = np.linspace(0.08, 0.23, 16)
     cot = np.array(
         [
             evaluator.evaluate(
@@ -264,7 +264,7 @@ def test_cost_of_transport_has_an_interior_minimum_at_fixed_speed(
     )
     best = int(np.argmin(cot))
     assert 0 < best < lengths.size - 1
-    assert cot[0] > 1.5 * cot[best] and cot[-1] > cot[best]
+    assert cot[0] > 1.5 * cot[best] and cot[-1] > 1.02 * cot[best]
 
 
 def test_work_terms_balance_and_the_cot_formula(exo: ExoskeletonModel) -> None:
