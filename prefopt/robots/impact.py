@@ -49,11 +49,14 @@ class HeelStrike:
 
     Attributes:
         v_minus: ``nv`` velocity just before the impact.
-        v_plus: ``nv`` velocity just after it (``J v_plus = 0``).
+        v_plus: ``nv`` velocity just after it (``J v_plus = 0`` for
+            :func:`heel_strike`; the joint velocities kept for
+            :func:`rigid_heel_strike`).
         impulse: ``c`` contact impulse (N s; force then moment rows of each
             contact, in the frames of ``J``).
         energy_loss: Kinetic energy dissipated (J), non-negative.
-        contact_velocity: ``c`` post-impact contact velocity ``J v_plus``.
+        contact_velocity: ``c`` post-impact contact velocity: ``J v_plus``, or
+            the rigid body's ``J u_plus`` for :func:`rigid_heel_strike`.
     """
 
     v_minus: np.ndarray
