@@ -469,7 +469,10 @@ def _lipm_axis(
             [0.0, -sign, sH, cH],
         ]
     )
-    rhs = np.array([0.0, -r / omega, sign * p0 + shift - p1, sign * r / omega])
+    # x continuous at t_ds: p0 + r t_ds + A ch + B sh = p1 + C (without double
+    # support the ZMP jumps from p0 to p1 at t = 0)
+    jump = p1 - p0 - r * t_ds
+    rhs = np.array([jump, -r / omega, sign * p0 + shift - p1, sign * r / omega])
     A, B, C, D = np.linalg.solve(system, rhs)
     u = omega * (t - t_ds)
     single = p1 + C * np.cosh(u) + D * np.sinh(u)

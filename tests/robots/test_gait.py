@@ -98,6 +98,23 @@ def test_zmp_ramps_from_the_trailing_to_the_leading_foot(exo: ExoskeletonModel) 
     np.testing.assert_allclose(zmp[:, 1], -W / 2 + W * share, atol=1e-5)
 
 
+def test_without_double_support_the_com_is_the_classic_lipm(exo: ExoskeletonModel) -> None:
+    # two paths: the moving-ZMP solution with T_ds = 0 against the closed-form
+    # periodic LIPM with the ZMP on the stance foot for the whole step
+    gen = GaitGenerator(exo, double_support=0.0, push_off=0.0)
+    p = GaitParameters.nominal()
+    L, T, W = p.step_length, p.step_duration, p.step_width
+    t = np.linspace(0.0, T, 11)
+    com = gen.references(p, t)[0]
+    w = math.sqrt(9.81 / gen.com_height)
+    s = w * (t - T / 2)
+    np.testing.assert_allclose(com[:, 0], (L / 2) * np.sinh(s) / math.sinh(w * T / 2), atol=1e-12)
+    np.testing.assert_allclose(
+        com[:, 1], (W / 2) * (1 - np.cosh(s) / math.cosh(w * T / 2)), atol=1e-12
+    )
+    assert np.isfinite(gen.generate(p).v).all()
+
+
 def test_velocities_match_the_references_and_the_stance_foot(
     exo: ExoskeletonModel, gait: Gait
 ) -> None:
