@@ -358,7 +358,7 @@ def _summary(**kw: Any) -> str:
         f"Simulated exoskeleton gait tuning: LineCoSpar (n = 1, b = 1, coactive), "
         f"{kw['trials']} trials, subject seed {kw['seed']}",
         "",
-        f"  {'parameter':<{width}}  {'recommended':>12}  {kw['star_label']:>12}",
+        f"  {'parameter':<{width}}  {'recommended':>12}  {kw['star_label']}",
     ]
     for j, name in enumerate(GAIT_PARAMETER_NAMES):
         lines.append(
