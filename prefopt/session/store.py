@@ -354,7 +354,9 @@ class EventStore:
         """Hold the serve lease ``key`` (a session id, 0 for the whole store) for ``ttl`` s.
 
         A lease whose holder expired, or whose holder process on this host is
-        gone, is taken over; one held by ``owner`` is renewed.
+        gone, is taken over; one held by ``owner`` is renewed. The store's
+        lease and a session's exclude each other too (a server of the whole
+        store serves every session), so a session has one server at a time.
 
         Args:
             key: Session id, or 0 for the store.
@@ -368,17 +370,24 @@ class EventStore:
         with self._lock:
             self.conn.execute("BEGIN IMMEDIATE")
             try:
-                row = self.conn.execute(
-                    "SELECT owner, host, pid, expires FROM leases WHERE session = ?", (key,)
-                ).fetchone()
-                if row is not None and row[0] != owner and row[3] > now:
-                    alive = row[1] != host or _pid_alive(int(row[2]))
-                    if alive:
-                        raise SessionConflictError(
-                            f"{'the store' if key == 0 else f'session {key}'} is already "
-                            f"served by process {row[2]} on {row[1]} (lease until "
-                            f"{time.strftime('%H:%M:%S', time.localtime(row[3]))})"
-                        )
+                rows = self.conn.execute(
+                    "SELECT session, owner, host, pid, expires FROM leases "
+                    "WHERE ? = 0 OR session IN (?, 0) ORDER BY session = ? DESC, session",
+                    (key, key, key),
+                ).fetchall()
+                for held, holder, where, pid_, expires in rows:
+                    if holder == owner or expires <= now:
+                        continue
+                    if where == host and not _pid_alive(int(pid_)):
+                        continue
+                    what = "the store" if held == 0 else f"session {held}"
+                    wanted = "the store" if key == 0 else f"session {key}"
+                    also = "" if held == key else f", which {wanted} would share"
+                    raise SessionConflictError(
+                        f"{what} is already served by process {pid_} on {where} (lease "
+                        f"until {time.strftime('%H:%M:%S', time.localtime(expires))}){also}; "
+                        "stop that server first"
+                    )
                 self.conn.execute(
                     "INSERT OR REPLACE INTO leases (session, owner, host, pid, expires) "
                     "VALUES (?, ?, ?, ?, ?)",

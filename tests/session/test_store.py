@@ -192,3 +192,22 @@ def test_two_processes_racing_for_one_trial_record_one_answer(tmp_path: Path):
     assert codes == [0, 1, 1, 1]
     answers = [e for e in EventStore(path).events(sid) if e.type == "answer"]
     assert len(answers) == 1
+
+
+def test_the_store_lease_and_a_session_lease_exclude_each_other(tmp_path: Path):
+    a, b = _store(tmp_path), _store(tmp_path)
+    sid, _ = a.create_session("S01", {})
+    other, _ = a.create_session("S02", {})
+    a.acquire_lease(sid, "owner-a", ttl=30)
+    with pytest.raises(SessionConflictError, match=f"session {sid} is already served"):
+        b.acquire_lease(0, "owner-b", ttl=30)  # the whole store would serve it too
+    b.acquire_lease(other, "owner-b", ttl=30)  # another session has its own server
+    a.release_lease(sid, "owner-a")
+    b.release_lease(other, "owner-b")
+    b.acquire_lease(0, "owner-b", ttl=30)
+    with pytest.raises(SessionConflictError, match="the store is already served"):
+        a.acquire_lease(sid, "owner-a", ttl=30)
+    b.release_lease(0, "owner-b")
+    a.acquire_lease(sid, "owner-a", ttl=30)
+    a.close()
+    b.close()
