@@ -16,6 +16,11 @@ every proposal) and checked bit for bit against the stored proposals; the
 time to resume a session in a fresh process (the log folded, the model chain
 rebuilt, the open trial shown) is printed too.
 Targets: 20 ms (CoSpar), 50 ms (LineCoSpar), 2 s (replay).
+
+Each figure is given as wall-clock time and as the process's CPU time (the
+work is single-threaded): on a shared, loaded machine the wall-clock time
+also counts the waits for a core, and the CPU time is what an idle machine
+would show. The load average is printed first.
 """
 
 from __future__ import annotations
@@ -58,6 +63,17 @@ def scripted_answer(trial: dict, k: int) -> dict:
     return {"kind": "preference", "winner": 0 if u[0] >= u[1] else 1}
 
 
+def clocks() -> tuple[float, float]:
+    """Wall-clock and process CPU seconds, read together."""
+    return time.perf_counter(), time.process_time()
+
+
+def since(start: tuple[float, float]) -> tuple[float, float]:
+    """Wall-clock and CPU seconds elapsed since ``start``."""
+    wall, cpu = clocks()
+    return wall - start[0], cpu - start[1]
+
+
 def drive(svc: SessionService, sid: int, trials: int) -> None:
     k = 0
     while svc.status(sid)["trials_answered"] < trials:
@@ -74,6 +90,8 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=150)
     parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"load average (1, 5, 15 min): {load} on {os.cpu_count()} cores")
     folder = Path(tempfile.mkdtemp(prefix="bench-session-"))
     for name, target in TARGETS.items():
         store = folder / f"{name}.db"
@@ -82,38 +100,42 @@ def main() -> None:
         t0 = time.perf_counter()
         drive(svc, sid, args.trials)
         built = time.perf_counter() - t0
-        times = []
+        walls, cpus = [], []
         for r in range(args.repeats):
             t = svc.open_trial(sid)
             answer = scripted_answer(t, 0)
-            start = time.perf_counter()
+            start = clocks()
             svc.answer(sid, t["trial"], answer, f"timed-{r}")
             svc.open_trial(sid)
-            times.append(time.perf_counter() - start)
+            wall, cpu = since(start)
+            walls.append(wall)
+            cpus.append(cpu)
             svc.undo(sid)
-        med = statistics.median(times)
+        med, med_cpu = statistics.median(walls), statistics.median(cpus)
         print(
             f"{name}: answer -> next proposal at trial {args.trials}: median "
-            f"{med * 1e3:.1f} ms over {args.repeats} (target {target * 1e3:.0f} ms, "
-            f"ratio {med / target:.2f}); building the session took {built:.1f} s"
+            f"{med * 1e3:.1f} ms wall, {med_cpu * 1e3:.1f} ms CPU over {args.repeats} "
+            f"(target {target * 1e3:.0f} ms, ratio {med / target:.2f} wall, "
+            f"{med_cpu / target:.2f} CPU); building the session took {built:.1f} s"
         )
         svc.close()
         fresh = SessionService(store)
-        start = time.perf_counter()
+        start = clocks()
         fresh.open_trial(sid)
-        took = time.perf_counter() - start
+        took, took_cpu = since(start)
         print(
-            f"{name}: resume in a fresh process (log -> model chain -> open trial): {took:.2f} s "
-            f"(target 2 s, ratio {took / 2.0:.2f})"
+            f"{name}: resume in a fresh process (log -> model chain -> open trial): "
+            f"{took:.2f} s wall, {took_cpu:.2f} s CPU (target 2 s, ratio {took / 2.0:.2f} wall)"
         )
         fresh.close()
         fresh = SessionService(store)
-        start = time.perf_counter()
+        start = clocks()
         result = replay_session(fresh, sid)
-        took = time.perf_counter() - start
+        took, took_cpu = since(start)
         print(
-            f"{name}: replay of {result['proposals']} proposals: {took:.2f} s (target 2 s, "
-            f"ratio {took / 2.0:.2f}); identical: {result['identical']}"
+            f"{name}: replay of {result['proposals']} proposals: {took:.2f} s wall, "
+            f"{took_cpu:.2f} s CPU (target 2 s, ratio {took / 2.0:.2f} wall, "
+            f"{took_cpu / 2.0:.2f} CPU); identical: {result['identical']}"
         )
         fresh.close()
 

@@ -19,7 +19,12 @@ along three paths measured in the same run:
   every parameter, which the script fetches after showing the panel.
 
 Medians are printed with their ratio to the service path and to the target of
-the answer -> next proposal latency (20 ms CoSpar, 50 ms LineCoSpar).
+the answer -> next proposal latency (20 ms CoSpar, 50 ms LineCoSpar), as
+wall-clock time and as the process's CPU time. The server runs in a thread
+of this process, so the CPU time of the HTTP paths counts the client's work
+(building and parsing the requests) too: it is an upper bound of what the
+server spends, and on a loaded machine the wall-clock time also counts the
+waits for a core.
 """
 
 from __future__ import annotations
@@ -49,19 +54,24 @@ from prefopt.session.web import create_app  # noqa: E402
 from prefopt.session.web.server import serve_in_thread  # noqa: E402
 
 
-def timed(repeats: int, step: Callable[[int], None], undo: Callable[[], None]) -> float:
-    """Median seconds of ``step(r)`` over ``repeats`` runs, each undone afterwards."""
-    times = []
+def timed(
+    repeats: int, step: Callable[[int], None], undo: Callable[[], None]
+) -> tuple[float, float]:
+    """Median wall-clock and CPU seconds of ``step(r)`` over ``repeats`` runs, each undone."""
+    walls, cpus = [], []
     for r in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         step(r)
-        times.append(time.perf_counter() - start)
+        walls.append(time.perf_counter() - start)
+        cpus.append(time.process_time() - start_cpu)
         undo()
-    return statistics.median(times)
+    return statistics.median(walls), statistics.median(cpus)
 
 
-def bench(name: str, trials: int, repeats: int, folder: Path) -> dict[str, float]:
-    """Median seconds of the three paths for the shipped config ``name``."""
+def bench(
+    name: str, trials: int, repeats: int, folder: Path
+) -> dict[str, tuple[float, float]]:
+    """Median wall-clock and CPU seconds of the four paths for the shipped config ``name``."""
     store = folder / f"{name}.db"
     svc = SessionService(store)
     sid = svc.new_session(name, "bench")["session"]
@@ -108,15 +118,18 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=150)
     parser.add_argument("--repeats", type=int, default=15)
     args = parser.parse_args()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"load average (1, 5, 15 min): {load} on {os.cpu_count()} cores")
     folder = Path(tempfile.mkdtemp(prefix="bench-session-page-"))
     for name, target in TARGETS.items():
         medians = bench(name, args.trials, args.repeats, folder)
-        base = medians["service"]
-        for path, med in medians.items():
+        base, base_cpu = medians["service"]
+        for path, (med, med_cpu) in medians.items():
             print(
-                f"{name} at trial {args.trials}, {path}: median {med * 1e3:.1f} ms over "
-                f"{args.repeats} (x{med / base:.2f} the service; target {target * 1e3:.0f} ms, "
-                f"ratio {med / target:.2f})"
+                f"{name} at trial {args.trials}, {path}: median {med * 1e3:.1f} ms wall "
+                f"(x{med / base:.2f} the service), {med_cpu * 1e3:.1f} ms CPU "
+                f"(x{med_cpu / base_cpu:.2f}) over {args.repeats}; target "
+                f"{target * 1e3:.0f} ms, ratio {med / target:.2f} wall, {med_cpu / target:.2f} CPU"
             )
 
 
