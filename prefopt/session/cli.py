@@ -36,13 +36,32 @@ CONTROLLER = typer.Option(
 )
 
 
+def _require_store(store: Path) -> None:
+    """Exit with status 2 and a message when ``store`` does not exist."""
+    if not Path(store).exists():
+        err_console.print(
+            f"[red]error:[/red] no session store at {str(store)!r}; create one with "
+            f"'prefopt session new CONFIG --store {store} --subject NAME'",
+            highlight=False,
+        )
+        raise typer.Exit(2)
+
+
 @contextmanager
-def _service(store: Path, controller_dir: Path | None = None) -> Iterator[Any]:
-    """Open the service; a PrefoptError becomes a message and exit status 2."""
+def _service(
+    store: Path, controller_dir: Path | None = None, *, create: bool = False
+) -> Iterator[Any]:
+    """Open the service; a PrefoptError becomes a message and exit status 2.
+
+    Only ``new`` (``create=True``) makes a missing store: for every other
+    command a mistyped ``--store`` is an error, not a new empty file.
+    """
     import os
 
     from prefopt.exceptions import PrefoptError
 
+    if not create:
+        _require_store(store)
     if "OMP_NUM_THREADS" not in os.environ:
         import torch
 
@@ -146,7 +165,7 @@ def new(
     as_json: bool = JSON,
 ) -> None:
     """Create a session and print its id."""
-    with _service(store, controller_dir) as svc:
+    with _service(store, controller_dir, create=True) as svc:
         out = svc.new_session(config, subject)
     _emit(out, as_json, lambda o: console.print(f"session {o['session']}"))
 
@@ -353,6 +372,7 @@ def serve(
     from prefopt.exceptions import PrefoptError
     from prefopt.session.web.server import serve as serve_page  # FastAPI only when serving
 
+    _require_store(store)
     try:
         serve_page(
             store,

@@ -134,3 +134,20 @@ def test_interactive_run_records_keys_and_quits(store: Path):
     hist = SessionService(store).history(1)
     assert [h["text"] for h in hist] == ["continue", "A", "no preference", "B"]
     assert [h["undone"] for h in hist] == [False, False, True, False]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["status", "--session", "1"],
+        ["answer", "A", "--session", "1"],
+        ["export", "--out", "rows.csv"],
+        ["serve"],
+    ],
+)
+def test_a_missing_store_is_refused_and_not_created(tmp_path: Path, args: list[str]):
+    missing = tmp_path / "typo.db"
+    res = _run(*args, "--store", str(missing))
+    assert res.exit_code == 2, res.output
+    assert "no session store at" in res.output
+    assert not missing.exists()
