@@ -286,7 +286,8 @@ class SessionViews:
 
         Raises:
             SessionNotFoundError: If there is no such session.
-            InputDataError: If ``trial`` is not an int >= 1.
+            InputDataError: If ``trial`` is not an int >= 1 or is past the session's
+                open trial (or the trial due next).
         """
         with self._lock:
             s = self._get(session_id)
@@ -294,5 +295,10 @@ class SessionViews:
             if trial is not None:
                 if isinstance(trial, bool) or not isinstance(trial, int) or trial < 1:
                     raise InputDataError(f"trial must be an int >= 1, got {trial!r}")
+                if trial > s.state.next_trial:
+                    raise InputDataError(
+                        f"session {s.id} has trials 1 to {s.state.next_trial} (the open "
+                        f"trial or the one due next), got trial {trial}"
+                    )
                 active = [r for r in active if r.trial < trial]
             return Engine(s.config).model(active)

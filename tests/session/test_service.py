@@ -154,6 +154,19 @@ def test_ties_are_recorded_with_weight_zero_and_coactive_with_its_kind(svc: Sess
     assert svc.status(sid)["trials_answered"] == 3
 
 
+def test_model_at_refuses_a_trial_past_the_open_one(svc: SessionService):
+    sid = svc.new_session("cospar-2d", "S01")["session"]
+    _answer_open(svc, sid, {"kind": "continue"}, "a")
+    _answer_open(svc, sid, {"kind": "preference", "winner": 0}, "b")
+    open_trial = svc.status(sid)["open_trial"]
+    whole = svc.model_at(sid)
+    at_open = svc.model_at(sid, trial=open_trial)  # every answer before the open trial
+    assert torch.equal(at_open.comparisons, whole.comparisons)
+    for bad in (open_trial + 1, 10**9, 0):
+        with pytest.raises(InputDataError, match="trial"):
+            svc.model_at(sid, trial=bad)
+
+
 def test_export_rows_equal_the_log(svc: SessionService, tmp_path: Path):
     sid = _mixed_session(svc, "cospar-2d", None, 10)
     other = svc.new_session("cospar-2d", "S02")["session"]
