@@ -91,7 +91,13 @@ def _emit(data: Any, as_json: bool, render: Callable[[Any], None] | None = None)
         console.print(data)
 
 
-def _render_trial(t: dict[str, Any]) -> None:
+def render_trial(t: dict[str, Any]) -> None:
+    """Print a trial (``SessionService.open_trial``) as a table: each parameter with its
+    unit, one column per action shown, then the recommendation and the answers allowed.
+
+    Args:
+        t: The open trial.
+    """
     table = Table(title=f"session {t['session']} ({t['subject']}) · trial {t['trial']}")
     table.add_column("parameter")
     labels = t["labels"] or ["new"]
@@ -179,7 +185,7 @@ def next_(
 ) -> None:
     """Show the open trial (proposed when due; written for the controller)."""
     with _service(store, controller_dir) as svc:
-        _emit(svc.open_trial(session), as_json, _render_trial)
+        _emit(svc.open_trial(session), as_json, render_trial)
 
 
 @session_app.command()

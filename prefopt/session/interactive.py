@@ -30,11 +30,11 @@ _KEYS: dict[str, dict[str, object]] = {
 
 def interactive_loop(service: Any, session_id: int, console: Console) -> None:
     """Ask and record answers until ``q`` (or end of input)."""
-    from prefopt.session.cli import _render_trial
+    from prefopt.session.cli import render_trial
 
     while True:
         trial = service.open_trial(session_id)
-        _render_trial(trial)
+        render_trial(trial)
         hint = "[a/b/n/s/i/c/u/h/q]" if trial["pairs"] else "[enter=continue/c/s/i/u/h/q]"
         try:
             key = console.input(f"answer {hint}: ").strip().lower()
