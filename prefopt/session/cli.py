@@ -369,7 +369,9 @@ def run(
 @session_app.command()
 def serve(
     store: Path = STORE,
-    session: int = typer.Option(None, "--session", help="Open this session (default: picker)."),
+    session: int = typer.Option(
+        None, "--session", help="Serve this session only (default: every one, with the picker)."
+    ),
     host: str = typer.Option("127.0.0.1", "--host", help="Bind address."),
     port: int = typer.Option(8000, "--port", help="Port."),
     controller_dir: Path = CONTROLLER,

@@ -49,7 +49,7 @@ class Gateway:
 
         Args:
             service: A :class:`~prefopt.session.service.SessionService`.
-            session_id: The session the server was started for (None: any).
+            session_id: The only session the server serves (None: every one).
         """
         self.service = service
         self.session_id = session_id
@@ -63,6 +63,32 @@ class Gateway:
     def locked(self) -> threading.RLock:
         """The lock, for a sequence of calls that must not interleave with others."""
         return self._lock
+
+    def session(self, raw: str) -> int:
+        """The session id of a path, refusing any other than the one the server serves.
+
+        A server started for one session serves that session only, so the serve
+        lease it holds on it is the only way to answer it over HTTP.
+
+        Raises:
+            SessionNotFoundError: If ``raw`` is not a session id, or names another
+                session than the one the server was started for.
+        """
+        sid = session_id(raw)
+        if self.session_id is not None and sid != self.session_id:
+            raise SessionNotFoundError(
+                f"this server serves session {self.session_id} only, got session {sid}; "
+                "serve the store without --session to reach every session"
+            )
+        return sid
+
+    def sessions(self) -> list[dict[str, Any]]:
+        """The sessions this server serves (every one of the store, or its own)."""
+        with self._lock:
+            rows: list[dict[str, Any]] = self.service.sessions()
+        if self.session_id is not None:
+            rows = [r for r in rows if r.get("session") == self.session_id]
+        return rows
 
 
 def history_version(history: list[dict[str, Any]]) -> str:
@@ -178,31 +204,31 @@ GatewayDep = Annotated[Gateway, Depends(gateway)]
 @router.get("/sessions")
 def list_sessions(gw: GatewayDep) -> JSONResponse:
     """Every session of the store."""
-    return _json(gw.call(gw.service.sessions))
+    return _json(gw.sessions())
 
 
 @router.get("/sessions/{sid}/status")
 def get_status(sid: str, gw: GatewayDep) -> JSONResponse:
     """The session's status (``trials_answered``, ``open_trial``, ...)."""
-    return _json(gw.call(gw.service.status, session_id(sid)))
+    return _json(gw.call(gw.service.status, gw.session(sid)))
 
 
 @router.get("/sessions/{sid}/trial")
 def get_trial(sid: str, gw: GatewayDep) -> JSONResponse:
     """The open trial."""
-    return _json(gw.call(gw.service.open_trial, session_id(sid)))
+    return _json(gw.call(gw.service.open_trial, gw.session(sid)))
 
 
 @router.post("/sessions/{sid}/answers", dependencies=[Depends(json_body)])
 def post_answer(sid: str, body: AnswerRequest, gw: GatewayDep) -> JSONResponse:
     """Record an answer to the open trial (once per token)."""
-    return _json(gw.call(gw.service.answer, session_id(sid), body.trial, body.answer, body.token))
+    return _json(gw.call(gw.service.answer, gw.session(sid), body.trial, body.answer, body.token))
 
 
 @router.post("/sessions/{sid}/undo", dependencies=[Depends(json_body)])
 def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> JSONResponse:
     """Undo the last answer that is not undone."""
-    s = session_id(sid)
+    s = gw.session(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
         return _json(gw.service.undo(s, token=body.token))
@@ -211,7 +237,7 @@ def post_undo(sid: str, body: UndoRequest, gw: GatewayDep) -> JSONResponse:
 @router.post("/sessions/{sid}/restore", dependencies=[Depends(json_body)])
 def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> JSONResponse:
     """Restore an undone answer."""
-    s = session_id(sid)
+    s = gw.session(sid)
     with gw.locked():
         _check_version(gw, s, body.version)
         return _json(gw.service.restore(s, body.event, token=body.token))
@@ -220,7 +246,7 @@ def post_restore(sid: str, body: RestoreRequest, gw: GatewayDep) -> JSONResponse
 @router.get("/sessions/{sid}/history")
 def get_history(sid: str, gw: GatewayDep) -> JSONResponse:
     """Every answer with its time and undone flag, and the history version."""
-    s = session_id(sid)
+    s = gw.session(sid)
     history = gw.call(gw.service.history, s)
     return _json({"session": s, "version": history_version(history), "answers": history})
 
@@ -228,10 +254,10 @@ def get_history(sid: str, gw: GatewayDep) -> JSONResponse:
 @router.get("/sessions/{sid}/recommendation")
 def get_recommendation(sid: str, gw: GatewayDep) -> JSONResponse:
     """The posterior-mean argmax with its uncertainty."""
-    return _json(gw.call(gw.service.recommendation, session_id(sid)))
+    return _json(gw.call(gw.service.recommendation, gw.session(sid)))
 
 
 @router.get("/sessions/{sid}/posterior")
 def get_posterior(sid: str, gw: GatewayDep) -> JSONResponse:
     """The posterior mean and std along each parameter through the recommendation."""
-    return _json(gw.call(gw.service.posterior_slices, session_id(sid)))
+    return _json(gw.call(gw.service.posterior_slices, gw.session(sid)))

@@ -149,7 +149,8 @@ def create_app(
         store_path: SQLite store of the sessions (created when missing).
         token: Access token every request must present (None: no token, for a
             server bound to the loopback interface only).
-        session_id: The session the root page opens (None: the session picker).
+        session_id: The only session served, which the root page opens (None:
+            every session, the root page is the session picker).
         controller_dir: Folder for the per-trial controller files (None: none).
         max_body_bytes: Largest accepted request body, in bytes.
         allowed_hosts: Host names the ``Host`` header may carry (None: any); a

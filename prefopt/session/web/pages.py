@@ -16,7 +16,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
 
-from prefopt.session.web.api import Gateway, history_version, session_id
+from prefopt.session.web.api import Gateway, history_version
 from prefopt.session.web.plots import slice_svg
 
 __all__ = [
@@ -153,7 +153,7 @@ def page_context(gw: Gateway, sid: int, *, with_plots: bool = True) -> dict[str,
         status = svc.status(sid)
         history = svc.history(sid)
         recommendation = trial.get("recommendation") or svc.recommendation(sid)
-        sessions = svc.sessions()
+        sessions = gw.sessions()
     plots = posterior_plots(gw, sid) if with_plots else None
     active = [e for e in history if not e.get("undone")]
     labels = tuple(trial.get("labels") or ("A", "B"))
@@ -198,7 +198,7 @@ def root(request: Request) -> Response:
 def picker(request: Request) -> Response:
     """Every subject and session of the store, newest first."""
     gw: Gateway = request.app.state.gateway
-    sessions = gw.call(gw.service.sessions)
+    sessions = gw.sessions()
     subjects: dict[str, list[dict[str, Any]]] = {}
     for s in sorted(sessions, key=lambda s: s["session"], reverse=True):
         subjects.setdefault(str(s.get("subject", "")), []).append(s)
@@ -211,7 +211,8 @@ def picker(request: Request) -> Response:
 @pages.get("/sessions/{sid}")
 def session_page(sid: str, request: Request) -> Response:
     """The full session page."""
-    context = page_context(request.app.state.gateway, session_id(sid))
+    gw: Gateway = request.app.state.gateway
+    context = page_context(gw, gw.session(sid))
     templates: Jinja2Templates = request.app.state.templates
     return templates.TemplateResponse(request, "session.html", context)
 
@@ -219,7 +220,8 @@ def session_page(sid: str, request: Request) -> Response:
 @pages.get("/sessions/{sid}/panel")
 def session_panel(sid: str, request: Request) -> Response:
     """The page's panel alone, without its plots (the script swaps it in after each action)."""
-    context = page_context(request.app.state.gateway, session_id(sid), with_plots=False)
+    gw: Gateway = request.app.state.gateway
+    context = page_context(gw, gw.session(sid), with_plots=False)
     templates: Jinja2Templates = request.app.state.templates
     return templates.TemplateResponse(request, "_panel.html", context)
 
@@ -227,6 +229,7 @@ def session_panel(sid: str, request: Request) -> Response:
 @pages.get("/sessions/{sid}/plots")
 def session_plots(sid: str, request: Request) -> Response:
     """The posterior plots alone (the script fetches them after swapping in the panel)."""
-    plots = posterior_plots(request.app.state.gateway, session_id(sid))
+    gw: Gateway = request.app.state.gateway
+    plots = posterior_plots(gw, gw.session(sid))
     templates: Jinja2Templates = request.app.state.templates
     return templates.TemplateResponse(request, "_plots.html", {"plots": plots})

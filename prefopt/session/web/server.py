@@ -4,7 +4,8 @@ r"""Running the session page: ``prefopt session serve`` and a server in a backgr
 requires an access token (generated unless given) and prints the address with
 the token, which the experimenter opens once; the page then keeps it in a
 cookie. It holds the service's lease on the session (or on the store) while it
-runs, so a second server of the same session is refused.
+runs, so a second server of the same session is refused; a server started
+for one session serves that session only.
 
 :func:`serve_in_thread` runs the app on a free loopback port in a daemon
 thread for tests, notebooks and screenshots, and stops it on exit.
@@ -59,7 +60,8 @@ def serve(
         store: SQLite store of the sessions.
         host: Address to bind; anything but loopback requires an access token.
         port: TCP port (0: any free port).
-        session_id: The session the root page opens (None: the picker).
+        session_id: The only session served, which the root page opens (None:
+            every session of the store, the root page is the picker).
         controller_dir: Folder for the per-trial controller files (None: none).
         token: Access token (None: generated when ``host`` is not loopback).
         echo: Where the address (with the token) is printed.

@@ -95,6 +95,25 @@ def test_root_opens_the_session_the_server_was_started_for(store_path, service):
         assert response.status_code == 303 and response.headers["location"] == f"/sessions/{SID}"
 
 
+def test_server_of_one_session_serves_no_other(store_path, service):
+    other = service.new_session("cospar-2d", "S02")["session"]
+    before = service.history(other)
+    with TestClient(create_app(store_path, service=service, session_id=SID)) as c:
+        assert [s["session"] for s in c.get("/api/sessions").json()] == [SID]
+        assert c.get(f"/api/sessions/{SID}/status").status_code == 200
+        paths = (f"/api/sessions/{other}/trial", f"/sessions/{other}", f"/sessions/{other}/panel")
+        for path in paths:
+            response = c.get(path)
+            assert response.status_code == 404
+            assert f"serves session {SID} only" in response.text
+        body = {"trial": 1, "answer": {"kind": "continue"}, "token": "other-session-1"}
+        refused = c.post(f"/api/sessions/{other}/answers", json=body)
+        assert refused.status_code == 404
+        page = c.get(f"/sessions/{SID}").text
+        assert f'<option value="{other}"' not in page  # the picker offers its session only
+    assert service.history(other) == before
+
+
 def test_unknown_session_page_is_a_404_page_with_the_message(client):
     response = client.get("/sessions/42")
     assert response.status_code == 404
