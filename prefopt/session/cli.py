@@ -36,13 +36,32 @@ CONTROLLER = typer.Option(
 )
 
 
+def _require_store(store: Path) -> None:
+    """Exit with status 2 and a message when ``store`` does not exist."""
+    if not Path(store).exists():
+        err_console.print(
+            f"[red]error:[/red] no session store at {str(store)!r}; create one with "
+            f"'prefopt session new CONFIG --store {store} --subject NAME'",
+            highlight=False,
+        )
+        raise typer.Exit(2)
+
+
 @contextmanager
-def _service(store: Path, controller_dir: Path | None = None) -> Iterator[Any]:
-    """Open the service; a PrefoptError becomes a message and exit status 2."""
+def _service(
+    store: Path, controller_dir: Path | None = None, *, create: bool = False
+) -> Iterator[Any]:
+    """Open the service; a PrefoptError becomes a message and exit status 2.
+
+    Only ``new`` (``create=True``) makes a missing store: for every other
+    command a mistyped ``--store`` is an error, not a new empty file.
+    """
     import os
 
     from prefopt.exceptions import PrefoptError
 
+    if not create:
+        _require_store(store)
     if "OMP_NUM_THREADS" not in os.environ:
         import torch
 
@@ -72,7 +91,13 @@ def _emit(data: Any, as_json: bool, render: Callable[[Any], None] | None = None)
         console.print(data)
 
 
-def _render_trial(t: dict[str, Any]) -> None:
+def render_trial(t: dict[str, Any]) -> None:
+    """Print a trial (``SessionService.open_trial``) as a table: each parameter with its
+    unit, one column per action shown, then the recommendation and the answers allowed.
+
+    Args:
+        t: The open trial.
+    """
     table = Table(title=f"session {t['session']} ({t['subject']}) · trial {t['trial']}")
     table.add_column("parameter")
     labels = t["labels"] or ["new"]
@@ -146,7 +171,7 @@ def new(
     as_json: bool = JSON,
 ) -> None:
     """Create a session and print its id."""
-    with _service(store, controller_dir) as svc:
+    with _service(store, controller_dir, create=True) as svc:
         out = svc.new_session(config, subject)
     _emit(out, as_json, lambda o: console.print(f"session {o['session']}"))
 
@@ -160,7 +185,7 @@ def next_(
 ) -> None:
     """Show the open trial (proposed when due; written for the controller)."""
     with _service(store, controller_dir) as svc:
-        _emit(svc.open_trial(session), as_json, _render_trial)
+        _emit(svc.open_trial(session), as_json, render_trial)
 
 
 @session_app.command()
@@ -344,7 +369,9 @@ def run(
 @session_app.command()
 def serve(
     store: Path = STORE,
-    session: int = typer.Option(None, "--session", help="Open this session (default: picker)."),
+    session: int = typer.Option(
+        None, "--session", help="Serve this session only (default: every one, with the picker)."
+    ),
     host: str = typer.Option("127.0.0.1", "--host", help="Bind address."),
     port: int = typer.Option(8000, "--port", help="Port."),
     controller_dir: Path = CONTROLLER,
@@ -353,6 +380,7 @@ def serve(
     from prefopt.exceptions import PrefoptError
     from prefopt.session.web.server import serve as serve_page  # FastAPI only when serving
 
+    _require_store(store)
     try:
         serve_page(
             store,
