@@ -12,16 +12,16 @@ scale (thresholds at normalized utilities 0.2, 0.4, 0.6, 0.8, label noise
 0.05); **labels ignored** against **labels used** (a preset scale:
 thresholds at the prior quantiles of the latent utility).
 
-Two problems, each in lockstep over its runs (one batched Laplace solve per
-trial, :mod:`prefopt.models.laplace`):
+Two problems, each in lockstep over its runs (one batched
+:class:`~prefopt.models.AnswerGP` per trial):
 
 - ``cospar-2d``: the CoSpar 2-D functions on their 30 x 30 grid (run ``r``:
-  function ``r``), preset :data:`~prefopt.models.presets.COSPAR_2D`; the next
-  action maximizes one posterior draw over the grid (CoSpar, ``n = 1, b = 1``).
-- ``linecospar-h6``: negated Hartmann 6 on :math:`[0, 1]^6` (actions on the 0.1
-  lattice), preset :data:`~prefopt.models.presets.LINECOSPAR`; the draw is over
-  the visited actions and a random line through the best of them (LineCoSpar,
-  ``n = 1, b = 1``, no coactive feedback).
+  function ``r``), preset :data:`~prefopt.models.presets.COSPAR_2D`, prefopt's
+  CoSpar (``n = 1, b = 1``): the next action maximizes one posterior draw over the grid.
+- ``linecospar-h6``: negated Hartmann 6 on :math:`[0, 1]^6`, preset
+  :data:`~prefopt.models.presets.LINECOSPAR`, prefopt's LineCoSpar
+  (``n = 1, b = 1``, line step 0.1, no coactive feedback): the draw is over the
+  visited actions and a random line through the posterior-mean incumbent.
 
 The loop itself is :mod:`prefopt.experiments.answer_loop`.
 """
