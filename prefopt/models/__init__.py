@@ -1,6 +1,8 @@
 r"""Utility models with posteriors, as BoTorch models.
 
 - :class:`PreferenceGP`: Laplace preference GP (CoSpar, LineCoSpar, BoTorch use).
+- :class:`AnswerGP`: the same Laplace GP over strict, tied, graded and ordinal-label
+  answers, with its :class:`AnswerLikelihood` (ordered probit / Rao-Kupper rows).
 - :class:`LaplaceMarginalLogLikelihood`: for ``fit_gpytorch_mll``.
 - Bayesian linear utilities (DPS credit assignment): :class:`BayesianLinearRegressionUtility`,
   :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
@@ -17,6 +19,7 @@ r"""Utility models with posteriors, as BoTorch models.
 
 from __future__ import annotations
 
+from prefopt.models.answer_gp import AnswerGP
 from prefopt.models.kernels import KroneckerDeltaKernel, prefopt_kernel
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
@@ -34,9 +37,12 @@ from prefopt.models.linear import (
     gp_regression_credit,
 )
 from prefopt.models.mll import LaplaceMarginalLogLikelihood
+from prefopt.models.ordinal import AnswerLikelihood
 from prefopt.models.preference_gp import PreferenceGP, default_covar_module
 
 __all__ = [
+    "AnswerGP",
+    "AnswerLikelihood",
     "BayesianLinearRegressionUtility",
     "BayesianLinearUtility",
     "BayesianLogisticUtility",

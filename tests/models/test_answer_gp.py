@@ -257,3 +257,10 @@ def test_bad_rows_raise_input_data_error():
         AnswerGP(X, torch.tensor([[0, 1]]), answers=torch.tensor([7]), likelihood=_lik())
     with pytest.raises(InputDataError, match="AnswerLikelihood"):
         AnswerGP(X, torch.tensor([[0, 1]]), likelihood=AnswerLikelihood().base)  # type: ignore[arg-type]
+
+
+def test_answer_gp_and_its_likelihood_are_exported_from_prefopt_models():
+    import prefopt.models as models
+
+    assert models.AnswerGP is AnswerGP and models.AnswerLikelihood is AnswerLikelihood
+    assert {"AnswerGP", "AnswerLikelihood"} <= set(models.__all__)
