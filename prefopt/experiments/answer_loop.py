@@ -38,7 +38,16 @@ from prefopt.models.presets import COSPAR_2D, LINECOSPAR, GPPreset
 from prefopt.random import RunGenerators
 from prefopt.simulation import SimulatedUser, hartmann, load_cospar_2d_objectives
 
-__all__ = ["BAND_GRID", "LABEL_NOISE", "LABEL_THRESHOLDS", "MAX_RUNS", "REFIT_EVERY", "run_method"]
+__all__ = [
+    "BAND_GRID",
+    "LABEL_NOISE",
+    "LABEL_THRESHOLDS",
+    "MAX_RUNS",
+    "REFIT_EVERY",
+    "StudyProblem",
+    "run_method",
+    "study_problems",
+]
 
 BAND_GRID = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
 """Candidate model bands, in units of the pair scale :math:`s` of the preset."""
@@ -52,7 +61,7 @@ f64 = torch.float64
 
 
 @dataclass
-class _Problem:
+class StudyProblem:
     """One problem of a study: its domain and how to evaluate and normalize actions."""
 
     name: str
@@ -72,7 +81,7 @@ def _check_run_ids(run_ids: Sequence[int]) -> Tensor:
     return ids
 
 
-def _problems(runs: int | Sequence[int]) -> dict[str, _Problem]:
+def study_problems(runs: int | Sequence[int]) -> dict[str, StudyProblem]:
     """The problems of ``runs`` runs, or of the runs with these ids (run ``r``: function ``r``)."""
     ids = _check_run_ids(range(runs) if isinstance(runs, int) else runs)
     grid_obj = load_cospar_2d_objectives()[ids]
@@ -83,10 +92,10 @@ def _problems(runs: int | Sequence[int]) -> dict[str, _Problem]:
     H = hartmann(6)
     step = torch.full((6,), 0.1, dtype=f64)
     return {
-        "cospar-2d": _Problem(
+        "cospar-2d": StudyProblem(
             "cospar-2d", COSPAR_2D, 2, grid_values, grid_obj.normalize, grid=grid_obj.points
         ),
-        "linecospar-h6": _Problem(
+        "linecospar-h6": StudyProblem(
             "linecospar-h6", LINECOSPAR, 6, H, H.normalize, bounds=H.bounds, step=step
         ),
     }
@@ -163,7 +172,7 @@ class _Rows:
         return idx
 
     def model(
-        self, lik: AnswerLikelihood, problem: _Problem, cache: CandidateCache, reps: int = 1
+        self, lik: AnswerLikelihood, problem: StudyProblem, cache: CandidateCache, reps: int = 1
     ) -> AnswerGP:
         """The batched model of every run's rows (``reps`` stacked copies: `reps * R`)."""
         kernel = problem.preset.covar_module(problem.dim)
@@ -189,7 +198,9 @@ class _Rows:
         ).eval()
 
 
-def _select_band(rows: _Rows, lik: _RunBands, problem: _Problem, cache: CandidateCache) -> Tensor:
+def _select_band(
+    rows: _Rows, lik: _RunBands, problem: StudyProblem, cache: CandidateCache
+) -> Tensor:
     """Per run, the band of :data:`BAND_GRID` with the largest Laplace evidence (`R`)."""
     J, R = len(BAND_GRID), rows.comps.shape[0]
     scale = float(lik.scale(torch.zeros(1, dtype=torch.long)))
@@ -203,7 +214,7 @@ def _select_band(rows: _Rows, lik: _RunBands, problem: _Problem, cache: Candidat
 
 
 def _context(
-    problem: _Problem,
+    problem: StudyProblem,
     model: AnswerGP,
     rows: _Rows,
     last: Tensor | None,
@@ -222,7 +233,7 @@ def _context(
 
 
 def run_method(
-    problem: _Problem,
+    problem: StudyProblem,
     user: SimulatedUser,
     *,
     runs: int | Sequence[int],
@@ -234,7 +245,7 @@ def run_method(
     """One method on one problem: `R x T` values and normalized values of the actions.
 
     Args:
-        problem: From :func:`_problems` for the same ``runs``.
+        problem: From :func:`study_problems` for the same ``runs``.
         user: The simulated person (answers, ties and labels).
         runs: The number of runs, or the ids of the runs (each reproducible alone).
         trials: Actions per run (one comparison with the previous action from the second).

@@ -42,8 +42,8 @@ from prefopt.experiments.answer_loop import (
     LABEL_NOISE,
     LABEL_THRESHOLDS,
     REFIT_EVERY,
-    _problems,
     run_method,
+    study_problems,
 )
 from prefopt.experiments.results import plot_learning_curves
 from prefopt.simulation import SimulatedUser
@@ -150,7 +150,7 @@ def run_answer_study(
         raise InputDataError(f"answer study must be 'ties' or 'ordinal', got {name!r}")
     if not 1 <= runs <= 100:
         raise InputDataError(f"runs must be in [1, 100] (one CoSpar function each), got {runs}")
-    available = _problems(runs)
+    available = study_problems(runs)
     unknown = [p for p in problems if p not in available]
     if unknown:
         raise InputDataError(f"unknown problem {unknown[0]!r}; expected {sorted(available)}")

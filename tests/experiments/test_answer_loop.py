@@ -31,9 +31,9 @@ def test_batch_equals_loop_every_run_is_reproducible_alone(name):
     # with the same label and no comparison between them have equal posterior means, and
     # rounding, which may differ with the batch size, picks one)
     kw = dict(trials=12, model_ties=True, use_labels=True, seed=0)
-    values, normalized = loop.run_method(loop._problems(3)[name], _user(), runs=3, **kw)
+    values, normalized = loop.run_method(loop.study_problems(3)[name], _user(), runs=3, **kw)
     for r in range(3):
-        v, nv = loop.run_method(loop._problems([r])[name], _user(), runs=[r], **kw)
+        v, nv = loop.run_method(loop.study_problems([r])[name], _user(), runs=[r], **kw)
         torch.testing.assert_close(v[0], values[r], rtol=0, atol=1e-12)
         torch.testing.assert_close(nv[0], normalized[r], rtol=0, atol=1e-12)
 
@@ -41,7 +41,7 @@ def test_batch_equals_loop_every_run_is_reproducible_alone(name):
 @pytest.mark.parametrize("name", PROBLEMS)
 def test_the_first_action_is_the_strategy_query_of_the_prior_model(name):
     """The loop's first action is prefopt's CoSpar / LineCoSpar query on the prior model."""
-    problem = loop._problems([0])[name]
+    problem = loop.study_problems([0])[name]
     values, _ = loop.run_method(
         problem, _user(), runs=[0], trials=1, model_ties=False, use_labels=False, seed=5
     )
@@ -64,7 +64,7 @@ def test_the_first_action_is_the_strategy_query_of_the_prior_model(name):
 
 
 def test_box_actions_lie_on_the_line_step_and_repeats_reuse_the_registry():
-    problem = loop._problems([0])["linecospar-h6"]
+    problem = loop.study_problems([0])["linecospar-h6"]
     rows = loop._Rows(2, 6, None)
     x = torch.tensor([[0.1] * 6, [0.2] * 6], dtype=f64)
     assert rows.register(x).tolist() == [1, 1]
@@ -78,7 +78,7 @@ def test_box_actions_lie_on_the_line_step_and_repeats_reuse_the_registry():
 
 
 def test_the_band_chosen_by_evidence_is_the_grid_maximum():
-    problem = loop._problems(2)["cospar-2d"]
+    problem = loop.study_problems(2)["cospar-2d"]
     rows = loop._Rows(2, 2, problem.grid)
     g = torch.Generator().manual_seed(0)
     idx = torch.randint(0, len(problem.grid), (2, 6), generator=g)
@@ -104,7 +104,7 @@ def test_the_band_chosen_by_evidence_is_the_grid_maximum():
 
 
 def test_a_wide_band_where_most_answers_are_ties_still_runs_with_ties_modelled():
-    problem = loop._problems(2)["cospar-2d"]
+    problem = loop.study_problems(2)["cospar-2d"]
     values, normalized = loop.run_method(
         problem, _user(0.5), runs=2, trials=5, model_ties=True, use_labels=False, seed=0
     )
@@ -113,6 +113,6 @@ def test_a_wide_band_where_most_answers_are_ties_still_runs_with_ties_modelled()
 
 def test_bad_run_ids_raise_input_data_error():
     with pytest.raises(InputDataError, match="run ids"):
-        loop._problems([100])
+        loop.study_problems([100])
     with pytest.raises(InputDataError, match="run ids"):
-        loop._problems(0)
+        loop.study_problems(0)
