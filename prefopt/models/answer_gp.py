@@ -165,6 +165,10 @@ class AnswerGP(PreferenceGP):
         scale = lik.row_scale(self._data[3], self._answers).to(self._data[0])
         return laplace.RowObservations(self._data[1], scale, self._answers != AnswerType.LABEL)
 
+    def observation_rows(self) -> laplace.RowObservations:
+        """The rows as observations of the latent values (pairs and labels), for samplers."""
+        return self._observations()
+
     def _gram(self) -> tuple[Tensor, Tensor, laplace.RowObservations]:  # type: ignore[override]
         X = self._transform(self._data[0])
         obs = self._observations()

@@ -41,7 +41,14 @@ __all__ = ["CandidatePrior", "joint_samples", "locate"]
 
 
 def _observations(model: PreferenceGP) -> laplace.PairObservations:
-    """The model's comparisons as index pairs with their likelihood scales."""
+    """The model's comparisons as index pairs with their likelihood scales.
+
+    A model with rows that are not all pairs (an ``AnswerGP``'s label rows) gives
+    its own through ``observation_rows()``.
+    """
+    rows = getattr(model, "observation_rows", None)
+    if callable(rows):
+        return rows()
     scale = model.likelihood.scale(model.kinds).to(model.datapoints)
     return laplace.PairObservations(model.comparisons, scale)
 

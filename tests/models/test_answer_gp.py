@@ -264,3 +264,42 @@ def test_answer_gp_and_its_likelihood_are_exported_from_prefopt_models():
 
     assert models.AnswerGP is AnswerGP and models.AnswerLikelihood is AnswerLikelihood
     assert {"AnswerGP", "AnswerLikelihood"} <= set(models.__all__)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_joint_samples_have_the_posterior_moments_of_a_model_with_labels(batched):
+    """Pathwise draws (CoSpar's, LineCoSpar's) observe label rows as labels, not as pairs."""
+    from prefopt.models.sampling import joint_samples
+
+    X, comps, answers, levels = _mixed(2)
+    answers[:4] = L  # several label rows
+    comps[:4, 1] = comps[:4, 0]
+    model = AnswerGP(
+        X, comps, answers=answers, levels=levels, likelihood=_lik(), covar_module=_kernel()
+    ).eval()
+    cand = torch.linspace(0, 1, 7, dtype=f64).unsqueeze(-1)
+    cand = torch.cat([cand, X])  # the datapoints are candidates too
+    gen = torch.Generator().manual_seed(0)
+    if batched:  # a batch of one run, candidates with a mask (LineCoSpar's path)
+        model = AnswerGP(
+            X[None],
+            comps[None],
+            answers=answers[None],
+            levels=levels[None],
+            likelihood=_lik(),
+            covar_module=_kernel(),
+        ).eval()
+        f = joint_samples(
+            model,
+            cand.unsqueeze(0),
+            40000,
+            generator=gen,
+            candidate_mask=torch.ones(1, len(cand), dtype=torch.bool),
+        )[:, 0]
+    else:
+        f = joint_samples(model, cand, 40000, generator=gen)
+    with torch.no_grad():
+        post = model.posterior(cand)
+    mean, cov = post.mean.squeeze(-1).reshape(-1), post.covariance_matrix.reshape(len(cand), -1)
+    torch.testing.assert_close(f.mean(0), mean, rtol=0, atol=0.03)
+    torch.testing.assert_close(f.T.cov(), cov, rtol=0, atol=0.03)
