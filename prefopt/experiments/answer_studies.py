@@ -144,12 +144,17 @@ def run_answer_study(
         The tidy table (``problem, band, method, run, trial, value, normalized_value``).
 
     Raises:
-        InputDataError: On an unknown study or problem, or runs outside [1, 100].
+        InputDataError: On an unknown study or problem, no problem, runs outside
+            [1, 100] or trials not a positive int.
     """
     if name not in ("ties", "ordinal"):
         raise InputDataError(f"answer study must be 'ties' or 'ordinal', got {name!r}")
     if not 1 <= runs <= 100:
         raise InputDataError(f"runs must be in [1, 100] (one CoSpar function each), got {runs}")
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
+        raise InputDataError(f"trials must be a positive int, got {trials!r}")
+    if not problems:
+        raise InputDataError("problems must name at least one problem, got none")
     available = study_problems(runs)
     unknown = [p for p in problems if p not in available]
     if unknown:

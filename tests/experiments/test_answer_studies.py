@@ -31,6 +31,10 @@ def test_bad_study_options_raise_input_data_error():
         studies.run_answer_study("ties", runs=101, trials=2)
     with pytest.raises(InputDataError):
         studies.run_answer_study("ties", runs=1, trials=2, bands=(1.5,))
+    with pytest.raises(InputDataError, match="trials"):
+        studies.run_answer_study("ties", runs=1, trials=0)
+    with pytest.raises(InputDataError, match="problems"):
+        studies.run_answer_study("ordinal", runs=1, trials=2, problems=())
 
 
 @pytest.mark.parametrize("name", ["ties", "ordinal"])
