@@ -12,16 +12,16 @@ scale (thresholds at normalized utilities 0.2, 0.4, 0.6, 0.8, label noise
 0.05); **labels ignored** against **labels used** (a preset scale:
 thresholds at the prior quantiles of the latent utility).
 
-Two problems, each in lockstep over its runs (one batched Laplace solve per
-trial, :mod:`prefopt.models.laplace`):
+Two problems, each in lockstep over its runs (one batched
+:class:`~prefopt.models.AnswerGP` per trial):
 
 - ``cospar-2d``: the CoSpar 2-D functions on their 30 x 30 grid (run ``r``:
-  function ``r``), preset :data:`~prefopt.models.presets.COSPAR_2D`; the next
-  action maximizes one posterior draw over the grid (CoSpar, ``n = 1, b = 1``).
-- ``linecospar-h6``: negated Hartmann 6 on :math:`[0, 1]^6` (actions on the 0.1
-  lattice), preset :data:`~prefopt.models.presets.LINECOSPAR`; the draw is over
-  the visited actions and a random line through the best of them (LineCoSpar,
-  ``n = 1, b = 1``, no coactive feedback).
+  function ``r``), preset :data:`~prefopt.models.presets.COSPAR_2D`, prefopt's
+  CoSpar (``n = 1, b = 1``): the next action maximizes one posterior draw over the grid.
+- ``linecospar-h6``: negated Hartmann 6 on :math:`[0, 1]^6`, preset
+  :data:`~prefopt.models.presets.LINECOSPAR`, prefopt's LineCoSpar
+  (``n = 1, b = 1``, line step 0.1, no coactive feedback): the draw is over the
+  visited actions and a random line through the posterior-mean incumbent.
 
 The loop itself is :mod:`prefopt.experiments.answer_loop`.
 """
@@ -42,8 +42,8 @@ from prefopt.experiments.answer_loop import (
     LABEL_NOISE,
     LABEL_THRESHOLDS,
     REFIT_EVERY,
-    _problems,
     run_method,
+    study_problems,
 )
 from prefopt.experiments.results import plot_learning_curves
 from prefopt.simulation import SimulatedUser
@@ -144,13 +144,18 @@ def run_answer_study(
         The tidy table (``problem, band, method, run, trial, value, normalized_value``).
 
     Raises:
-        InputDataError: On an unknown study or problem, or runs outside [1, 100].
+        InputDataError: On an unknown study or problem, no problem, runs outside
+            [1, 100] or trials not a positive int.
     """
     if name not in ("ties", "ordinal"):
         raise InputDataError(f"answer study must be 'ties' or 'ordinal', got {name!r}")
     if not 1 <= runs <= 100:
         raise InputDataError(f"runs must be in [1, 100] (one CoSpar function each), got {runs}")
-    available = _problems(runs)
+    if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
+        raise InputDataError(f"trials must be a positive int, got {trials!r}")
+    if not problems:
+        raise InputDataError("problems must name at least one problem, got none")
+    available = study_problems(runs)
     unknown = [p for p in problems if p not in available]
     if unknown:
         raise InputDataError(f"unknown problem {unknown[0]!r}; expected {sorted(available)}")
