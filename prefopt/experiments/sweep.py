@@ -3,7 +3,9 @@ r"""Sweeps of studies on a dask.distributed cluster.
 :func:`run_sweep` turns a :class:`~prefopt.experiments.sweep_spec.SweepSpec`
 into chunk tasks, skips those whose output already exists, submits the rest
 (``Client.map`` with one distinct key per task, ``pure=False`` and Dask's own
-``retries``) and writes every result as it arrives:
+``retries``; the largest chunks first, see :func:`submission_order`, so that
+the last tasks to finish are short and no worker waits long for the others)
+and writes every result as it arrives:
 
 - ``DIR/results.parquet/``: a Parquet dataset, one file ``part-<task_id>.parquet``
   per task, written to a hidden temporary name and renamed (atomic), so a file
@@ -47,6 +49,7 @@ __all__ = [
     "part_path",
     "read_results",
     "run_sweep",
+    "submission_order",
 ]
 
 RESULTS = "results.parquet"
@@ -90,6 +93,30 @@ def _write_part(out: Path, task: ChunkTask, frame: pd.DataFrame) -> None:
     tmp = final.with_name(f".{final.name}.{uuid.uuid4().hex}.tmp")  # hidden from readers
     frame.to_parquet(tmp, index=False)
     os.replace(tmp, final)
+
+
+def submission_order(tasks: list[ChunkTask]) -> list[ChunkTask]:
+    """The tasks, largest first: runs of the chunk times its trials (or iterations).
+
+    Dask starts tasks in the order they are submitted; starting the long ones
+    first leaves the short ones (a configuration's last, smaller chunk; a
+    configuration of fewer trials) to fill the workers at the end, the longest
+    processing time first rule. Ties keep the spec's order.
+
+    Args:
+        tasks: The chunk tasks.
+
+    Returns:
+        The same tasks, reordered.
+    """
+
+    def size(task: ChunkTask) -> int:
+        options = dict(task.options)
+        steps = options.get("trials", options.get("iterations", 1))
+        a, b = task.run_range
+        return (b - a) * (steps if isinstance(steps, int) else 1)
+
+    return sorted(tasks, key=size, reverse=True)
 
 
 def read_results(out: str | Path) -> pd.DataFrame:
@@ -155,7 +182,7 @@ def run_sweep(
     (out / RESULTS).mkdir(parents=True, exist_ok=True)
     (out / FAILURES).unlink(missing_ok=True)
     tasks = spec.tasks()
-    todo = [t for t in tasks if not part_path(out, t).exists()]
+    todo = submission_order([t for t in tasks if not part_path(out, t).exists()])
     report = SweepReport(len(tasks), len(tasks) - len(todo), 0, out=out)
     with ExitStack() as stack:
         bar = _bar(stack, report) if progress else None

@@ -3,7 +3,8 @@ r"""A sweep's ``summary.txt`` and one plot per configuration.
 Every configuration is summarised by its study's main measure, mean and
 standard error over runs at a few steps: the normalized value by trial
 (preference studies), the return by iteration (RL studies), the cumulative
-regret by iteration and method (``dps-bandit``). Configurations with missing
+regret by iteration and method (``dps-bandit``), by method too where a
+study's table compares several methods. Configurations with missing
 runs (failed tasks) say how many runs they have.
 """
 
@@ -15,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from prefopt.experiments.sweep_spec import BANDIT_STUDY, PREFERENCE_STUDIES, SweepSpec
+from prefopt.experiments.sweep_spec import BANDIT_STUDY, SweepSpec, is_preference_study
 
 if TYPE_CHECKING:
     from prefopt.experiments.sweep import SweepReport
@@ -27,7 +28,7 @@ _MARKS = (1, 10, 25, 50, 100, 150, 200, 300)
 
 def _measure(study: str) -> tuple[str, str, str | None]:
     """``(step column, value column, hue column)`` of a study's tables."""
-    if study in PREFERENCE_STUDIES:
+    if is_preference_study(study):
         return "trial", "normalized_value", None
     if study == BANDIT_STUDY:
         return "iteration", "cumulative_regret", "method"
@@ -73,7 +74,10 @@ def write_summary(
         runs = part["run"].nunique()
         missing = "" if runs == spec.runs else f" (of {spec.runs}; see failures.csv)"
         lines.append(f"{task.label}: {runs} runs{missing}")
-        groups = list(part.groupby(hue, sort=False)) if hue else [(None, part)]
+        by = hue
+        if by is None and "method" in part and part["method"].nunique() > 1:
+            by = "method"  # a study that compares methods within each run
+        groups = list(part.groupby(by, sort=False)) if by else [(None, part)]
         last = int(part[step].max())
         marks = sorted({m for m in _MARKS if m <= last} | {last})
         for name, group in groups:
@@ -90,8 +94,8 @@ def write_summary(
                 curves,
                 plot,
                 column=value,
-                hue=hue,
-                ylim=(0.0, 1.0) if spec.study in PREFERENCE_STUDIES else None,
+                hue=by,
+                ylim=(0.0, 1.0) if is_preference_study(spec.study) else None,
                 title=f"{spec.study}: {task.label}",
                 xlabel=step,
                 ylabel=value,

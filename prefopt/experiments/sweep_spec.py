@@ -23,6 +23,7 @@ included) and the run range, so a finished chunk is recognised on a rerun.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import itertools
 import json
 import tomllib
@@ -30,23 +31,71 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from prefopt.acquisition.strategies import STRATEGY_NAMES
-from prefopt.exceptions import InputDataError
+from prefopt.acquisition.strategies import STRATEGY_NAMES, make_strategy
+from prefopt.exceptions import InputDataError, PrefoptError
 from prefopt.experiments.studies import COSPAR_VARIANTS, STUDIES
 from prefopt.rl.study import METHODS as RL_METHODS
 from prefopt.rl.study import STUDIES as RL_STUDY_NAMES
 
-__all__ = ["ChunkTask", "SweepSpec", "load_spec", "parse_spec"]
+__all__ = [
+    "ChunkTask",
+    "SweepSpec",
+    "chunkable",
+    "is_preference_study",
+    "load_spec",
+    "parse_spec",
+    "sweep_studies",
+]
 
-PREFERENCE_STUDIES = tuple(STUDIES)
 RL_STUDIES = tuple(RL_STUDY_NAMES)
 BANDIT_STUDY = "dps-bandit"
-ALL_STUDIES = (*PREFERENCE_STUDIES, *RL_STUDIES, BANDIT_STUDY)
-#: Runs of one configuration when the spec gives none (as ``prefopt study``).
-DEFAULT_RUNS = {**dict.fromkeys(PREFERENCE_STUDIES, 100), **dict.fromkeys(RL_STUDIES, 20)}
-DEFAULT_RUNS[BANDIT_STUDY] = 100
+# the domain of the preference studies that take ``strategy`` (a box maps 'cospar' to LineCoSpar)
+_DOMAINS = {
+    "cospar-2d": "grid",
+    "compass-gait": "grid",
+    "linecospar-hartmann": "box",
+    "exo-polynomials": "box",
+}
+# strategies whose runs depend on which runs share a batch: qEUBO's optimizer in a box
+# amplifies the last-bit differences of a batched model fit into different queries
+_UNCHUNKABLE_STRATEGIES = {"box": ("qeubo",)}
 _SPEC_KEYS = ("study", "runs", "runs_per_task", "grid")
 _FORMAT = 1  # bumped if the meaning of a task changes, so old outputs are not reused
+
+
+def is_preference_study(study: str) -> bool:
+    """Whether ``study`` is one of :data:`prefopt.experiments.studies.STUDIES` (read now)."""
+    return study in STUDIES
+
+
+def sweep_studies() -> tuple[str, ...]:
+    """Every study a sweep can run: the preference studies, the RL studies, ``dps-bandit``."""
+    return (*STUDIES, *RL_STUDIES, BANDIT_STUDY)
+
+
+def _takes(study: str, keyword: str) -> bool:
+    """Whether the preference study's function takes ``keyword``."""
+    parameters = inspect.signature(STUDIES[study]).parameters.values()
+    return any(p.name == keyword or p.kind is p.VAR_KEYWORD for p in parameters)
+
+
+def chunkable(study: str) -> bool:
+    """Whether runs ``[a, b)`` of ``study`` can run alone as the whole study runs them.
+
+    A preference study can when its function takes ``run_range``; the RL studies
+    seed run ``r`` with ``seed + r``; ``dps-bandit`` draws its instances from one
+    stream of all runs and cannot.
+    """
+    if study == BANDIT_STUDY:
+        return False
+    if is_preference_study(study):
+        return _takes(study, "run_range")
+    return True
+
+
+def _default_runs(study: str) -> int:
+    """Runs of one configuration when the spec gives none (as ``prefopt study``)."""
+    return 20 if study in RL_STUDIES else 100
 
 
 def _positive_int(key: str, value: object) -> None:
@@ -68,6 +117,20 @@ def _choice(*choices: str) -> Callable[[str, object], None]:
     def check(key: str, value: object) -> None:
         if value not in choices:
             raise InputDataError(f"{key} must be one of {list(choices)}, got {value!r}")
+
+    return check
+
+
+def _strategy(study: str) -> Callable[[str, object], None]:
+    def check(key: str, value: object) -> None:
+        _choice(*STRATEGY_NAMES)(key, value)
+        domain = _DOMAINS.get(study)
+        if domain is None or (domain == "box" and value == "cospar"):
+            return
+        try:
+            make_strategy(str(value), domain)
+        except PrefoptError as err:
+            raise InputDataError(f"{key} = {value!r} does not run in {study}: {err}") from err
 
     return check
 
@@ -109,10 +172,16 @@ def _noise(study: str) -> Callable[[str, object], None]:
     return check
 
 
-# spec option -> (the studies it applies to, a checker of one value given the study)
-_OPTIONS: dict[str, tuple[tuple[str, ...], Callable[[str], Callable[[str, object], None]]]] = {
-    "seed": (ALL_STUDIES, lambda s: _nonnegative_int),
-    "trials": (PREFERENCE_STUDIES, lambda s: _positive_int),
+def _preference_taking(keyword: str) -> Callable[[str], bool]:
+    return lambda study: is_preference_study(study) and _takes(study, keyword)
+
+
+# spec option -> (the studies it applies to, or a test of a study; a checker of one
+# value given the study)
+_Applies = tuple[str, ...] | Callable[[str], bool]
+_OPTIONS: dict[str, tuple[_Applies, Callable[[str], Callable[[str, object], None]]]] = {
+    "seed": (lambda s: True, lambda s: _nonnegative_int),
+    "trials": (_preference_taking("trials"), lambda s: _positive_int),
     "iterations": ((*RL_STUDIES, BANDIT_STUDY), lambda s: _positive_int),
     "variant": (("cospar-2d", "linecospar-hartmann"), _variant),
     "function": (("linecospar-hartmann",), lambda s: _choice("h3", "h6")),
@@ -122,9 +191,14 @@ _OPTIONS: dict[str, tuple[tuple[str, ...], Callable[[str], Callable[[str, object
     "credit": ((*RL_STUDIES, BANDIT_STUDY), _credit),
     "noise": ((*RL_STUDIES, BANDIT_STUDY), _noise),
     "method": (RL_STUDIES, lambda s: _choice(*RL_METHODS)),
-    "strategy": (PREFERENCE_STUDIES, lambda s: _choice(*STRATEGY_NAMES)),
+    "strategy": (_preference_taking("strategy"), _strategy),
     "objective": (("compass-gait",), lambda s: _choice("polynomial", "simulated")),
 }
+
+
+def _applies(key: str, study: str) -> bool:
+    studies = _OPTIONS[key][0]
+    return study in studies if isinstance(studies, tuple) else studies(study)
 
 
 @dataclass(frozen=True)
@@ -223,13 +297,17 @@ def parse_spec(raw: dict[str, object]) -> SweepSpec:
             apply to the study, a bad value (in the grid too), an empty grid or
             an empty value list, a key both fixed and swept, a repeated grid
             value, ``runs`` or ``runs_per_task`` below 1, or chunks that the
-            study cannot run (``dps-bandit`` runs all its runs in one task).
+            study cannot run (a study that is not :func:`chunkable`, such as
+            ``dps-bandit``, or strategy ``qeubo`` in a box study, runs each
+            configuration whole, in one task).
     """
     study = raw.get("study")
-    if study not in ALL_STUDIES:
-        raise InputDataError(f"unknown study {study!r}; expected one of {', '.join(ALL_STUDIES)}")
+    if study not in sweep_studies():
+        raise InputDataError(
+            f"unknown study {study!r}; expected one of {', '.join(sweep_studies())}"
+        )
     assert isinstance(study, str)
-    runs = raw.get("runs", DEFAULT_RUNS[study])
+    runs = raw.get("runs", _default_runs(study))
     _positive_int("runs", runs)
     assert isinstance(runs, int)
     if study == "cospar-2d" and runs > 100:
@@ -238,10 +316,11 @@ def parse_spec(raw: dict[str, object]) -> SweepSpec:
     _positive_int("runs_per_task", per_task)
     assert isinstance(per_task, int)
     per_task = min(per_task, runs)
-    if study == BANDIT_STUDY and per_task < runs:
+    if not chunkable(study) and per_task < runs:
         raise InputDataError(
-            f"dps-bandit runs all of a configuration's runs in one task: runs_per_task must "
-            f"be >= runs={runs}, got {per_task}"
+            f"{study} draws all of a configuration's runs together and cannot be cut into "
+            f"chunks: it runs each configuration whole, in one task, so runs_per_task must be "
+            f">= runs={runs} (or left out), got {per_task}"
         )
     grid = raw.get("grid")
     if not isinstance(grid, dict) or not grid:
@@ -263,6 +342,15 @@ def parse_spec(raw: dict[str, object]) -> SweepSpec:
         if len({json.dumps(v) for v in values}) != len(values):
             raise InputDataError(f"[grid] {key} repeats a value: {values!r}")
         swept[key] = list(values)
+    strategies = [fixed["strategy"]] if "strategy" in fixed else swept.get("strategy", [])
+    whole = set(strategies) & set(_UNCHUNKABLE_STRATEGIES.get(_DOMAINS.get(study, ""), ()))
+    if whole and per_task < runs:
+        raise InputDataError(
+            f"strategy {min(map(str, whole))!r} in {study} gives runs that depend on which runs "
+            f"share a batch (its optimizer amplifies rounding differences of the batched "
+            f"model), so its configurations cannot be cut into chunks: runs_per_task must be "
+            f">= runs={runs} (or left out), got {per_task}; sweep it in a spec of its own"
+        )
     return SweepSpec(study, runs, per_task, fixed, swept)
 
 
@@ -270,9 +358,9 @@ def _check(study: str, key: str, value: object) -> None:
     if key not in _OPTIONS:
         known = ", ".join([*_SPEC_KEYS, *_OPTIONS])
         raise InputDataError(f"unknown sweep spec key {key!r}; expected one of: {known}")
-    studies, checker = _OPTIONS[key]
-    if study not in studies:
+    if not _applies(key, study):
+        studies = [s for s in sweep_studies() if _applies(key, s)]
         raise InputDataError(
             f"option {key!r} does not apply to study {study!r}; it applies to: {', '.join(studies)}"
         )
-    checker(study)(key, value)
+    _OPTIONS[key][1](study)(key, value)

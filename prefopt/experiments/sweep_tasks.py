@@ -15,8 +15,9 @@ Run ``r`` of a chunk is run ``r`` of the whole study with that seed:
   (in ``random-mdp``, whose MDPs differ by run, the exact policy values, and so
   ``expected_return`` and ``regret``, agree to rounding, about 1e-14, because
   the batched policy evaluation sums in an order that depends on the batch);
-- ``dps-bandit`` draws its instances from one stream of all runs and is run
-  whole (the spec refuses smaller chunks).
+- ``dps-bandit``, and any preference study whose function takes no
+  ``run_range``, draws its runs together and is run whole (the spec refuses
+  smaller chunks; see :func:`~prefopt.experiments.sweep_spec.chunkable`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,13 @@ import tempfile
 import pandas as pd
 import torch
 
-from prefopt.experiments.sweep_spec import BANDIT_STUDY, PREFERENCE_STUDIES, ChunkTask
+from prefopt.exceptions import InputDataError
+from prefopt.experiments.sweep_spec import (
+    BANDIT_STUDY,
+    ChunkTask,
+    chunkable,
+    is_preference_study,
+)
 
 __all__ = ["CONFIG_PREFIX", "run_chunk", "study_frame"]
 
@@ -46,16 +53,25 @@ def study_frame(task: ChunkTask) -> pd.DataFrame:
         The table the study gives for runs ``[a, b)``.
 
     Raises:
+        InputDataError: If the study cannot run a chunk alone and the task is not
+            all of its runs.
         PrefoptError: Whatever the study raises.
     """
     options = dict(task.options)
     seed = int(options.pop("seed", 0))  # type: ignore[call-overload]
     a, b = task.run_range
-    if task.study in PREFERENCE_STUDIES:
+    if not chunkable(task.study) and (a, b) != (0, task.runs):
+        raise InputDataError(
+            f"{task.study} runs a configuration whole: expected runs [0, {task.runs}), "
+            f"got [{a}, {b})"
+        )
+    if is_preference_study(task.study):
         from prefopt.experiments.studies import run_study
 
         kwargs = {_PREFERENCE_KEYWORDS.get(k, k): v for k, v in options.items()}
-        result = run_study(task.study, runs=task.runs, seed=seed, run_range=(a, b), **kwargs)
+        if chunkable(task.study):
+            kwargs["run_range"] = (a, b)
+        result = run_study(task.study, runs=task.runs, seed=seed, **kwargs)
         return result.frame
     if task.study == BANDIT_STUDY:
         from prefopt.rl.bandit_study import run_bandit_study

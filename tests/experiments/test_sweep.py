@@ -20,9 +20,18 @@ import cloudpickle  # comes with distributed
 
 from prefopt.cli import app
 from prefopt.exceptions import InputDataError, PrefoptError
-from prefopt.experiments.studies import run_study
-from prefopt.experiments.sweep import FAILURES, RESULTS, read_results, run_sweep
-from prefopt.experiments.sweep_spec import load_spec, parse_spec
+from prefopt.experiments import studies
+from prefopt.experiments.studies import StudyResult, run_study
+from prefopt.experiments.sweep import (
+    FAILURES,
+    RESULTS,
+    SweepReport,
+    read_results,
+    run_sweep,
+    submission_order,
+)
+from prefopt.experiments.sweep_report import write_summary
+from prefopt.experiments.sweep_spec import chunkable, load_spec, parse_spec
 from prefopt.experiments.sweep_tasks import run_chunk, study_frame
 from prefopt.rl.study import run_rl_study
 
@@ -243,6 +252,15 @@ def test_rl_chunks_equal_the_whole_study():
             {"study": "dps-riverswim", "noise": "loud", "grid": {"seed": [0]}},
             "is not a noise model",
         ),
+        ({**SPEC, "grid": {"strategy": ["cospar", "qeubo"]}}, "'qeubo' does not run in cospar-2d"),
+        (
+            {**SPEC, "study": "compass-gait", "strategy": "linecospar"},
+            "does not run in compass-gait",
+        ),
+        ({**SPEC, "grid": {"strategy": ["greedy"]}}, "strategy must be one of"),
+        ({**SPEC, "objective": "simulated"}, "'objective' does not apply to study 'cospar-2d'"),
+        ({"study": "compass-gait", "grid": {"objective": ["exact"]}}, "objective must be one of"),
+        ({"study": "dps-riverswim", "grid": {"strategy": ["dps"]}}, "'strategy' does not apply"),
     ],
 )
 def test_bad_specs_raise_a_prefopt_error(spec, match):
@@ -275,3 +293,101 @@ def test_cli_runs_a_sweep_on_a_given_scheduler(client, tmp_path):
     frame = read_results(tmp_path / "out")
     serial = run_study("compass-gait", runs=4, trials=4).frame
     assert frame["run"].nunique() == 4 and len(frame) == len(serial)
+
+
+def test_strategy_and_objective_reach_the_study_and_chunks_equal_the_whole_study(monkeypatch):
+    import prefopt.simulation.objectives as objectives
+
+    built: list[int] = []
+
+    def fast_simulated():  # the walker's objective costs minutes; the polynomial stands in
+        built.append(1)
+        return studies.compass_gait_objective()
+
+    monkeypatch.setattr(objectives, "simulated_compass_gait_objective", fast_simulated)
+    spec = parse_spec(
+        {
+            "study": "compass-gait",
+            "runs": 3,
+            "runs_per_task": 2,
+            "trials": 4,
+            "objective": "simulated",
+            "grid": {"strategy": ["random", "eubo"]},
+        }
+    )
+    frame = pd.concat([run_chunk(t) for t in spec.tasks()], ignore_index=True)
+    assert len(built) == 4  # every chunk asked for the simulated objective
+    assert set(frame["objective"]) == {"simulated"}
+    for strategy in ("random", "eubo"):
+        got = frame[frame["strategy"] == strategy].reset_index(drop=True)
+        whole = run_study(
+            "compass-gait", runs=3, trials=4, objective="simulated", strategy=strategy
+        ).frame
+        got = got[whole.columns]
+        pd.testing.assert_frame_equal(got, whole, check_exact=True)
+
+
+@pytest.mark.parametrize("strategy", ["dps", "random"])
+def test_box_study_chunks_with_a_strategy_equal_the_whole_study(strategy):
+    options = {"function": "h3", "trials": 3, "strategy": strategy}
+    whole = run_study("linecospar-hartmann", runs=3, seed=2, **options).frame
+    spec = parse_spec(
+        {
+            "study": "linecospar-hartmann",
+            "runs": 3,
+            "runs_per_task": 2,
+            **options,
+            "grid": {"seed": [2]},
+        }
+    )
+    parts = pd.concat([study_frame(t) for t in spec.tasks()], ignore_index=True)
+    pd.testing.assert_frame_equal(parts, whole, check_exact=True)
+
+
+def test_qeubo_in_a_box_is_refused_in_chunks_and_runs_whole():
+    base = {"study": "linecospar-hartmann", "runs": 3, "trials": 3, "function": "h3"}
+    with pytest.raises(InputDataError, match="strategy 'qeubo' in linecospar-hartmann"):
+        parse_spec({**base, "runs_per_task": 2, "grid": {"strategy": ["dps", "qeubo"]}})
+    spec = parse_spec({**base, "grid": {"strategy": ["dps", "qeubo"]}})
+    assert [t.run_range for t in spec.tasks()] == [(0, 3), (0, 3)]
+    grid = parse_spec({**base, "runs_per_task": 2, "grid": {"strategy": ["qeubo"]}, "runs": 2})
+    assert [t.run_range for t in grid.tasks()] == [(0, 2)]
+
+
+def _methods_study(runs=100, *, trials=150, seed=0, out=None, progress=None):
+    """A study drawing its runs together (no ``run_range``) and comparing two methods."""
+    frames = []
+    for variant in ("n1_b1", "n2_b0"):
+        frame = run_study("cospar-2d", runs=runs, trials=trials, seed=seed, variant=variant).frame
+        frames.append(frame.drop(columns="variant").assign(method=variant))
+    return StudyResult(pd.concat(frames, ignore_index=True), "", [])
+
+
+def test_a_study_without_run_range_is_refused_in_chunks_and_run_whole(monkeypatch, tmp_path):
+    monkeypatch.setitem(studies.STUDIES, "two-methods", _methods_study)
+    assert not chunkable("two-methods") and chunkable("cospar-2d")
+    base = {"study": "two-methods", "runs": 4, "trials": 3, "grid": {"seed": [1]}}
+    with pytest.raises(InputDataError, match=r"cannot be cut into chunks.*runs_per_task must"):
+        parse_spec({**base, "runs_per_task": 2})
+    with pytest.raises(InputDataError, match="'strategy' does not apply to study 'two-methods'"):
+        parse_spec({**base, "strategy": "random"})
+    spec = parse_spec(base)
+    (task,) = spec.tasks()
+    assert task.run_range == (0, 4)
+    frame = run_chunk(task)
+    whole = _methods_study(4, trials=3, seed=1).frame
+    pd.testing.assert_frame_equal(frame[whole.columns], whole, check_exact=True)
+    write_summary(spec, tmp_path, frame, SweepReport(1, 0, 1))
+    summary = (tmp_path / "summary.txt").read_text()
+    assert "  n1_b1: trial 1:" in summary and "  n2_b0: trial 1:" in summary
+
+
+def test_submission_order_starts_the_largest_chunks_first():
+    spec = parse_spec(
+        {"study": "cospar-2d", "runs": 5, "runs_per_task": 2, "grid": {"trials": [3, 6]}}
+    )
+    tasks = spec.tasks()
+    order = submission_order(tasks)
+    assert sorted(t.task_id for t in order) == sorted(t.task_id for t in tasks)
+    sizes = [(dict(t.options)["trials"], t.run_range[1] - t.run_range[0]) for t in order]
+    assert sizes == [(6, 2), (6, 2), (3, 2), (3, 2), (6, 1), (3, 1)]
