@@ -8,7 +8,7 @@ Run by hand (not a test):
 
 Part 1 runs the six-variant, 100-run ``cospar-2d`` sweep (30 tasks of 20 runs
 by default) on a LocalCluster of 1 worker and then of 2 workers, in this run,
-each into a fresh folder, after warming the workers up (imports), and prints
+each into a fresh folder, after warming the workers up (imports, a tiny chunk), and prints
 the speed-up (1-worker wall time over 2-worker wall time; target >= 1.8x on 2
 cores) and the scheduling overhead per task: the 1-worker wall time minus the
 time spent inside the tasks (Dask's task stream), over the number of tasks
@@ -48,9 +48,12 @@ def _cluster(n: int):
         n_workers=n, processes=True, threads_per_worker=1, dashboard_address=None
     )
     client = Client(cluster)
-    # imports are a cost per worker, not per task
-    client.run(__import__, "prefopt.experiments.sweep_tasks")
-    client.run(__import__, "prefopt.experiments.studies")  # the study stack (BoTorch, ...)
+    from prefopt.experiments.sweep_spec import parse_spec
+    from prefopt.experiments.sweep_tasks import run_chunk
+
+    # imports, data and first calls are a cost per worker, not per task: one tiny chunk
+    tiny = parse_spec({"study": "cospar-2d", "runs": 1, "trials": 2, "grid": {"seed": [0]}})
+    client.run(run_chunk, tiny.tasks()[0])
     return cluster, client
 
 
