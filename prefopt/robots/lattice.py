@@ -218,6 +218,7 @@ def run_lattice(
             blocks,
             key=[f"prefopt-lattice-{i}-{token}" for i in range(len(blocks))],
             pure=False,
+            retries=2,  # a block lost with its worker is computed again elsewhere
         )
         frames, compute = [], 0.0
         for done, future in enumerate(as_completed(futures), 1):
