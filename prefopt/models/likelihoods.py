@@ -31,13 +31,14 @@ from torch.nn import Module
 
 from prefopt.data import NUM_KINDS
 from prefopt.exceptions import InputDataError
+from prefopt.models.pairwise_likelihood_methods import PairwiseLikelihoodMethods
 
 __all__ = ["ComparisonLikelihood", "LogisticLikelihood", "ProbitLikelihood"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-class ComparisonLikelihood(Module):
+class ComparisonLikelihood(PairwiseLikelihoodMethods, Module):
     r"""Base class: a link :math:`g` and a noise :math:`c` per comparison kind.
 
     Subclasses implement :meth:`link_terms`.

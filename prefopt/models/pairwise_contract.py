@@ -5,6 +5,15 @@ uses), ``PairwiseGP``'s public attributes, state dicts that load from and into a
 ``PairwiseGP`` with the same kernel (recomputing the Laplace mode), and
 ``custom_fit``, the hook through which ``botorch.fit.fit_gpytorch_mll`` fits the
 model with prefopt's or BoTorch's Laplace marginal likelihood.
+
+``PairwiseGP``'s attributes that BoTorch's ``PairwiseLaplaceMarginalLogLikelihood``
+reads (``covar``, ``covar_chol``, ``likelihood_hess``, ``D``, the consolidated
+data) are read-only properties computed from the model's Laplace mode, so that
+MLL also works called directly in a hand-written loop,
+``-mll(model(*model.train_inputs), model.train_targets)``: its value is
+prefopt's :class:`~prefopt.models.mll.LaplaceMarginalLogLikelihood`'s (the same
+evidence, with no constant terms in either) and equals ``PairwiseGP``'s at
+equal hyperparameters.
 """
 
 from __future__ import annotations
@@ -291,3 +300,75 @@ class PairwiseGPContract(Module):
             return utility
         return utility[..., self.consolidated_indices]
 
+
+    # ------------------------------------- what BoTorch's Laplace MLL reads
+    @property
+    def consolidated_datapoints(self) -> Tensor | None:
+        """`batch_shape x n x d` the datapoints after consolidation (:attr:`datapoints`)."""
+        return self._datapoints
+
+    @property
+    def consolidated_comparisons(self) -> Tensor | None:
+        """`batch_shape x m x 2` the comparisons into :attr:`consolidated_datapoints`."""
+        return self._comparisons
+
+    @property
+    def DT(self) -> Tensor | None:
+        """`batch_shape x n x m` the transpose of :attr:`D`."""
+        D = self.D
+        return None if D is None else D.transpose(-1, -2)
+
+    @property
+    def covar(self) -> Tensor | None:
+        r"""`batch_shape x n x n` prior covariance :math:`K` at :attr:`datapoints` (transformed).
+
+        Differentiable in the hyperparameters, as ``PairwiseGP``'s.
+        """
+        if self._datapoints is None:
+            return None
+        X = self._transform(self._datapoints)
+        return self.prior_covariance(X, X)
+
+    @property
+    def covar_chol(self) -> Tensor | None:
+        """`batch_shape x n x n` lower Cholesky factor of :attr:`covar` (jittered if needed)."""
+        from linear_operator.utils.cholesky import psd_safe_cholesky
+
+        K = self.covar
+        return None if K is None else psd_safe_cholesky(K)
+
+    @property
+    def covar_inv(self) -> Tensor | None:
+        """`batch_shape x n x n` the inverse of :attr:`covar`."""
+        L = self.covar_chol
+        if L is None:
+            return None
+        return torch.cholesky_inverse(L)
+
+    @property
+    def likelihood_hess(self) -> Tensor | None:
+        r"""`batch_shape x n x n` Hessian of the negative log likelihood at :attr:`utility`.
+
+        ``PairwiseGP``'s ``likelihood_hess``, read by BoTorch's
+        ``PairwiseLaplaceMarginalLogLikelihood``; that MLL's formula knows neither
+        comparison weights nor kinds of other noise, so both are refused here.
+
+        Raises:
+            UnsupportedError: With weights other than one or kinds of a noise other
+                than that of answered preferences (fit with prefopt's
+                ``LaplaceMarginalLogLikelihood``, which handles both).
+        """
+        if self._datapoints is None or self._weights is None:
+            return None
+        kinds = cast(Tensor, getattr(self, "_kinds", None))
+        likelihood: Any = self.likelihood
+        noise = likelihood.noise
+        if not bool((self._weights == 1).all()) or (
+            kinds is not None and not bool((noise[kinds] == noise[0]).all())
+        ):
+            raise UnsupportedError(
+                "BoTorch's PairwiseLaplaceMarginalLogLikelihood has no comparison weights "
+                "or kinds: got weights other than 1 or kinds of another noise; use "
+                "prefopt.models.LaplaceMarginalLogLikelihood(model.likelihood, model)"
+            )
+        return likelihood.negative_log_hessian_sum(utility=self.utility, D=self.D)

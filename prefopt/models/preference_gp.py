@@ -731,6 +731,8 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             if self.training:
                 self._require_data("a training-mode forward pass")
             return self._prior(X)
+        if self.training and X is self.unconsolidated_datapoints:
+            X = self._datapoints  # m(*m.train_inputs): at the consolidated points, as PairwiseGP
         Xt = self._transform(X)
         Xtrain = self._transform(self._datapoints)
         state = self.laplace_state(differentiable=self.training)
