@@ -697,7 +697,50 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             fused = laplace.laplace_evidence(M, self.likelihood, weights, **options)
         value, state = fused
         self._state, self._cache_key, self._warm_beta = state, key, state.beta
+        limit = getattr(self.likelihood, "clamp_limit", None)
+        if limit is not None and bool((state.z.detach().abs() > limit).any()):
+            return self._clamped_evidence()
         return value
+
+    def _clamped_evidence(self) -> Tensor:
+        r"""``PairwiseGP``'s Laplace evidence, clamped ``log_p`` included (`batch_shape`).
+
+        For :class:`~prefopt.models.botorch_likelihoods.PairwiseProbit` /
+        ``PairwiseLogit`` where a comparison's difference at the mode exceeds the
+        clamp: BoTorch's formula (Chu and Ghahramani 2005, eq. 12, with
+        :math:`\log g(\bar z)` and BoTorch's Hessian), differentiated as
+        ``PairwiseGP`` does, through two Newton steps in the utilities from the
+        (detached) mode, so that fitting finds ``PairwiseGP``'s hyperparameters.
+        """
+        from linear_operator.utils.cholesky import psd_safe_cholesky
+
+        X, _, weights, _ = self._require_data("the evidence")
+        state = self.laplace_state()
+        Xt = self._transform(X)
+        K = self.prior_covariance(Xt, Xt)
+        with torch.no_grad():
+            x = (state.beta.unsqueeze(-1) * self._observations().cross(K)).sum(-2)  # batch x n
+        D = cast(Tensor, self.D).to(x)
+        likelihood: Any = self.likelihood
+        w = weights.to(x)
+        L = psd_safe_cholesky(K)
+        eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
+
+        def derivatives(u: Tensor) -> tuple[Tensor, Tensor]:
+            z, scale = likelihood._pairwise_z(u, D)
+            _, d1, curv = likelihood.link_terms(z)
+            grad = -((w * d1 / scale).unsqueeze(-2) @ D).squeeze(-2)  # batch x n
+            hess = D.transpose(-1, -2) @ ((w * curv / (scale * scale)).unsqueeze(-1) * D)
+            return grad, hess
+
+        for _ in range(2):
+            grad, H = derivatives(x)
+            g = torch.cholesky_solve(x.unsqueeze(-1), L) + grad.unsqueeze(-1)
+            x = x - torch.linalg.solve(eye + K @ H, K @ g).squeeze(-1)
+        log_lik = (w * likelihood.log_p(x, D)).sum(-1)
+        quad = 0.5 * (x.unsqueeze(-2) @ torch.cholesky_solve(x.unsqueeze(-1), L))
+        neg_log_post = quad.reshape(x.shape[:-1]) - log_lik
+        return -neg_log_post.clamp(min=0) - 0.5 * torch.logdet(eye + K @ H)
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PreferenceGP:
         self = super()._apply(fn, *args, **kwargs)
