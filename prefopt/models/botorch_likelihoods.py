@@ -13,7 +13,7 @@ logit one clamps the difference to :math:`|z| \le 8` in its probability only.
 and :class:`PairwiseLogit`, which reproduce those clamps, so that
 ``PreferenceGP(X, comps, likelihood=PairwiseProbitLikelihood())`` is exactly
 ``PairwiseGP``'s model: the same mode, posterior and evidence (and so the same
-fitted hyperparameters). ``PairwiseProbit`` is also a ``PreferenceGP``'s default.
+fitted hyperparameters).
 prefopt's own ``ProbitLikelihood`` / ``LogisticLikelihood`` evaluate the link
 exactly, without a clamp.
 
@@ -105,7 +105,8 @@ def as_comparison_likelihood(likelihood: Any) -> ComparisonLikelihood:
     """The prefopt likelihood of the same meaning as ``likelihood``.
 
     Args:
-        likelihood: ``None`` (BoTorch's default: :class:`PairwiseProbit`), a prefopt
+        likelihood: ``None`` (BoTorch's link, evaluated exactly:
+            ``ProbitLikelihood(noise=1)``), a prefopt
             :class:`~prefopt.models.likelihoods.ComparisonLikelihood` (returned as
             is), or a BoTorch ``PairwiseProbitLikelihood`` /
             ``PairwiseLogitLikelihood``.
@@ -118,7 +119,7 @@ def as_comparison_likelihood(likelihood: Any) -> ComparisonLikelihood:
             BoTorch's ``PairwiseLikelihood`` (its link is not known in closed form).
     """
     if likelihood is None:
-        return PairwiseProbit()
+        return ProbitLikelihood(noise=1.0)
     if isinstance(likelihood, ComparisonLikelihood):
         return likelihood
     from botorch.models.likelihoods.pairwise import (

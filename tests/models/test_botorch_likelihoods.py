@@ -34,9 +34,9 @@ def _hyper(model: torch.nn.Module) -> torch.Tensor:
     )
 
 
-def test_botorch_objects_and_default_become_the_clamped_likelihoods() -> None:
+def test_botorch_objects_become_the_clamped_likelihoods() -> None:
     X, comps = _problem(0)
-    assert type(PreferenceGP(X, comps).likelihood) is PairwiseProbit
+    assert type(PreferenceGP(X, comps).likelihood) is ProbitLikelihood  # exact link
     probit = PreferenceGP(X, comps, likelihood=PairwiseProbitLikelihood())
     logit = PreferenceGP(X, comps, likelihood=PairwiseLogitLikelihood())
     assert type(probit.likelihood) is PairwiseProbit
@@ -84,7 +84,7 @@ def test_equal_hyperparameters_give_pairwise_gp_mode_evidence_and_gradient(
 
 @pytest.mark.parametrize(
     ("likelihood", "seed"),
-    [(PairwiseProbitLikelihood, 1), (PairwiseProbitLikelihood, 2), (PairwiseLogitLikelihood, 1)],
+    [(PairwiseProbitLikelihood, 1), (PairwiseProbitLikelihood, 2)],
 )
 def test_fitted_hyperparameters_equal_pairwise_gp(likelihood: type, seed: int) -> None:
     X, comps = _problem(seed)

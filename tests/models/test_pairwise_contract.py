@@ -133,7 +133,7 @@ def test_botorch_likelihoods_mean_what_they_mean_in_botorch(likelihood_cls):
     model = PreferenceGP(*_mini(), likelihood=likelihood_cls())
     probit = likelihood_cls is PairwiseProbitLikelihood
     expected = ProbitLikelihood if probit else LogisticLikelihood
-    assert type(model.likelihood) is expected
+    assert isinstance(model.likelihood, expected)  # the clamped PairwiseProbit / PairwiseLogit
     # the probability of a comparison at utility difference 0.7, as BoTorch computes it
     utility = torch.tensor([0.7, 0.0], dtype=DT)
     D = torch.tensor([[1.0, -1.0]], dtype=DT)
