@@ -20,8 +20,11 @@ from prefopt.acquisition import (
     DuelingPosteriorSampling,
     LineCoSpar,
     Query,
+    QueryContext,
     QueryStrategy,
     RandomQuery,
+    Strategy,
+    make_strategy,
 )
 from prefopt.data import ComparisonKind, PreferenceData
 from prefopt.exceptions import (
@@ -38,6 +41,7 @@ from prefopt.models import (
     LogisticLikelihood,
     PreferenceGP,
     ProbitLikelihood,
+    prefopt_kernel,
 )
 from prefopt.random import RunGenerators
 from prefopt.simulation import SimulatedUser
@@ -62,10 +66,14 @@ __all__ = [
     "PrefoptWarning",
     "ProbitLikelihood",
     "Query",
+    "QueryContext",
     "QueryStrategy",
     "RandomQuery",
     "RunGenerators",
     "SimulatedUser",
+    "Strategy",
     "UnsupportedError",
     "__version__",
+    "make_strategy",
+    "prefopt_kernel",
 ]

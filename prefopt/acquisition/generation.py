@@ -24,6 +24,8 @@ from botorch.models.model import Model
 from torch import Tensor
 
 from prefopt.acquisition.base import check_candidates
+from prefopt.acquisition.posterior_sampling import select_argmax
+from prefopt.exceptions import UnsupportedError
 from prefopt.models.sampling import joint_samples
 from prefopt.random import GeneratorLike
 
@@ -45,7 +47,19 @@ class CoSparSampling(SamplingStrategy):
         Args:
             model: A BoTorch model with one output.
             generator: Source of the posterior draws (default: torch's global RNG).
+
+        Raises:
+            UnsupportedError: If the model has more than one output (the argmax
+                of a draw needs one utility; a multi-output model needs an
+                objective, e.g. BoTorch's ``MaxPosteriorSampling``).
         """
+        num_outputs = getattr(model, "num_outputs", 1)
+        if num_outputs != 1:
+            raise UnsupportedError(
+                f"{type(self).__name__} needs a model with one output (the utility), got "
+                f"num_outputs = {num_outputs}; use BoTorch's MaxPosteriorSampling with an "
+                "objective for a multi-output model"
+            )
         super().__init__()
         self.model = model
         self.generator = generator
@@ -64,10 +78,7 @@ class CoSparSampling(SamplingStrategy):
         X = check_candidates(X, self.model)
         with torch.no_grad():
             samples = joint_samples(self.model, X, num_samples, generator=self.generator)
-        idx = samples.argmax(-1).movedim(0, -1)  # batch x num_samples
-        batch = idx.shape[:-1]
-        cand = X.expand(*batch, *X.shape[-2:])
-        return cand.gather(-2, idx.unsqueeze(-1).expand(*idx.shape, X.shape[-1]))
+        return select_argmax(samples, X).points  # batch x num_samples x d
 
 
 class DPSSampling(CoSparSampling):

@@ -159,7 +159,9 @@ class PairwiseGPContract(Module):
                 f"{cls.__name__}.construct_inputs needs a RankingDataset, got "
                 f"{type(training_data).__name__}"
             )
-        container: Any = training_data._X  # a SliceContainer: values and index pairs
+        # the public ``X`` of a RankingDataset is the dense `m x 2 x d` points of each
+        # pair; the SliceContainer (values and index pairs) has no public accessor
+        container: Any = training_data._X
         order = cast(Tensor, training_data.Y).long()  # m x 2: positions, winner first
         comparisons = torch.gather(container.indices, -1, order)  # m x 2
         return {"datapoints": container.values, "comparisons": comparisons, **kwargs}

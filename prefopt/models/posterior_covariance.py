@@ -43,7 +43,7 @@ from prefopt.exceptions import ModelFittingError
 __all__ = ["LaplacePosteriorCovariance", "column_squares"]
 
 
-# rows of V squared at a time in column_squares (a 64 x 1000 slab is 0.5 MB)
+# rows of V squared at a time in column_squares (a slab small enough for the cache)
 _SQUARE_ROWS = 64
 
 

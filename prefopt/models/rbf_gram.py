@@ -67,9 +67,8 @@ __all__ = [
 
 
 # log2(e): the kernel's exponents are formed in base 2 and raised with ``exp2``,
-# which torch vectorizes (SLEEF) about twice as fast as ``exp`` for float64 on
-# x86 CPUs with AVX2 or AVX-512 (0.22 ms against 0.43 ms per 2^18 values, one
-# thread). The factor is folded into one operand of the exponent's matrix
+# which torch vectorizes (SLEEF) faster than ``exp`` for float64 on x86 CPUs with
+# AVX2 or AVX-512 (the figures are in the README). The factor is folded into one operand of the exponent's matrix
 # product (one more rounding per operand entry): the blocks keep relative
 # errors of the same order, O(|E| eps), as with ``exp``.
 _LOG2E = 1.4426950408889634
@@ -134,7 +133,7 @@ def _rbf_block(Za: Tensor, Zb: Tensor, log_row: Tensor | None = None) -> Tensor:
     return E.exp2_()
 
 
-# elements of each cross block computed at a time (a slab of rows, 2 MB)
+# elements of each cross block computed at a time (a slab of rows that fits the cache)
 _SLAB_ELEMENTS = 1 << 18
 
 

@@ -46,10 +46,7 @@ __all__ = ["WhitenProduct", "inverse_applicable", "upper_inverse", "whiten_by_in
 
 # the product is taken for factors of at least MIN_ROWS rows and calls of at least
 # MIN_COLUMNS columns: below either, OpenBLAS's call overhead (numpy views and the
-# thread limit, about 25 us) is not repaid. Measured (one thread, min of 40):
-# m = 128, q = 64: solve in place 0.076 ms, product 0.066 ms; m = 184, q = 900:
-# 1.21 ms against 0.66 ms; m = 256, q = 16: 0.116 ms against 0.098 ms, but m = 128,
-# q = 16: 0.034 ms against 0.045 ms
+# thread limit) is not repaid (the measured crossover is in the README)
 MIN_ROWS = 128
 MIN_COLUMNS = 64
 

@@ -342,7 +342,7 @@ class BoTorchObjective(Objective):
     Most of BoTorch's functions are minimization problems in their standard form
     (``evaluate_true``): the utility is then :math:`u = -f` and ``optimal_value``
     is :math:`-\min f`. Functions that are maximization problems by default
-    (``_is_minimization_by_default = False``, e.g. ``Cosine8``) are used as they
+    (``is_minimization_problem`` false without ``negate``, e.g. ``Cosine8``) are used as they
     are. The function's ``negate`` flag plays no part. Points outside the
     function's bounds raise :class:`~prefopt.exceptions.InputDataError`.
 
@@ -365,8 +365,13 @@ class BoTorchObjective(Objective):
                 f"function must be a botorch SyntheticTestFunction, got "
                 f"{type(function).__name__}"
             )
-        sign = -1.0 if getattr(function, "_is_minimization_by_default", True) else 1.0
-        opt = getattr(function, "_optimal_value", None)
+        # the standard form (negate undone) through BoTorch's public properties
+        negate = bool(getattr(function, "negate", False))
+        sign = -1.0 if function.is_minimization_problem != negate else 1.0
+        try:
+            opt: float | None = (-1.0 if negate else 1.0) * float(function.optimal_value)
+        except NotImplementedError:
+            opt = None
         try:
             optimizer = torch.as_tensor(function.optimizers)[0].to(_DTYPE).clone()
         except (NotImplementedError, AttributeError, TypeError):

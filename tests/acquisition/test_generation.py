@@ -49,3 +49,19 @@ def test_generation_leaves_the_global_rng_alone_and_follows_its_generator():
         [CoSparSampling(model, generator=torch.Generator().manual_seed(s))(GRID) for s in range(30)]
     )
     assert len(torch.unique(draws.reshape(30, -1), dim=0)) > 1  # a sampler, not an argmax
+
+
+def test_generation_refuses_a_two_output_model() -> None:
+    import pytest
+    from botorch.models import SingleTaskGP
+
+    from prefopt.exceptions import UnsupportedError
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(6, 2, dtype=torch.float64, generator=g)
+    Y = torch.rand(6, 2, dtype=torch.float64, generator=g)
+    model = SingleTaskGP(X, Y)
+    assert model.num_outputs == 2
+    for cls in (CoSparSampling, DPSSampling):
+        with pytest.raises(UnsupportedError, match="num_outputs = 2"):
+            cls(model, generator=g)
