@@ -204,9 +204,11 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             likelihood: Comparison likelihood: a prefopt
                 :class:`~prefopt.models.likelihoods.ComparisonLikelihood`, or BoTorch's
                 ``PairwiseProbitLikelihood`` / ``PairwiseLogitLikelihood`` (read with
-                their meaning, :mod:`prefopt.models.botorch_likelihoods`). Default:
-                probit with unit noise, :math:`\Phi((f_w - f_l) / \sqrt 2)`,
-                BoTorch's ``PairwiseProbitLikelihood``.
+                their meaning, clamps included, :mod:`prefopt.models.botorch_likelihoods`).
+                Default: BoTorch's probit link with unit noise,
+                :math:`\Phi((f_w - f_l) / \sqrt 2)`, evaluated exactly
+                (``ProbitLikelihood(noise=1)``; pass ``PairwiseProbitLikelihood()``
+                for ``PairwiseGP``'s clamped numerics).
             covar_module: Kernel of the latent utility (default
                 :func:`~prefopt.models.kernels.default_covar_module`, exactly
                 ``PairwiseGP``'s; prefopt's recommended option is
@@ -305,6 +307,38 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             self._fixed_key = self._key()  # the values those were given for
 
     # ------------------------------------------------------------ data setting
+    @classmethod
+    def from_data(cls, data: Any, **options: Any) -> PreferenceGP:
+        r"""A model of a :class:`~prefopt.data.PreferenceData` record.
+
+        Equivalent to ``PreferenceGP(data.datapoints, data.comparisons,
+        weights=data.weights, kinds=data.kinds, **options)``.
+
+        Args:
+            data: Any record with ``datapoints`` (`n x d`), ``comparisons``
+                (`m x 2`), and optional ``weights`` and ``kinds`` (`m`).
+            **options: Further constructor arguments (``likelihood``,
+                ``covar_module``, ...).
+
+        Returns:
+            The model.
+
+        Raises:
+            InputDataError: If ``data`` has no datapoints or comparisons, or
+                ``options`` repeat the data's fields.
+        """
+        fields = ("datapoints", "comparisons", "weights", "kinds")
+        repeated = sorted(set(fields) & set(options))
+        if repeated:
+            raise InputDataError(f"from_data takes the data from the record; got {repeated} too")
+        if getattr(data, "datapoints", None) is None or getattr(data, "comparisons", None) is None:
+            raise InputDataError(
+                "from_data needs a record with datapoints and comparisons (a PreferenceData), "
+                f"got {type(data).__name__}"
+            )
+        weights, kinds = getattr(data, "weights", None), getattr(data, "kinds", None)
+        return cls(data.datapoints, data.comparisons, weights=weights, kinds=kinds, **options)
+
     def _set_data(
         self,
         datapoints: Tensor | None,

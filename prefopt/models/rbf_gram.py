@@ -68,8 +68,9 @@ __all__ = [
 
 # log2(e): the kernel's exponents are formed in base 2 and raised with ``exp2``,
 # which torch vectorizes (SLEEF) faster than ``exp`` for float64 on x86 CPUs with
-# AVX2 or AVX-512 (the figures are in the README). The factor is folded into one operand of the exponent's matrix
-# product (one more rounding per operand entry): the blocks keep relative
+# AVX2 or AVX-512 (the figures are in the README). The factor is folded into one
+# operand of the exponent's matrix product (one more rounding per operand entry):
+# the blocks keep relative
 # errors of the same order, O(|E| eps), as with ``exp``.
 _LOG2E = 1.4426950408889634
 

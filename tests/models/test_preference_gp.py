@@ -391,3 +391,32 @@ def test_preset_values_are_exact_and_lengthscale_zero_is_a_delta_kernel():
     assert torch.allclose(mean[4:], torch.zeros(2, dtype=DT))
     assert torch.allclose(var[4:], torch.full((2,), 1.0 + 1e-3, dtype=DT))
     assert mean[0] > 0 and torch.allclose(mean[0], -mean[1]) and torch.allclose(mean[2], -mean[3])
+
+
+def test_from_data_equals_the_direct_constructor() -> None:
+    from prefopt.data import PreferenceData
+    from prefopt.exceptions import InputDataError
+
+    g = torch.Generator().manual_seed(11)
+    X = torch.rand(7, 2, dtype=torch.float64, generator=g)
+    comps = torch.tensor([[0, 1], [2, 3], [4, 5], [6, 0]])
+    weights = torch.tensor([1.0, 0.5, 2.0, 1.0], dtype=torch.float64)
+    kinds = torch.tensor([0, 1, 0, 1])
+    data = PreferenceData(X, comps, weights=weights, kinds=kinds)
+    from prefopt.models.likelihoods import LogisticLikelihood
+
+    a = PreferenceGP.from_data(data, likelihood=LogisticLikelihood(noise=0.5, coactive_noise=1.0))
+    b = PreferenceGP(
+        X,
+        comps,
+        likelihood=LogisticLikelihood(noise=0.5, coactive_noise=1.0),
+        weights=weights,
+        kinds=kinds,
+    )
+    assert torch.equal(a.datapoints, b.datapoints)
+    assert torch.equal(a.weights, b.weights) and torch.equal(a.kinds, b.kinds)
+    Xt = torch.rand(5, 2, dtype=torch.float64, generator=g)
+    torch.testing.assert_close(a.posterior(Xt).mean, b.posterior(Xt).mean, rtol=0, atol=0)
+    torch.testing.assert_close(a.posterior(Xt).variance, b.posterior(Xt).variance, rtol=0, atol=0)
+    with pytest.raises(InputDataError, match="weights"):
+        PreferenceGP.from_data(data, weights=weights)
