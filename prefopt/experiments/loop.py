@@ -57,8 +57,8 @@ def run_preference_loop(
     user: object,
     *,
     num_trials: int,
-    num_samples: int = 1,
-    buffer_size: int = 1,
+    num_samples: int | None = None,
+    buffer_size: int | None = None,
     runs: int | None = None,
     generator: torch.Generator | RunGenerators | Sequence[torch.Generator] | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -77,7 +77,9 @@ def run_preference_loop(
         num_trials: ``T`` executed actions per run (``ceil(T / k)`` iterations of
             ``k`` new actions each).
         num_samples: ``n``; buffer_size: ``b`` of CoSpar and LineCoSpar (the
-            default strategies, and those named ``"cospar"``/``"linecospar"``).
+            default strategies, and those named ``"cospar"``/``"linecospar"``;
+            default 1 and 1). Another strategy has its own ``num_new`` and
+            ``buffer_size``: given values must equal them.
         runs: ``R`` for a :class:`BoxDomain` (a grid takes it from ``values``).
         generator: One generator per run (a sequence or :class:`RunGenerators`), or
             one generator from which per-run seeds are drawn. Run ``r`` of a batch
@@ -125,29 +127,56 @@ def run_preference_loop(
 def _choose_strategy(
     strategy: Strategy | str | None,
     domain: GridDomain | BoxDomain,
-    num_samples: int,
-    buffer_size: int,
+    num_samples: int | None,
+    buffer_size: int | None,
 ) -> Strategy:
-    """The strategy instance for ``run_preference_loop``'s ``strategy`` argument."""
+    """The strategy instance for ``run_preference_loop``'s ``strategy`` argument.
+
+    Raises:
+        InputDataError: If ``num_samples`` / ``buffer_size`` are given for a
+            strategy that executes or buffers another number of actions (they
+            would be silently ignored).
+    """
+    chosen = _strategy_instance(strategy, domain, num_samples, buffer_size)
+    for given, used, name in (
+        (num_samples, chosen.num_new, "num_samples"),
+        (buffer_size, chosen.buffer_size, "buffer_size"),
+    ):
+        if given is not None and given != used:
+            raise InputDataError(
+                f"strategy {chosen.name!r} uses {name} = {used}, got {given}: n and b "
+                "are CoSpar's and LineCoSpar's (leave them out for other strategies)"
+            )
+    return chosen
+
+
+def _strategy_instance(
+    strategy: Strategy | str | None,
+    domain: GridDomain | BoxDomain,
+    num_samples: int | None,
+    buffer_size: int | None,
+) -> Strategy:
     box = isinstance(domain, BoxDomain)
     if strategy is None:
         strategy = "linecospar" if box else "cospar"
+    n = 1 if num_samples is None else num_samples  # CoSpar's defaults
+    nb = 1 if buffer_size is None else buffer_size
     if isinstance(strategy, str):
         if strategy in ("cospar", "linecospar"):
-            CoSpar.check_schedule(num_samples, buffer_size)
+            CoSpar.check_schedule(n, nb)
         if box and strategy == "linecospar":
             assert isinstance(domain, BoxDomain)
             return LineCoSparStrategy(
-                num_samples,
-                buffer_size,
+                n,
+                nb,
                 coordinate_aligned=domain.coordinate_aligned,
                 max_redraws=domain.max_redraws,
             )
         return make_strategy(
             strategy,
             "box" if box else "grid",
-            num_samples=num_samples,
-            buffer_size=buffer_size,
+            num_samples=n,
+            buffer_size=nb,
         )
     if not isinstance(strategy, Strategy):
         raise InputDataError(

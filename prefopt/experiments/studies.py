@@ -22,8 +22,11 @@ Every study takes ``strategy``, a name of
 the same functions, simulated people and seeds. The default is the published
 one: CoSpar on the grid studies, LineCoSpar on the box studies (where
 ``"cospar"`` means LineCoSpar too). The variant's ``n, b`` apply to CoSpar and
-LineCoSpar; the other strategies ask one pair of two new actions per
-iteration. ``results.csv`` has a ``strategy`` column.
+LineCoSpar; the other strategies execute and buffer their own numbers of
+actions (DPS, EUBO and random: one pair of two new actions per iteration), so
+for them a variant selects only coactive feedback or none, and ``cospar-2d``'s
+``variant="all"`` (which compares ``n, b``) is refused. ``results.csv`` has a
+``strategy`` column.
 """
 
 from __future__ import annotations
@@ -140,6 +143,16 @@ def _box_strategy(strategy: StrategyLike) -> StrategyLike:
     return "linecospar" if strategy == "cospar" else strategy
 
 
+def _cospar_like(strategy: StrategyLike) -> bool:
+    """Whether the study's ``n, b`` apply: the default, ``"cospar"`` or ``"linecospar"``."""
+    return strategy is None or strategy in ("cospar", "linecospar")
+
+
+def _schedule(strategy: StrategyLike, value: int) -> int | None:
+    """The loop's ``num_samples`` or ``buffer_size``: the study's for CoSpar, else None."""
+    return value if _cospar_like(strategy) else None
+
+
 def _label(strategy: StrategyLike) -> str:
     """The strategy's name for titles (empty for the study's default)."""
     if strategy is None:
@@ -211,6 +224,13 @@ def cospar_2d(
     failure (:mod:`prefopt.experiments.reference_numerics`), which is what makes
     the shipped results lower late in a run; the default is the exact posterior.
     """
+    if variant == "all" and not _cospar_like(strategy):
+        name = strategy if isinstance(strategy, str) else getattr(strategy, "name", "custom")
+        raise InputDataError(
+            f"variant 'all' compares CoSpar's n and b, which strategy {name!r} does not "
+            "use (only coactive feedback or none applies to it): run one variant "
+            "without and one with coactive feedback, e.g. n1_b1 and n1_b1_coactive"
+        )
     variants = list(COSPAR_VARIANTS) if variant == "all" else [variant]
     unknown = [v for v in variants if v not in COSPAR_VARIANTS]
     if unknown:
@@ -240,8 +260,8 @@ def cospar_2d(
             COSPAR_2D,
             DETERMINISTIC,
             num_trials=trials,
-            num_samples=n,
-            buffer_size=b,
+            num_samples=_schedule(strategy, n),
+            buffer_size=_schedule(strategy, b),
             generator=gen,
             progress=progress,
             reference_numerics=reference_numerics,
@@ -301,8 +321,8 @@ def compass_gait(
         COSPAR_COMPASS_GAIT,
         DETERMINISTIC,
         num_trials=trials,
-        num_samples=2,
-        buffer_size=0,
+        num_samples=_schedule(strategy, 2),
+        buffer_size=_schedule(strategy, 0),
         generator=gen,
         progress=progress,
         strategy=strategy,
@@ -373,8 +393,8 @@ def linecospar_hartmann(
         LINECOSPAR,
         DETERMINISTIC,
         num_trials=trials,
-        num_samples=n,
-        buffer_size=b,
+        num_samples=_schedule(_box_strategy(strategy), n),
+        buffer_size=_schedule(_box_strategy(strategy), b),
         runs=stop - first,
         generator=gen,
         progress=progress,
@@ -483,8 +503,8 @@ def exo_polynomials(
         LINECOSPAR,
         DETERMINISTIC,
         num_trials=trials,
-        num_samples=1,
-        buffer_size=1,
+        num_samples=_schedule(_box_strategy(strategy), 1),
+        buffer_size=_schedule(_box_strategy(strategy), 1),
         runs=stop - first,
         generator=run_gens,
         progress=progress,

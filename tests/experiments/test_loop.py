@@ -248,3 +248,34 @@ def test_initial_data_is_checked():
         run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid])
     with pytest.raises(InputDataError, match="one PreferenceData per run"):
         run_preference_loop(grid, COSPAR_2D, USER, num_trials=2, initial_data=[off_grid] * 2)
+
+
+@pytest.mark.parametrize("strategy", ["dps", "random", "eubo"])
+def test_cospar_schedule_given_to_another_strategy_is_refused(strategy):
+    with pytest.raises(InputDataError, match="num_samples = 2, got 1"):
+        run_preference_loop(
+            _grid([0]), COSPAR_2D, USER, num_trials=4, num_samples=1, strategy=strategy
+        )
+    with pytest.raises(InputDataError, match="buffer_size = 0, got 1"):
+        run_preference_loop(
+            _grid([0]), COSPAR_2D, USER, num_trials=4, buffer_size=1, strategy=strategy
+        )
+
+
+def test_another_strategy_runs_without_a_schedule_and_with_its_own():
+    gen = RunGenerators.from_seeds([3])
+    a = run_preference_loop(
+        _grid([0]), COSPAR_2D, USER, num_trials=4, strategy="dps", generator=gen
+    )
+    gen = RunGenerators.from_seeds([3])
+    b = run_preference_loop(
+        _grid([0]),
+        COSPAR_2D,
+        USER,
+        num_trials=4,
+        num_samples=2,
+        buffer_size=0,
+        strategy="dps",
+        generator=gen,
+    )
+    assert torch.equal(a.points, b.points)

@@ -124,3 +124,16 @@ def test_cospar_in_a_box_study_means_linecospar():
     assert a.frame.equals(b.frame)
     with pytest.raises(UnsupportedError, match="box"):
         run_study("cospar-2d", runs=1, trials=2, strategy="qeubo")
+
+
+def test_cospar_variants_all_is_refused_with_another_strategy():
+    with pytest.raises(InputDataError, match="variant 'all'"):
+        run_study("cospar-2d", variant="all", runs=1, trials=2, strategy="dps")
+
+
+def test_a_variant_selects_only_coactive_feedback_for_another_strategy():
+    a = run_study("cospar-2d", variant="n1_b1", runs=2, trials=4, strategy="dps").frame
+    b = run_study("cospar-2d", variant="n2_b0", runs=2, trials=4, strategy="dps").frame
+    assert a["value"].equals(b["value"])  # n and b are CoSpar's: the same study
+    c = run_study("cospar-2d", variant="n1_b1_coactive", runs=2, trials=4, strategy="dps").frame
+    assert len(c) == len(a)
