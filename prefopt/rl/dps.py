@@ -14,6 +14,11 @@ Per iteration and run (docs/algorithms.md §5.2, [Novoseller2020dps]_):
 Each run draws from its own generator (:mod:`prefopt.random`), so run ``r`` of a
 batch equals a single run with the same generator.
 
+This tabular-MDP DPS is not the preference loop's DPS strategy: a posterior draw
+here is a pair of dynamics and utility that is planned on (value iteration) and
+rolled out, not a utility maximized over a candidate set, so it keeps its own
+sampling and planning.
+
 .. [Novoseller2020dps] E. Novoseller, Y. Wei, Y. Sui, Y. Yue, J. Burdick.
    Dueling posterior sampling for preference-based reinforcement learning.
    UAI 2020.
