@@ -1,4 +1,4 @@
-"""BoTorch's Laplace MLL called directly (a hand-written loop) on a PreferenceGP."""
+"""BoTorch's PairwiseLikelihood methods and its Laplace MLL called directly on a PreferenceGP."""
 
 from __future__ import annotations
 
