@@ -55,6 +55,7 @@ __all__ = [
     "check_number",
     "check_numbers",
     "check_real",
+    "check_sample_memory",
     "check_seed",
     "check_step",
     "check_strategy_call",
@@ -372,6 +373,7 @@ def check_strategy_call(
     candidate_mask: object = None,
     candidates: object = None,
     model: Any = None,
+    num_samples: int | None = None,
 ) -> Any:
     """The common arguments of a query strategy's call; returns the generator.
 
@@ -384,11 +386,14 @@ def check_strategy_call(
         model: The strategy's model: its parameters must be finite
             (:func:`check_finite_parameters`), and the buffer's batch shape must
             broadcast to the batch of the model and the candidates.
+        num_samples: Joint posterior samples the strategy draws on the
+            candidates, or ``None``: their memory (:func:`check_sample_memory`)
+            must fit before anything is drawn.
 
     Raises:
         InputDataError: On a bad generator, a model with NaN or infinite
-            parameters, or a mask that is not bool or does not fit the buffer or
-            the candidates.
+            parameters, a mask that is not bool or does not fit the buffer or
+            the candidates, or samples that cannot fit in memory.
     """
     generator = as_generator(generator)
     if isinstance(model, torch.nn.Module):
@@ -423,7 +428,37 @@ def check_strategy_call(
     if candidate_mask is not None and isinstance(candidates, Tensor):
         lead = getattr(candidate_mask, "shape", (0,))[:-1]
         check_mask(candidate_mask, (*lead, candidates.shape[-2]), "candidate_mask")
+    if num_samples is not None and isinstance(candidates, Tensor):
+        batch = getattr(model, "batch_shape", torch.Size())
+        lead = broadcast_batch(model=batch, candidates=candidates.shape[:-2])
+        check_sample_memory(num_samples, lead.numel() * candidates.shape[-2])
     return generator
+
+
+def check_sample_memory(num_samples: int, values_per_sample: int) -> None:
+    r"""Refuse joint posterior samples that cannot fit in the memory available now.
+
+    Drawing ``n`` samples of ``V`` values holds about three float64 tensors of
+    ``n x V`` at once (the standard normal draws, the samples and their
+    comparison with the best); the estimate is checked before anything is
+    allocated.
+
+    Args:
+        num_samples: ``n``, the number of samples.
+        values_per_sample: ``V``, the values of one sample (``batch x N``).
+
+    Raises:
+        InputDataError: If ``3 * 8 * n * V`` bytes exceed the available memory;
+            the message gives the estimate and the largest ``n`` that fits.
+    """
+    per_sample = 24 * max(int(values_per_sample), 1)
+    need, have = int(num_samples) * per_sample, available_memory()
+    if need > have:
+        raise InputDataError(
+            f"{num_samples} joint samples of {values_per_sample} values need about "
+            f"{need / 2**30:.1f} GiB, but {have / 2**30:.1f} GiB are available; use at "
+            f"most {have // per_sample} samples (num_samples) or fewer candidates"
+        )
 
 
 def check_seed(seed: object, name: str = "seed") -> int:

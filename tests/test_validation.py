@@ -22,6 +22,7 @@ from prefopt.validation import (
     check_number,
     check_numbers,
     check_real,
+    check_sample_memory,
     check_seed,
     validate_points,
 )
@@ -176,6 +177,26 @@ def test_a_batch_beyond_the_memory_is_refused_before_allocating():
     check_batch_memory(2, 1000, "study")
     with pytest.raises(InputDataError, match=r"need about .* GiB.*use at most \d+ runs"):
         check_batch_memory(10**9, 10**9, "study 'x'")
+
+
+def test_samples_beyond_the_memory_are_refused_before_allocating(monkeypatch):
+    import prefopt.validation as validation
+
+    monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 50)
+    check_sample_memory(50, 1000)  # exactly fits
+    with pytest.raises(InputDataError, match=r"51 joint samples of 1000 values.*at most 50 samples"):
+        check_sample_memory(51, 1000)
+
+
+def test_cospar_with_1e11_samples_is_refused_before_drawing():
+    from prefopt.acquisition import CoSpar
+    from prefopt.models import PreferenceGP
+
+    X, C = _data()
+    cands = torch.rand(5, 2, dtype=D, generator=torch.Generator().manual_seed(1))
+    strategy = CoSpar(PreferenceGP(X, C), num_samples=10**11, buffer_size=1)
+    with pytest.raises(InputDataError, match=r"100000000000 joint samples of 5 values need about"):
+        strategy(cands, generator=0)
 
 
 # --------------------------------------------------------- regression cases

@@ -186,7 +186,8 @@ class CoSpar(QueryStrategy):
         """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
         candidates = check_candidates(candidates, self.model)
         generator = check_strategy_call(
-            generator, buffer, buffer_mask, candidate_mask, candidates, self.model
+            generator, buffer, buffer_mask, candidate_mask, candidates, self.model,
+            num_samples=self.num_samples,
         )
         if buffer is not None:
             self.check_buffer(buffer, candidates.shape[-1])
