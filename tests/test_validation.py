@@ -184,7 +184,7 @@ def test_samples_beyond_the_memory_are_refused_before_allocating(monkeypatch):
 
     monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 50)
     check_sample_memory(50, 1000)  # exactly fits
-    with pytest.raises(InputDataError, match=r"51 joint samples of 1000 values.*at most 50 samples"):
+    with pytest.raises(InputDataError, match=r"51 joint samples of 1000 .*at most 50 samples"):
         check_sample_memory(51, 1000)
 
 
