@@ -50,3 +50,48 @@ def test_gait_parameters_are_within_bounds_or_refused(bounded, index, value):
         return
     x = params.to_tensor()
     assert bool(((x >= GAIT_BOUNDS[0]) & (x <= GAIT_BOUNDS[1])).all())
+
+
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4),
+    st.sampled_from([0.0, 0.01, 0.05, 0.5]),
+    st.floats(0.01, 8.0),
+)
+def test_a_compass_gait_step_is_finite_and_physical_or_a_fall(bounded, offset, scale, max_time):
+    """Post-impact states around the passive gait's fixed point."""
+    import numpy as np
+
+    from prefopt.exceptions import ModelFittingError
+    from prefopt.robots import CompassGait
+
+    walker = CompassGait()
+    x_plus = np.array([-0.2475, 0.3525, 1.1394, 0.4622]) + scale * np.array(offset)
+    try:
+        with bounded():
+            step = walker.step(x_plus, max_time=max_time)
+    except ModelFittingError as err:  # fell or stalled: a typed error with a message
+        assert str(err)
+        return
+    assert 0.0 < step.duration <= max_time
+    assert np.isfinite(step.x_next).all() and np.isfinite(step.x_minus).all()
+    assert 0.0 <= step.step_length <= 2 * walker.leg_length  # a chord of two legs
+    assert step.hip_work >= 0.0  # an absolute work
+    # the swing foot is on the slope at heel strike
+    assert abs(step.x_minus[0] + step.x_minus[1] - 2 * walker.slope) < 1e-6
+
+
+@pytest.mark.xfail(strict=True, reason="CompassGait.step does not check its state: scipy's error")
+@pytest.mark.parametrize("x_plus", [[float("nan")] * 4, [0.1, -0.1, -0.5], "0.1"])
+def test_a_compass_gait_step_refuses_a_bad_state(bounded, x_plus):
+    from prefopt.robots import CompassGait
+
+    with bounded(), pytest.raises(PrefoptError, match="state"):
+        CompassGait().step(x_plus)
+
+
+@pytest.mark.xfail(strict=True, reason="a NaN max_time makes scipy's solve_ivp run forever")
+def test_a_compass_gait_step_refuses_a_nan_max_time(bounded):
+    from prefopt.robots import CompassGait
+
+    with bounded(2.0), pytest.raises(PrefoptError, match="max_time"):
+        CompassGait().step([-0.2475, 0.3525, 1.1394, 0.4622], max_time=float("nan"))
