@@ -48,8 +48,29 @@ class RunGenerators:
 
     @classmethod
     def from_seeds(cls, seeds: Sequence[int]) -> RunGenerators:
-        """One CPU generator per seed."""
-        return cls([torch.Generator().manual_seed(int(s)) for s in seeds])
+        """One CPU generator per seed.
+
+        Args:
+            seeds: Integer seeds in ``[0, 2^64)`` (Python or numpy ints, or an
+                integer tensor), one per run.
+
+        Raises:
+            InputDataError: On a string or another non-sequence, or a seed that
+                is not such an integer (a float, a bool, a negative or a 65-bit
+                number).
+        """
+        from prefopt.validation import check_seed
+
+        if isinstance(seeds, Tensor):
+            if seeds.is_floating_point() or seeds.is_complex() or seeds.dtype == torch.bool:
+                raise InputDataError(f"seeds must be integers, got a {seeds.dtype} tensor")
+            seeds = seeds.reshape(-1).tolist()
+        if isinstance(seeds, str | bytes) or not isinstance(seeds, Sequence):
+            raise InputDataError(
+                f"seeds must be a sequence of integer seeds, got {type(seeds).__name__} {seeds!r}"
+            )
+        checked = [check_seed(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        return cls([torch.Generator().manual_seed(s) for s in checked])
 
     def __len__(self) -> int:
         return len(self.generators)

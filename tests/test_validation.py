@@ -311,6 +311,47 @@ def test_simulated_users_and_objectives_refuse_strings_and_nan():
     assert torch.equal(compass_gait_cot(0.13), compass_gait_cot(torch.tensor(0.13, dtype=D)))
 
 
+def test_the_cot_polynomial_refuses_step_lengths_where_it_is_no_cost():
+    from prefopt.simulation.objectives import COMPASS_GAIT_STEP_RANGE, compass_gait_cot
+
+    lo, hi = COMPASS_GAIT_STEP_RANGE
+    inside = torch.linspace(lo, hi, 301, dtype=D)
+    assert bool((compass_gait_cot(inside) > 0).all())  # positive on the whole range
+    for bad in (0.4, 1e300, -0.01):  # negative beyond 0.366 m, -inf far out
+        with pytest.raises(InputDataError, match=r"step_length must be in \[0.0, 0.3\] m"):
+            compass_gait_cot([0.13, bad])
+
+
+def test_compass_gait_grids_beyond_their_caps_are_refused_at_once():
+    from prefopt.simulation.objectives import (
+        MAX_GRID_POINTS,
+        MAX_SIMULATED_POINTS,
+        compass_gait_objective,
+        simulated_compass_gait_objective,
+    )
+
+    with pytest.raises(InputDataError, match=f"at most {MAX_GRID_POINTS}"):
+        compass_gait_objective(10**9)
+    with pytest.raises(InputDataError, match=f"at most {MAX_SIMULATED_POINTS} simulated"):
+        simulated_compass_gait_objective(10**9)
+
+
+def test_run_generators_from_seeds_check_every_seed():
+    a = RunGenerators.from_seeds([3, np.int64(4), 2**64 - 1])
+    b = RunGenerators.from_seeds(torch.tensor([3, 4]))
+    assert torch.equal(a.rand(2)[:2], b.rand(2))  # the same seeds give the same draws
+    for seeds, match in [
+        ([2**64], r"seeds\[0\] must be in \[0, 2\^64\)"),
+        ([0, -1], r"seeds\[1\] must be in"),
+        ([1.5], r"seeds\[0\] must be an integer, got float"),
+        ([True], r"must be an integer"),
+        ("12", "must be a sequence of integer seeds, got str"),
+        (torch.tensor([1.0]), "must be integers, got a torch.float32 tensor"),
+    ]:
+        with pytest.raises(InputDataError, match=match):
+            RunGenerators.from_seeds(seeds)  # type: ignore[arg-type]
+
+
 def test_robots_refuse_strings_and_nan_options():
     pytest.importorskip("pinocchio")
     from prefopt.robots import ExoskeletonSpec, GaitEvaluator, build_exoskeleton

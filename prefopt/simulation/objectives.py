@@ -47,6 +47,10 @@ __all__ = [
 ]
 
 _DTYPE = torch.float64
+MAX_GRID_POINTS = 1_000_000
+"""Most points :func:`compass_gait_objective` tabulates (a billion would take 8 GB)."""
+MAX_SIMULATED_POINTS = 1_000
+"""Most points :func:`simulated_compass_gait_objective` simulates (seconds each)."""
 _NO_BATCH = torch.Size()
 
 
@@ -425,9 +429,35 @@ COMPASS_GAIT_COT_COEFFICIENTS = (
 """The compass-gait COT polynomial in step length (m), highest power first (§4)."""
 
 
+COMPASS_GAIT_STEP_RANGE = (0.0, 0.3)
+"""Step lengths (m) :func:`compass_gait_cot` takes: the quintic is a fit on
+``[0.08, 0.18]``; it stays positive up to its real root near 0.366 m and turns
+negative (and then overflows) beyond, where it is no cost of transport."""
+
+
 def compass_gait_cot(step_length: Tensor) -> Tensor:
-    """The compass-gait cost of transport (J·s/m) at step lengths (m), elementwise."""
+    """The compass-gait cost of transport (J·s/m) at step lengths (m), elementwise.
+
+    Args:
+        step_length: Step lengths in :data:`COMPASS_GAIT_STEP_RANGE` (any shape;
+            array-likes are converted).
+
+    Returns:
+        The polynomial's values, of the same shape (positive).
+
+    Raises:
+        InputDataError: On non-numbers, NaN or infinity, or step lengths outside
+            :data:`COMPASS_GAIT_STEP_RANGE`.
+    """
     x = as_finite_tensor(step_length, "step_length").to(_DTYPE)
+    lo, hi = COMPASS_GAIT_STEP_RANGE
+    outside = (x < lo) | (x > hi)
+    if bool(outside.any()):
+        raise InputDataError(
+            f"step_length must be in [{lo}, {hi}] m (the COT polynomial is fitted on "
+            f"[0.08, 0.18] and is not a cost beyond), got {int(outside.sum())} of {x.numel()} "
+            f"values outside, e.g. {float(x[outside].reshape(-1)[0])}"
+        )
     out = torch.zeros_like(x)
     for c in COMPASS_GAIT_COT_COEFFICIENTS:
         out = out * x + c
@@ -438,8 +468,19 @@ def compass_gait_objective(num_points: int = 24) -> GridObjective:
     """The compass-gait benchmark: utility ``-COT`` on ``linspace(0.08, 0.18, 24)``.
 
     The grid optimum is index 12 (0.1322 m, COT 0.01953).
+
+    Args:
+        num_points: Grid points, an int in ``[2, MAX_GRID_POINTS]``.
+
+    Raises:
+        InputDataError: On another type or a count outside that range.
     """
     num_points = check_count(num_points, "num_points", 2)
+    if num_points > MAX_GRID_POINTS:
+        raise InputDataError(
+            f"num_points must be at most {MAX_GRID_POINTS} (a 1-D grid of step lengths), "
+            f"got {num_points}"
+        )
     x = torch.linspace(0.08, 0.18, num_points, dtype=_DTYPE).unsqueeze(-1)  # N x 1
     return GridObjective(
         x, -compass_gait_cot(x[:, 0]), grid_shape=(num_points,), name="compass_gait"
@@ -460,11 +501,17 @@ def simulated_compass_gait_objective(
     ``prefopt[robots]``; each point simulates a few steps (seconds).
 
     Raises:
-        InputDataError: On fewer than 2 points or an empty ``alpha_range``.
+        InputDataError: On fewer than 2 or more than ``MAX_SIMULATED_POINTS``
+            points or an empty ``alpha_range``.
         ModelFittingError: If a point has no periodic gait.
     """
     if isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 2:
         raise InputDataError(f"Expected an int num_points >= 2, got {num_points!r}.")
+    if num_points > MAX_SIMULATED_POINTS:
+        raise InputDataError(
+            f"Expected at most {MAX_SIMULATED_POINTS} simulated points (each simulates "
+            f"the walker), got {num_points}."
+        )
     lo, hi = (float(a) for a in alpha_range)
     if not lo < hi:
         raise InputDataError(f"Expected alpha_range (lo, hi) with lo < hi, got {alpha_range}.")

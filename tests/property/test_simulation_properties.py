@@ -79,10 +79,18 @@ def test_invalid_options_raise_a_prefopt_error_with_a_message(bounded, bad):
 
 
 @given(st.floats(0.0, 1.0, allow_subnormal=False) | st.lists(st.floats(-5.0, 5.0), max_size=6))
-def test_compass_gait_cot_is_finite_for_finite_step_lengths(bounded, x):
-    with bounded():
-        out = compass_gait_cot(x)
-    assert torch.isfinite(out).all()
+def test_compass_gait_cot_is_positive_in_its_range_or_refused(bounded, x):
+    from prefopt.simulation.objectives import COMPASS_GAIT_STEP_RANGE
+
+    lo, hi = COMPASS_GAIT_STEP_RANGE
+    inside = bool(((torch.as_tensor(x, dtype=D) >= lo) & (torch.as_tensor(x, dtype=D) <= hi)).all())
+    try:
+        with bounded():
+            out = compass_gait_cot(x)
+    except PrefoptError as err:
+        assert not inside and "step_length must be in" in str(err)
+        return
+    assert inside and torch.isfinite(out).all() and bool((out > 0).all())
 
 
 @given(
