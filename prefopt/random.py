@@ -51,8 +51,8 @@ class RunGenerators:
         """One CPU generator per seed.
 
         Args:
-            seeds: Integer seeds in ``[0, 2^64)`` (Python or numpy ints, or an
-                integer tensor), one per run.
+            seeds: Integer seeds in ``[0, 2^64)`` (Python or numpy ints, a numpy
+                array or an integer tensor), one per run.
 
         Raises:
             InputDataError: On a string or another non-sequence, or a seed that
@@ -65,6 +65,8 @@ class RunGenerators:
             if seeds.is_floating_point() or seeds.is_complex() or seeds.dtype == torch.bool:
                 raise InputDataError(f"seeds must be integers, got a {seeds.dtype} tensor")
             seeds = seeds.reshape(-1).tolist()
+        elif type(seeds).__module__ == "numpy" and hasattr(seeds, "tolist"):  # an array
+            seeds = seeds.tolist() if getattr(seeds, "ndim", 0) else [seeds.tolist()]
         if isinstance(seeds, str | bytes) or not isinstance(seeds, Sequence):
             raise InputDataError(
                 f"seeds must be a sequence of integer seeds, got {type(seeds).__name__} {seeds!r}"

@@ -337,9 +337,10 @@ def test_compass_gait_grids_beyond_their_caps_are_refused_at_once():
 
 
 def test_run_generators_from_seeds_check_every_seed():
-    a = RunGenerators.from_seeds([3, np.int64(4), 2**64 - 1])
-    b = RunGenerators.from_seeds(torch.tensor([3, 4]))
-    assert torch.equal(a.rand(2)[:2], b.rand(2))  # the same seeds give the same draws
+    a = RunGenerators.from_seeds([3, np.int64(4), 2**64 - 1]).rand(2)[:2]
+    b = RunGenerators.from_seeds(torch.tensor([3, 4])).rand(2)
+    c = RunGenerators.from_seeds(np.array([3, 4])).rand(2)
+    assert torch.equal(a, b) and torch.equal(b, c)  # the same seeds give the same draws
     for seeds, match in [
         ([2**64], r"seeds\[0\] must be in \[0, 2\^64\)"),
         ([0, -1], r"seeds\[1\] must be in"),
@@ -347,6 +348,7 @@ def test_run_generators_from_seeds_check_every_seed():
         ([True], r"must be an integer"),
         ("12", "must be a sequence of integer seeds, got str"),
         (torch.tensor([1.0]), "must be integers, got a torch.float32 tensor"),
+        (np.array([0.5]), r"seeds\[0\] must be an integer, got float"),
     ]:
         with pytest.raises(InputDataError, match=match):
             RunGenerators.from_seeds(seeds)  # type: ignore[arg-type]
