@@ -59,8 +59,10 @@ def test_a_batched_model_equals_its_members_one_by_one(bounded, data):
     Xt = X[..., :4, :]
     with bounded(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
+        # (batched data is never consolidated: the members merge only exact duplicates,
+        # so that both paths solve the same problem)
         batched = PreferenceGP(X, C).posterior(Xt)
-        loop = [PreferenceGP(X[b], C[b]).posterior(Xt[b]) for b in range(3)]
+        loop = [PreferenceGP(X[b], C[b], consolidate_atol=0.0).posterior(Xt[b]) for b in range(3)]
     for b, post in enumerate(loop):
         assert torch.allclose(batched.mean[b], post.mean, rtol=1e-6, atol=1e-8)
         assert torch.allclose(batched.variance[b], post.variance, rtol=1e-6, atol=1e-8)

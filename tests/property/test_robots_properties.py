@@ -89,6 +89,7 @@ def test_a_compass_gait_step_refuses_a_bad_state(bounded, x_plus):
         CompassGait().step(x_plus)
 
 
+@pytest.mark.timeout(60)  # (a second guard beside the time limit)
 @pytest.mark.xfail(strict=True, reason="a NaN max_time makes scipy's solve_ivp run forever")
 def test_a_compass_gait_step_refuses_a_nan_max_time(bounded):
     from prefopt.robots import CompassGait

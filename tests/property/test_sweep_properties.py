@@ -82,8 +82,9 @@ def test_a_spec_that_is_not_a_table_is_refused():
         parse_spec([1])  # type: ignore[arg-type]
 
 
-@pytest.mark.xfail(strict=True, reason="a billion chunk tasks are built one by one (a hang)")
-def test_a_spec_of_a_billion_chunks_is_refused_at_once(bounded):
+@pytest.mark.xfail(strict=True, reason="a spec of a billion chunk tasks is accepted (a hang later)")
+def test_a_spec_of_a_billion_chunks_is_refused_at_once():
+    # (only the parse: building the tasks of such a spec runs for minutes)
     raw = {"study": "linecospar-hartmann", "runs": 10**9, "runs_per_task": 1, "grid": {"seed": [0]}}
-    with bounded(1.0), pytest.raises(PrefoptError, match="runs"):
-        parse_spec(raw).tasks()
+    with pytest.raises(PrefoptError, match="runs"):
+        parse_spec(raw)
