@@ -273,7 +273,7 @@ def _study(
 
 @app.command()
 def sweep(
-    spec: Path = typer.Argument(..., help="SPEC.toml: a study and a \\[grid] table of its options."),
+    spec: Path = typer.Argument(..., help="SPEC.toml: a study and its \\[grid] of options."),
     out: Path = typer.Option(..., help="Output folder (results.parquet/, summary.txt, plots/)."),
     workers: int = typer.Option(None, help="Local worker processes (default: all cores)."),
     scheduler: str = typer.Option(None, help="Address of a running Dask scheduler."),
