@@ -218,9 +218,12 @@ def check_number(
         value = value.item()
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
         raise InputDataError(f"{name} must be a real number, got {_describe(value)}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond float64's range
+        v = math.inf if value > 0 else -math.inf  # type: ignore[operator]
     if not math.isfinite(v):
-        raise InputDataError(f"{name} must be finite, got {v}")
+        raise InputDataError(f"{name} must be finite, got {_describe(value)[:60]}")
     if low is not None and (v < low or (v == low and not low_inclusive)):
         raise InputDataError(f"{name} must be {'>=' if low_inclusive else '>'} {low}, got {v}")
     if high is not None and (v > high or (v == high and not high_inclusive)):
@@ -228,10 +231,11 @@ def check_number(
     return v
 
 
-def check_count(value: object, name: str, low: int = 1) -> int:
-    """Validate an integer count ``>= low`` (not a bool, not a float); returns it as an int.
+def check_count(value: object, name: str, low: int = 1, high: int | None = None) -> int:
+    """Validate an integer count in ``[low, high]`` (not a bool, not a float); returns it.
 
-    Python and numpy integers are accepted.
+    Python and numpy integers are accepted; ``high = None`` leaves it unbounded
+    (a caller that allocates per unit should bound it, or estimate the memory).
 
     Raises:
         InputDataError: Otherwise.
@@ -239,7 +243,9 @@ def check_count(value: object, name: str, low: int = 1) -> int:
     if isinstance(value, np.integer):
         value = int(value)
     if not isinstance(value, int) or isinstance(value, bool) or value < low:
-        raise InputDataError(f"{name} must be an int >= {low}, got {_describe(value)}")
+        raise InputDataError(f"{name} must be an int >= {low}, got {_describe(value)[:80]}")
+    if high is not None and value > high:
+        raise InputDataError(f"{name} must be an int <= {high}, got {_describe(value)[:80]}")
     return value
 
 

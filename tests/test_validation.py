@@ -110,6 +110,15 @@ def test_check_number_accepts_numpy_scalars_and_one_element_tensors():
         check_real(a=1.0, b="3")
 
 
+def test_integers_beyond_float_range_are_refused_not_overflowed():
+    for value in (10**400, -(10**400)):
+        with pytest.raises(InputDataError, match="value must be finite, got int"):
+            check_number(value, "value")
+    assert check_count(10, "runs", high=10) == 10
+    with pytest.raises(InputDataError, match="runs must be an int <= 10, got int 1000"):
+        check_count(10**400, "runs", high=10)
+
+
 def test_counts_are_ints_not_floats_or_bools():
     assert check_count(np.int64(3), "runs") == 3
     for bad in (1.5, True, "3", 0):
