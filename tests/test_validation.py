@@ -22,6 +22,7 @@ from prefopt.validation import (
     check_number,
     check_numbers,
     check_real,
+    check_sample_memory,
     check_seed,
     validate_points,
 )
@@ -109,6 +110,15 @@ def test_check_number_accepts_numpy_scalars_and_one_element_tensors():
         check_real(a=1.0, b="3")
 
 
+def test_integers_beyond_float_range_are_refused_not_overflowed():
+    for value in (10**400, -(10**400)):
+        with pytest.raises(InputDataError, match="value must be finite, got int"):
+            check_number(value, "value")
+    assert check_count(10, "runs", high=10) == 10
+    with pytest.raises(InputDataError, match="runs must be an int <= 10, got int 1000"):
+        check_count(10**400, "runs", high=10)
+
+
 def test_counts_are_ints_not_floats_or_bools():
     assert check_count(np.int64(3), "runs") == 3
     for bad in (1.5, True, "3", 0):
@@ -176,6 +186,26 @@ def test_a_batch_beyond_the_memory_is_refused_before_allocating():
     check_batch_memory(2, 1000, "study")
     with pytest.raises(InputDataError, match=r"need about .* GiB.*use at most \d+ runs"):
         check_batch_memory(10**9, 10**9, "study 'x'")
+
+
+def test_samples_beyond_the_memory_are_refused_before_allocating(monkeypatch):
+    import prefopt.validation as validation
+
+    monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 50)
+    check_sample_memory(50, 1000)  # exactly fits
+    with pytest.raises(InputDataError, match=r"51 joint samples of 1000 .*at most 50 samples"):
+        check_sample_memory(51, 1000)
+
+
+def test_cospar_with_1e11_samples_is_refused_before_drawing():
+    from prefopt.acquisition import CoSpar
+    from prefopt.models import PreferenceGP
+
+    X, C = _data()
+    cands = torch.rand(5, 2, dtype=D, generator=torch.Generator().manual_seed(1))
+    strategy = CoSpar(PreferenceGP(X, C), num_samples=10**11, buffer_size=1)
+    with pytest.raises(InputDataError, match=r"100000000000 joint samples of 5 values need about"):
+        strategy(cands, generator=0)
 
 
 # --------------------------------------------------------- regression cases
@@ -288,6 +318,49 @@ def test_simulated_users_and_objectives_refuse_strings_and_nan():
     with pytest.raises(InputDataError, match="step_length must be finite"):
         compass_gait_cot(torch.tensor([float("inf")]))
     assert torch.equal(compass_gait_cot(0.13), compass_gait_cot(torch.tensor(0.13, dtype=D)))
+
+
+def test_the_cot_polynomial_refuses_step_lengths_where_it_is_no_cost():
+    from prefopt.simulation.objectives import COMPASS_GAIT_STEP_RANGE, compass_gait_cot
+
+    lo, hi = COMPASS_GAIT_STEP_RANGE
+    inside = torch.linspace(lo, hi, 301, dtype=D)
+    assert bool((compass_gait_cot(inside) > 0).all())  # positive on the whole range
+    for bad in (0.4, 1e300, -0.01):  # negative beyond 0.366 m, -inf far out
+        with pytest.raises(InputDataError, match=r"step_length must be in \[0.0, 0.3\] m"):
+            compass_gait_cot([0.13, bad])
+
+
+def test_compass_gait_grids_beyond_their_caps_are_refused_at_once():
+    from prefopt.simulation.objectives import (
+        MAX_GRID_POINTS,
+        MAX_SIMULATED_POINTS,
+        compass_gait_objective,
+        simulated_compass_gait_objective,
+    )
+
+    with pytest.raises(InputDataError, match=f"at most {MAX_GRID_POINTS}"):
+        compass_gait_objective(10**9)
+    with pytest.raises(InputDataError, match=f"at most {MAX_SIMULATED_POINTS} simulated"):
+        simulated_compass_gait_objective(10**9)
+
+
+def test_run_generators_from_seeds_check_every_seed():
+    a = RunGenerators.from_seeds([3, np.int64(4), 2**64 - 1]).rand(2)[:2]
+    b = RunGenerators.from_seeds(torch.tensor([3, 4])).rand(2)
+    c = RunGenerators.from_seeds(np.array([3, 4])).rand(2)
+    assert torch.equal(a, b) and torch.equal(b, c)  # the same seeds give the same draws
+    for seeds, match in [
+        ([2**64], r"seeds\[0\] must be in \[0, 2\^64\)"),
+        ([0, -1], r"seeds\[1\] must be in"),
+        ([1.5], r"seeds\[0\] must be an integer, got float"),
+        ([True], r"must be an integer"),
+        ("12", "must be a sequence of integer seeds, got str"),
+        (torch.tensor([1.0]), "must be integers, got a torch.float32 tensor"),
+        (np.array([0.5]), r"seeds\[0\] must be an integer, got float"),
+    ]:
+        with pytest.raises(InputDataError, match=match):
+            RunGenerators.from_seeds(seeds)  # type: ignore[arg-type]
 
 
 def test_robots_refuse_strings_and_nan_options():
