@@ -42,6 +42,7 @@ import pandas as pd
 from prefopt.exceptions import InputDataError
 from prefopt.experiments.sweep_spec import ChunkTask, SweepSpec
 from prefopt.experiments.sweep_tasks import CONFIG_PREFIX, run_chunk
+from prefopt.validation import check_count
 
 __all__ = [
     "CONFIG_PREFIX",
@@ -169,14 +170,14 @@ def run_sweep(
         plots are written too.
 
     Raises:
-        InputDataError: On ``workers < 1`` or ``retries < 0``.
+        InputDataError: On ``workers`` not an integer in ``[1, 4096]`` or ``retries < 0``.
     """
     from distributed import as_completed
 
     if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
         raise InputDataError(f"retries must be an integer >= 0, got {retries!r}")
-    if workers is not None and workers < 1:
-        raise InputDataError(f"workers must be >= 1, got {workers}")
+    if workers is not None:
+        check_count(workers, "workers", 1, high=4096)
     start = time.perf_counter()
     out = Path(out)
     (out / RESULTS).mkdir(parents=True, exist_ok=True)

@@ -36,6 +36,7 @@ from prefopt.exceptions import InputDataError, PrefoptError
 from prefopt.experiments.studies import COSPAR_VARIANTS, STUDIES
 from prefopt.rl.study import METHODS as RL_METHODS
 from prefopt.rl.study import STUDIES as RL_STUDY_NAMES
+from prefopt.validation import check_count, check_seed
 
 __all__ = [
     "ChunkTask",
@@ -61,6 +62,10 @@ _DOMAINS = {
 _UNCHUNKABLE_STRATEGIES = {"box": ("qeubo",)}
 _SPEC_KEYS = ("study", "runs", "runs_per_task", "grid")
 _FORMAT = 1  # bumped if the meaning of a task changes, so old outputs are not reused
+MAX_COUNT = 10**6
+"""Largest count option (``runs``, ``trials``, ``iterations``, ``redraws``) a spec takes."""
+MAX_TASKS = 100_000
+"""Largest number of chunk tasks (configurations times chunks per configuration)."""
 
 
 def is_preference_study(study: str) -> bool:
@@ -101,11 +106,17 @@ def _default_runs(study: str) -> int:
 def _positive_int(key: str, value: object) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise InputDataError(f"{key} must be an integer >= 1, got {value!r}")
+    check_count(value, key, 1, high=MAX_COUNT)
 
 
 def _nonnegative_int(key: str, value: object) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise InputDataError(f"{key} must be an integer >= 0, got {value!r}")
+    check_count(value, key, 0, high=MAX_COUNT)
+
+
+def _seed(key: str, value: object) -> None:
+    check_seed(value, key)
 
 
 def _boolean(key: str, value: object) -> None:
@@ -180,7 +191,7 @@ def _preference_taking(keyword: str) -> Callable[[str], bool]:
 # value given the study)
 _Applies = tuple[str, ...] | Callable[[str], bool]
 _OPTIONS: dict[str, tuple[_Applies, Callable[[str], Callable[[str, object], None]]]] = {
-    "seed": (lambda s: True, lambda s: _nonnegative_int),
+    "seed": (lambda s: True, lambda s: _seed),
     "trials": (_preference_taking("trials"), lambda s: _positive_int),
     "iterations": ((*RL_STUDIES, BANDIT_STUDY), lambda s: _positive_int),
     "variant": (("cospar-2d", "linecospar-hartmann"), _variant),
@@ -296,11 +307,19 @@ def parse_spec(raw: dict[str, object]) -> SweepSpec:
         InputDataError: On an unknown study, an unknown key or one that does not
             apply to the study, a bad value (in the grid too), an empty grid or
             an empty value list, a key both fixed and swept, a repeated grid
-            value, ``runs`` or ``runs_per_task`` below 1, or chunks that the
+            value, a spec that is not a table, a seed outside ``[0, 2^64)``, a
+            count option (``runs``, ``trials``, ...) outside ``[1, MAX_COUNT]``,
+            more than :data:`MAX_TASKS` chunk tasks in all, ``runs`` or
+            ``runs_per_task`` below 1, or chunks that the
             study cannot run (a study that is not :func:`chunkable`, such as
             ``dps-bandit``, or strategy ``qeubo`` in a box study, runs each
             configuration whole, in one task).
     """
+    if not isinstance(raw, dict):
+        raise InputDataError(
+            f"the sweep spec must be a table of keys (study, runs, [grid], ...), got "
+            f"{type(raw).__name__} {raw!r}"[:200]
+        )
     study = raw.get("study")
     if study not in sweep_studies():
         raise InputDataError(
@@ -342,6 +361,16 @@ def parse_spec(raw: dict[str, object]) -> SweepSpec:
         if len({json.dumps(v) for v in values}) != len(values):
             raise InputDataError(f"[grid] {key} repeats a value: {values!r}")
         swept[key] = list(values)
+    configurations = 1
+    for values in swept.values():
+        configurations *= len(values)
+    chunks = -(-runs // per_task)
+    if configurations * chunks > MAX_TASKS:
+        raise InputDataError(
+            f"the sweep spec gives {configurations} configurations x {chunks} chunks "
+            f"(runs={runs} / runs_per_task={per_task}) = {configurations * chunks} tasks; "
+            f"at most {MAX_TASKS} are run: use fewer grid values or more runs_per_task"
+        )
     strategies = [fixed["strategy"]] if "strategy" in fixed else swept.get("strategy", [])
     whole = set(strategies) & set(_UNCHUNKABLE_STRATEGIES.get(_DOMAINS.get(study, ""), ()))
     if whole and per_task < runs:

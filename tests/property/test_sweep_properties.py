@@ -11,7 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from prefopt.exceptions import PrefoptError
-from prefopt.experiments.sweep_spec import ALL_STUDIES, parse_spec
+from prefopt.experiments.sweep_spec import parse_spec, sweep_studies
+
+ALL_STUDIES = sweep_studies()
 
 ANY_VALUE = (
     st.none()
@@ -70,19 +72,16 @@ def test_a_spec_gives_consistent_tasks_or_is_refused(bounded, raw):
         assert all(a[1] == b[0] for a, b in itertools.pairwise(covered))
 
 
-@pytest.mark.xfail(strict=True, reason="a seed beyond 64 bits is accepted and fails in every task")
 def test_a_seed_beyond_64_bits_is_refused_by_the_spec():
     with pytest.raises(PrefoptError, match="seed"):
         parse_spec({"study": "cospar-2d", "runs": 2, "grid": {"seed": [2**64]}})
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError, reason="a spec that is not a table")
 def test_a_spec_that_is_not_a_table_is_refused():
     with pytest.raises(PrefoptError, match="spec"):
         parse_spec([1])  # type: ignore[arg-type]
 
 
-@pytest.mark.xfail(strict=True, reason="a spec of a billion chunk tasks is accepted (a hang later)")
 def test_a_spec_of_a_billion_chunks_is_refused_at_once():
     # (only the parse: building the tasks of such a spec runs for minutes)
     raw = {"study": "linecospar-hartmann", "runs": 10**9, "runs_per_task": 1, "grid": {"seed": [0]}}
