@@ -9,13 +9,13 @@ store's transaction. :func:`describe` words a response for history and export.
 from __future__ import annotations
 
 import json
-import math
 from typing import Any
 
 from prefopt.exceptions import InputDataError
 from prefopt.session.chain import coactive_target
 from prefopt.session.config import ANSWER_KINDS, SessionConfig
 from prefopt.session.log import Proposal
+from prefopt.validation import check_number
 
 __all__ = ["allowed_answers", "check_against_trial", "describe", "event_type", "normalize_answer"]
 
@@ -70,12 +70,10 @@ def normalize_answer(answer: object) -> dict[str, Any]:
         if isinstance(item, bool) or not isinstance(item, int) or item < 0:
             raise InputDataError(f"coactive 'item' must be an int >= 0, got {item!r}")
         value = answer.get("value")
-        if value is not None and (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-        ):
-            raise InputDataError(f"coactive 'value' must be a finite number, got {value!r}")
+        if value is not None:
+            if not isinstance(value, int | float):  # (what JSON gives)
+                raise InputDataError(f"coactive 'value' must be a finite number, got {value!r}")
+            check_number(value, "coactive 'value'")
     for key in ("reason",):
         if key in answer and (not isinstance(answer[key], str) or len(answer[key]) > 500):
             raise InputDataError(f"'{key}' must be a string of at most 500 characters")

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from prefopt.exceptions import InputDataError
+from prefopt.validation import check_count, check_number, check_seed
 
 __all__ = [
     "ANSWER_KINDS",
@@ -52,6 +53,15 @@ __all__ = [
 ANSWER_KINDS = ("preference", "tie", "coactive", "skip", "invalid", "continue")
 _STRATEGIES = ("cospar", "linecospar")
 _LINKS = ("probit", "logistic")
+_MAX_REDRAWS = 10_000
+
+
+def _table(raw: dict[str, Any], key: str, source: str) -> dict[str, Any]:
+    """``raw[key]`` (a TOML table), ``{}`` when absent."""
+    value = raw.get(key, {})
+    if not isinstance(value, dict):
+        raise InputDataError(f"{source}: [{key}] must be a table, got {value!r}"[:200])
+    return dict(value)
 
 
 @dataclass(frozen=True)
@@ -74,6 +84,15 @@ class Parameter:
                 raise InputDataError(f"parameter {self.name!r}: {key} must be a number")
             if not math.isfinite(value):
                 raise InputDataError(f"parameter {self.name!r}: {key} must be finite")
+        if not isinstance(self.unit, str):
+            raise InputDataError(
+                f"parameter {self.name!r}: unit must be a string, got {self.unit!r}"
+            )
+        if not math.isfinite(self.upper - self.lower):
+            raise InputDataError(
+                f"parameter {self.name!r}: upper - lower must be a finite float64, got "
+                f"[{self.lower}, {self.upper}]"
+            )
         if not self.lower < self.upper:
             raise InputDataError(
                 f"parameter {self.name!r}: expected lower < upper, got [{self.lower}, {self.upper}]"
@@ -82,6 +101,11 @@ class Parameter:
             raise InputDataError(
                 f"parameter {self.name!r}: expected 0 < step <= upper - lower = "
                 f"{self.upper - self.lower}, got {self.step}"
+            )
+        if not math.isfinite((self.upper - self.lower) / self.step):
+            raise InputDataError(
+                f"parameter {self.name!r}: step {self.step} is too small for the range "
+                f"[{self.lower}, {self.upper}]"
             )
 
     @property
@@ -146,6 +170,14 @@ class SessionConfig:
         """Validate the whole config (raises InputDataError naming the bad key)."""
         from prefopt.models.presets import PRESETS, GPPreset
 
+        for key in ("name", "description"):
+            if not isinstance(getattr(self, key), str):
+                raise InputDataError(f"{key} must be a string, got {getattr(self, key)!r}")
+        for key in ("snap", "coordinate_aligned"):
+            if not isinstance(getattr(self, key), bool):
+                raise InputDataError(
+                    f"strategy.{key} must be true or false, got {getattr(self, key)!r}"
+                )
         if not self.parameters:
             raise InputDataError("a config needs at least one [[parameters]] entry")
         names = [p.name for p in self.parameters]
@@ -155,12 +187,13 @@ class SessionConfig:
             raise InputDataError(
                 f"strategy.kind must be one of {_STRATEGIES}, got {self.strategy!r}"
             )
-        n, b = self.num_samples, self.buffer_size
+        n = check_count(self.num_samples, "strategy.n")
+        b = check_count(self.buffer_size, "strategy.b", low=0)
         if (n, b) not in ((1, 1), (2, 0)):
             raise InputDataError(
                 f"a trial asks one question: expected (n, b) = (1, 1) or (2, 0), got ({n}, {b})"
             )
-        preset = PRESETS.get(self.preset)
+        preset = PRESETS.get(self.preset) if isinstance(self.preset, str) else None
         if not isinstance(preset, GPPreset):
             gp = sorted(k for k, v in PRESETS.items() if isinstance(v, GPPreset))
             raise InputDataError(f"model.preset must be one of {gp}, got {self.preset!r}")
@@ -168,15 +201,17 @@ class SessionConfig:
             raise InputDataError(f"model.link must be one of {_LINKS}, got {self.link!r}")
         for key in ("outputscale", "lengthscale", "nugget"):
             value = getattr(self, key)
-            if value is not None and not (math.isfinite(value) and value >= 0):
-                raise InputDataError(f"model.{key} must be finite and >= 0, got {value!r}")
+            if value is not None:
+                check_number(value, f"model.{key}", low=0.0)
+        for key in ("noise", "coactive_steps"):
+            if not isinstance(getattr(self, key), dict):
+                raise InputDataError(f"{key} must be a table, got {getattr(self, key)!r}")
         for kind, c in self.noise.items():
             if kind not in ("preference", "coactive"):
                 raise InputDataError(
                     f"noise is given per answer kind 'preference' or 'coactive', got {kind!r}"
                 )
-            if not (isinstance(c, int | float) and math.isfinite(c) and c > 0):
-                raise InputDataError(f"noise.{kind} must be positive and finite, got {c!r}")
+            check_number(c, f"noise.{kind}", low=0.0, low_inclusive=False)
         bad = [a for a in self.answers if a not in ANSWER_KINDS]
         if bad or "preference" not in self.answers:
             raise InputDataError(
@@ -184,7 +219,8 @@ class SessionConfig:
                 f"got {list(self.answers)}"
             )
         if set(self.coactive_steps) != {"little", "lot"} or not all(
-            isinstance(v, int) and v >= 1 for v in self.coactive_steps.values()
+            isinstance(v, int) and not isinstance(v, bool) and v >= 1
+            for v in self.coactive_steps.values()
         ):
             raise InputDataError(
                 f"coactive needs integer steps little >= 1 and lot >= 1, got {self.coactive_steps}"
@@ -196,12 +232,8 @@ class SessionConfig:
                     f"a CoSpar grid of {size} points is too large (at most 20000): "
                     "use strategy.kind = 'linecospar' or larger steps"
                 )
-        if not isinstance(self.max_redraws, int) or self.max_redraws < 0:
-            raise InputDataError(
-                f"strategy.max_redraws must be an int >= 0, got {self.max_redraws!r}"
-            )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputDataError(f"seed must be an int >= 0, got {self.seed!r}")
+        check_count(self.max_redraws, "strategy.max_redraws", low=0, high=_MAX_REDRAWS)
+        check_seed(self.seed)
 
     @property
     def dim(self) -> int:
@@ -292,8 +324,8 @@ class SessionConfig:
             raise InputDataError(
                 f"{source}: unknown keys {unknown}; expected some of {sorted(known)}"
             )
-        strategy = dict(raw.get("strategy", {}))
-        model = dict(raw.get("model", {}))
+        strategy = _table(raw, "strategy", source)
+        model = _table(raw, "model", source)
         kwargs: dict[str, Any] = {
             "name": raw.get("name", Path(source).stem),
             "description": raw.get("description", ""),
@@ -305,7 +337,7 @@ class SessionConfig:
             "coordinate_aligned": strategy.pop("coordinate_aligned", False),
             "max_redraws": strategy.pop("max_redraws", 0),
             "preset": model.pop("preset", "cospar-2d"),
-            "noise": dict(raw.get("noise", {})),
+            "noise": _table(raw, "noise", source),
         }
         for key in ("outputscale", "lengthscale", "nugget", "link"):
             if key in model:
@@ -314,9 +346,12 @@ class SessionConfig:
             if rest:
                 raise InputDataError(f"{source}: unknown keys in [{section}]: {sorted(rest)}")
         if "answers" in raw:
-            kwargs["answers"] = tuple(raw["answers"].get("kinds", ()))
+            kinds = _table(raw, "answers", source).get("kinds", ())
+            if not isinstance(kinds, list | tuple):
+                raise InputDataError(f"{source}: answers.kinds must be a list, got {kinds!r}")
+            kwargs["answers"] = tuple(kinds)
         if "coactive" in raw:
-            kwargs["coactive_steps"] = dict(raw["coactive"])
+            kwargs["coactive_steps"] = _table(raw, "coactive", source)
         try:
             kwargs["parameters"] = tuple(Parameter(**p) for p in raw.get("parameters", ()))
         except TypeError as err:

@@ -205,10 +205,15 @@ class EventStore:
             ``{"id", "subject", "config" (dict), "created"}``.
 
         Raises:
-            SessionNotFoundError: If there is no such session.
+            SessionNotFoundError: If there is no such session (also for an id
+                that is not an integer or beyond 64 bits).
         """
         if isinstance(session_id, bool) or not isinstance(session_id, int):
             raise SessionNotFoundError(f"session ids are integers, got {session_id!r}")
+        if not -(2**63) <= session_id <= 2**63 - 1:  # (SQLite's integers are 64-bit)
+            raise SessionNotFoundError(
+                f"no session {session_id}: session ids are 64-bit integers (at most 2^63 - 1)"
+            )
         with self._lock:
             row = self.conn.execute(
                 "SELECT id, subject, config, created FROM sessions WHERE id = ?", (session_id,)

@@ -65,11 +65,6 @@ def test_an_answer_is_canonical_json_or_refused(bounded, answer):
         assert out["winner"] in (0, 1) and not isinstance(out["winner"], bool)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="an integer coactive value beyond float range overflows in math.isfinite",
-)
 def test_an_integer_coactive_value_beyond_float_range_is_refused():
     with pytest.raises(PrefoptError, match="value"):
         normalize_answer({"kind": "coactive", "parameter": "x1", "value": 10**400})
@@ -128,9 +123,6 @@ def test_a_config_is_consistent_or_refused(bounded, seed, strategy, nb, ls, lowe
     assert again == config  # the stored form reads back to the same config
 
 
-@pytest.mark.xfail(
-    strict=True, raises=TypeError, reason="a string hyperparameter reaches math.isfinite raw"
-)
 def test_a_string_hyperparameter_in_a_config_is_refused():
     text = TOML.format(
         seed=0, strategy="cospar", n=1, b=1, lengthscale='"0.2"', lower=0.0, upper=1.0, step=0.25
@@ -139,9 +131,6 @@ def test_a_string_hyperparameter_in_a_config_is_refused():
         SessionConfig.from_toml(text)
 
 
-@pytest.mark.xfail(
-    strict=True, raises=OverflowError, reason="upper - lower overflows in Parameter.grid_size"
-)
 def test_a_parameter_range_beyond_float_range_is_refused():
     text = TOML.format(
         seed=0,
