@@ -42,6 +42,22 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq, root
 
 from prefopt.exceptions import InputDataError, ModelFittingError
+from prefopt.validation import as_finite_tensor, check_number
+
+MAX_STEP_TIME = 100.0
+"""Longest ``max_time`` of one step (s): a step of the walker lasts about a second."""
+
+
+def _vector(value: object, name: str, size: int) -> np.ndarray:
+    """``value`` as ``size`` finite float64 numbers (a numpy array).
+
+    Raises:
+        InputDataError: On non-numbers, NaN, infinity or another shape.
+    """
+    x = as_finite_tensor(value, name).numpy()
+    if x.shape != (size,):
+        raise InputDataError(f"{name} must be {size} numbers, got shape {tuple(x.shape)}")
+    return x
 
 __all__ = [
     "CompassGait",
@@ -94,6 +110,8 @@ class CompassGait:
     kd: float = 40.0
 
     def __post_init__(self) -> None:
+        for name in ("alpha", "m_leg", "m_hip", "leg_length", "b", "gravity", "slope", "kp", "kd"):
+            check_number(getattr(self, name), name)
         if not (math.isfinite(self.alpha) and 0.02 < self.alpha < 0.8):
             raise InputDataError(
                 f"Expected alpha in (0.02, 0.8) rad, got {self.alpha}."
@@ -116,13 +134,23 @@ class CompassGait:
         return self.leg_length - self.b
 
     def mass_matrix(self, theta: np.ndarray) -> np.ndarray:
-        """``2 x 2`` mass matrix at angles ``(theta_st, theta_sw)``."""
+        """``2 x 2`` mass matrix at angles ``(theta_st, theta_sw)``.
+
+        Raises:
+            InputDataError: Unless ``theta`` is two finite numbers.
+        """
+        theta = _vector(theta, "the angles theta", 2)
         m, mh, l, a, b = self.m_leg, self.m_hip, self.leg_length, self.a, self.b
         c = -m * l * b * math.cos(theta[1] - theta[0])
         return np.array([[mh * l**2 + m * (l**2 + a**2), c], [c, m * b**2]])
 
     def bias(self, x: np.ndarray) -> np.ndarray:
-        """``2`` Coriolis and gravity terms ``h`` at state ``x``."""
+        """``2`` Coriolis and gravity terms ``h`` at state ``x``.
+
+        Raises:
+            InputDataError: Unless the state ``x`` is four finite numbers.
+        """
+        x = _vector(x, "the state x", 4)
         m, mh, l, a, b, g = (
             self.m_leg, self.m_hip, self.leg_length, self.a, self.b, self.gravity,
         )  # fmt: skip
@@ -136,7 +164,12 @@ class CompassGait:
         )
 
     def floating_mass_matrix(self, theta: np.ndarray) -> np.ndarray:
-        """``4 x 4`` mass matrix of ``(x_foot, y_foot, theta_st, theta_sw)``."""
+        """``4 x 4`` mass matrix of ``(x_foot, y_foot, theta_st, theta_sw)``.
+
+        Raises:
+            InputDataError: Unless ``theta`` is two finite numbers.
+        """
+        theta = _vector(theta, "the angles theta", 2)
         l, a, b = self.leg_length, self.a, self.b
         s1, c1, s2, c2 = (math.sin(theta[0]), math.cos(theta[0]),
                           math.sin(theta[1]), math.cos(theta[1]))  # fmt: skip
@@ -148,7 +181,12 @@ class CompassGait:
         return sum(mass * J.T @ J for mass, J in bodies)  # type: ignore[return-value]
 
     def swing_foot_jacobian(self, theta: np.ndarray) -> np.ndarray:
-        """``2 x 4`` Jacobian of the swing foot's ``(x, y)`` in floating coordinates."""
+        """``2 x 4`` Jacobian of the swing foot's ``(x, y)`` in floating coordinates.
+
+        Raises:
+            InputDataError: Unless ``theta`` is two finite numbers.
+        """
+        theta = _vector(theta, "the angles theta", 2)
         l = self.leg_length
         return np.array(
             [
@@ -167,7 +205,11 @@ class CompassGait:
         Returns:
             ``4`` post-impact floating velocity ``(dx_foot, dy_foot, dtheta_st,
             dtheta_sw)``: :math:`v^+ = v^- - M_f^{-1}J^\top(JM_f^{-1}J^\top)^{-1}Jv^-`.
+
+        Raises:
+            InputDataError: Unless the state ``x_minus`` is four finite numbers.
         """
+        x_minus = _vector(x_minus, "the state x_minus", 4)
         th = x_minus[:2]
         Mf = self.floating_mass_matrix(th)
         J = self.swing_foot_jacobian(th)
@@ -275,8 +317,14 @@ class CompassGait:
             The :class:`CompassGaitStep`.
 
         Raises:
+            InputDataError: Unless the state ``x_plus`` is four finite numbers and
+                ``max_time`` a finite number in ``(0, MAX_STEP_TIME]``.
             ModelFittingError: If the walker falls or stalls before heel strike.
         """
+        x0 = _vector(x_plus, "the state x_plus", 4)
+        max_time = check_number(
+            max_time, "max_time", low=0.0, low_inclusive=False, high=MAX_STEP_TIME
+        )
         g0 = self.slope
 
         def crossed(_t: float, z: np.ndarray) -> float:  # legs pass each other
@@ -291,7 +339,7 @@ class CompassGait:
         for ev in (crossed, strike, fall):
             ev.terminal = True  # type: ignore[attr-defined]
         crossed.direction, strike.direction = 1.0, 1.0  # type: ignore[attr-defined]
-        z0 = np.concatenate([np.asarray(x_plus, dtype=np.float64), [0.0]])
+        z0 = np.concatenate([x0, [0.0]])
         t0 = 0.0
         for event in (crossed, strike):
             sol = solve_ivp(
@@ -327,8 +375,14 @@ class CompassGait:
             ``4`` post-impact state ``x*`` with ``step(x*).x_next == x*``.
 
         Raises:
+            InputDataError: Unless ``omega_bounds`` are two finite numbers, low < high.
             ModelFittingError: If no periodic gait is found.
         """
+        low, high = _vector(omega_bounds, "omega_bounds", 2)
+        if not low < high:
+            raise InputDataError(
+                f"omega_bounds must be (low, high) with low < high, got {(low, high)}"
+            )
 
         def reduced_map(omega: float) -> float:
             try:
@@ -336,7 +390,7 @@ class CompassGait:
             except ModelFittingError:
                 return -omega
 
-        grid = np.linspace(*omega_bounds, 9)
+        grid = np.linspace(low, high, 9)
         values = [reduced_map(w) for w in grid]
         bracket = [i for i in range(grid.size - 1) if values[i] > 0 > values[i + 1]]
         if not bracket:
@@ -370,8 +424,12 @@ class CompassGait:
 
         Returns:
             ``{"step_length", "speed", "duration", "cot"}``.
+
+        Raises:
+            InputDataError: Unless ``x_star`` is four finite numbers (or None).
+            ModelFittingError: If no periodic gait is found or the step falls.
         """
-        x_star = self.fixed_point() if x_star is None else x_star
+        x_star = self.fixed_point() if x_star is None else _vector(x_star, "the state x_star", 4)
         res = self.step(x_star)
         total = (2 * self.m_leg + self.m_hip) * self.gravity
         return {

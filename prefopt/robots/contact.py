@@ -28,9 +28,11 @@ permits.
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.optimize import nnls
 
 from prefopt.exceptions import InputDataError
+from prefopt.validation import as_tensor, check_number
 
 __all__ = ["friction_pyramid", "split_contact_wrench"]
 
@@ -47,7 +49,12 @@ def friction_pyramid(length: float, width: float, friction: float) -> np.ndarray
 
     Returns:
         ``G`` with columns ``[f; p x f]`` for each corner ``p`` and edge ``f``.
+
+    Raises:
+        InputDataError: Unless all three are positive finite real numbers.
     """
+    for name, value in (("foot length", length), ("foot width", width), ("friction", friction)):
+        check_number(value, name)
     if not all(np.isfinite(v) and v > 0 for v in (length, width, friction)):
         raise InputDataError(
             f"Expected positive foot length, width and friction, got {length}, "
@@ -91,8 +98,9 @@ def split_contact_wrench(
     Raises:
         InputDataError: On wrong shapes or non-finite input.
     """
-    tau_base = np.asarray(tau_base, dtype=np.float64)
-    J = np.asarray(jacobians, dtype=np.float64)
+    tau_base = as_tensor(tau_base, "tau_base").to(torch.float64).numpy()
+    J = as_tensor(jacobians, "jacobians").to(torch.float64).numpy()
+    pyramid = as_tensor(pyramid, "pyramid").to(torch.float64).numpy()
     if (
         tau_base.ndim != 2
         or tau_base.shape[1] != 6
@@ -107,7 +115,11 @@ def split_contact_wrench(
             f"pyramid, got {tau_base.shape}, {J.shape} and {pyramid.shape}."
         )
     n, c = J.shape[:2]
-    shares = np.ones((n, c)) if shares is None else np.asarray(shares, dtype=np.float64)
+    shares = (
+        np.ones((n, c))
+        if shares is None
+        else as_tensor(shares, "shares").to(torch.float64).numpy()
+    )
     if shares.shape != (n, c) or not (np.isfinite(shares).all() and (shares > 0).all()):
         raise InputDataError(
             f"Expected positive finite shares of shape {(n, c)}, got {shares.shape}."

@@ -80,7 +80,6 @@ def test_a_compass_gait_step_is_finite_and_physical_or_a_fall(bounded, offset, s
     assert abs(step.x_minus[0] + step.x_minus[1] - 2 * walker.slope) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="CompassGait.step does not check its state: scipy's error")
 @pytest.mark.parametrize("x_plus", [[float("nan")] * 4, [0.1, -0.1, -0.5], "0.1"])
 def test_a_compass_gait_step_refuses_a_bad_state(bounded, x_plus):
     from prefopt.robots import CompassGait
@@ -90,7 +89,6 @@ def test_a_compass_gait_step_refuses_a_bad_state(bounded, x_plus):
 
 
 @pytest.mark.timeout(60)  # (a second guard beside the time limit)
-@pytest.mark.xfail(strict=True, reason="a NaN max_time makes scipy's solve_ivp run forever")
 def test_a_compass_gait_step_refuses_a_nan_max_time(bounded):
     from prefopt.robots import CompassGait
 
