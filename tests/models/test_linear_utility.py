@@ -289,3 +289,18 @@ def test_posterior_refuses_nan_and_unbatched_points(cls):
         m.posterior(torch.full((2, 3), float("nan"), dtype=D))
     with pytest.raises(InputDataError, match="n x d"):
         m.posterior(torch.rand(3, dtype=D))
+
+
+def test_posterior_variance_at_a_zero_feature_row_is_zero_without_a_warning():
+    import warnings
+
+    X, C = _data()[:2]
+    model = BayesianLinearRegressionUtility(X, C)
+    Xt = torch.cat([torch.zeros(1, X.shape[-1], dtype=D), X[:2]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # (GPyTorch's "negative variance" warning)
+        var = model.posterior(Xt).variance.squeeze(-1)
+    root = model.weight_scale_tril
+    expected = ((Xt @ root) ** 2).sum(-1)  # the diagonal of Phi L L^T Phi^T
+    assert var[0] == 0.0
+    torch.testing.assert_close(var, expected)

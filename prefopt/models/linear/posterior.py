@@ -32,6 +32,7 @@ import warnings
 from dataclasses import dataclass
 
 import torch
+from gpytorch.distributions import MultivariateNormal
 from torch import Tensor
 
 from prefopt.data import NUM_KINDS
@@ -53,6 +54,7 @@ from prefopt.validation import (
 
 __all__ = [
     "LinearPosterior",
+    "RootMultivariateNormal",
     "bayesian_linear_regression",
     "bayesian_logistic_regression",
     "gp_regression_credit",
@@ -117,6 +119,24 @@ class LinearPosterior:
         """
         mean = (X @ self.mean.unsqueeze(-1)).squeeze(-1)
         return mean, X @ self.scale_tril
+
+
+class RootMultivariateNormal(MultivariateNormal):
+    r"""A ``MultivariateNormal`` whose covariance is ``root @ root^T`` (a linear utility's).
+
+    Its variance, a sum of squares, is never negative, but it is exactly 0 where
+    the feature row is 0 (or tiny there): GPyTorch's ``variance`` would then warn of
+    "negative variance ... rounding" and raise it to ``min_variance``. Here the
+    variance is the diagonal clamped at 0 (only rounding can take it below), with
+    no warning, so a zero variance stays 0.
+    """
+
+    @property
+    def variance(self) -> Tensor:
+        """`batch_shape x q` variances, clamped at 0."""
+        diag = self.lazy_covariance_matrix.diagonal(dim1=-1, dim2=-2)
+        diag = diag.view(diag.shape[:-1] + self._event_shape)
+        return diag.expand(self._batch_shape + self._event_shape).clamp_min(0.0)
 
 
 # --------------------------------------------------------------------------- checks

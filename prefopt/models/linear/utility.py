@@ -35,7 +35,6 @@ import torch
 from botorch.models.deterministic import GenericDeterministicModel
 from botorch.models.model import FantasizeMixin, Model
 from botorch.posteriors.gpytorch import GPyTorchPosterior
-from gpytorch.distributions import MultivariateNormal
 from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
@@ -50,6 +49,7 @@ from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
 from prefopt.models.linear.posterior import (
     LinearPosterior,
+    RootMultivariateNormal,
     bayesian_linear_regression,
     bayesian_logistic_regression,
     gp_regression_credit,
@@ -218,7 +218,7 @@ class BayesianLinearUtility(Model, FantasizeMixin):
         mean = (Phi @ self.weight_mean.unsqueeze(-1)).squeeze(-1)  # batch x q
         root = Phi @ self.weight_scale_tril  # batch x q x p
         mean = mean.expand(root.shape[:-1])
-        post = GPyTorchPosterior(MultivariateNormal(mean, RootLinearOperator(root)))
+        post = GPyTorchPosterior(RootMultivariateNormal(mean, RootLinearOperator(root)))
         return post if posterior_transform is None else posterior_transform(post)
 
     def sample_utility(self, generator: torch.Generator | None = None) -> GenericDeterministicModel:
