@@ -269,6 +269,29 @@ def test_bad_specs_raise_a_prefopt_error(spec, match):
     assert isinstance(info.value, PrefoptError)
 
 
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ({**SPEC, "trials": 10**12}, "trials must be an int <= 1000000"),
+        ({**SPEC, "grid": {"seed": [2**64]}}, "seed must be in"),
+        (
+            {"study": "linecospar-hartmann", "runs": 1000, "runs_per_task": 1,
+             "grid": {"seed": list(range(101))}},
+            "101000 tasks",
+        ),
+    ],
+)  # fmt: skip
+def test_oversized_specs_are_refused(spec, match):
+    with pytest.raises(InputDataError, match=match):
+        parse_spec(spec)
+
+
+@pytest.mark.parametrize("workers", ["2", 1.5, 0, True])
+def test_ill_typed_workers_are_refused(tmp_path, workers):
+    with pytest.raises(InputDataError, match="workers must be an int"):
+        run_sweep(parse_spec(SPEC), tmp_path, workers=workers, progress=False)
+
+
 def test_cli_refuses_a_bad_spec_before_starting_anything(tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text('study = "cospar-2d"\nruns_per_task = 0\n[grid]\nseed = [0]\n')

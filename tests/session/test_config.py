@@ -66,3 +66,34 @@ def test_bad_toml_raises_input_data_error(text: str, match: str):
 def test_unknown_config_name_lists_the_shipped_ones():
     with pytest.raises(InputDataError, match="exo-gait"):
         load_config("no-such-config")
+
+
+_PARAM = '[[parameters]]\nname = "a"\nlower = 0.0\nupper = 1.0\nstep = 0.25\n'
+
+
+@pytest.mark.parametrize(
+    "head, match",
+    [
+        ("strategy = 3\n", r"\[strategy\] must be a table"),
+        ("coactive = 3\n", r"\[coactive\] must be a table"),
+        ("name = 5\n", "name must be a string"),
+        ("description = 5\n", "description must be a string"),
+        ('[strategy]\nsnap = "no"\n', "strategy.snap must be true or false"),
+        ("[strategy]\nn = 1.0\n", "strategy.n must be an int"),
+        ("[strategy]\nmax_redraws = 9223372036854775807\n", "strategy.max_redraws"),
+        ('[model]\noutputscale = "big"\n', "model.outputscale must be a real number"),
+        ("[model]\nlengthscale = true\n", "model.lengthscale must be a real number"),
+        ("[coactive]\nlittle = true\nlot = 3\n", "integer steps"),
+    ],
+)
+def test_ill_typed_config_values_are_refused(head: str, match: str):
+    with pytest.raises(InputDataError, match=match):
+        SessionConfig.from_toml(head + _PARAM)
+
+
+def test_a_non_string_unit_and_a_range_beyond_float64_are_refused():
+    with pytest.raises(InputDataError, match="unit must be a string"):
+        SessionConfig.from_toml(_PARAM + "unit = 3\n")
+    text = '[[parameters]]\nname = "a"\nlower = -1e308\nupper = 1e308\nstep = 1e308\n'
+    with pytest.raises(InputDataError, match="upper - lower must be a finite"):
+        SessionConfig.from_toml(text)

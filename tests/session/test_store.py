@@ -95,6 +95,13 @@ def test_unknown_session_raises_not_found(tmp_path: Path):
         store.session(9)
 
 
+@pytest.mark.parametrize("session_id", [2**63, 2**70, -(2**63) - 1])
+def test_a_session_id_beyond_64_bits_raises_not_found(tmp_path: Path, session_id: int):
+    store = _store(tmp_path)
+    with pytest.raises(SessionNotFoundError, match="64-bit"):
+        store.session(session_id)
+
+
 def test_version_1_store_migrates_and_keeps_its_events(tmp_path: Path):
     path = tmp_path / "v1.db"
     conn = sqlite3.connect(path)
