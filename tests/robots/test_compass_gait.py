@@ -146,3 +146,25 @@ def test_study_runs_on_the_simulated_compass_gait(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     summary = (tmp_path / "summary.txt").read_text()
     assert "compass-gait (simulated)" in summary
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda w: w.fixed_point((float("nan"), 3.0)), "omega_bounds must be finite"),
+        (lambda w: w.fixed_point((3.0, 0.2)), "low < high"),
+        (lambda w: w.cost_of_transport(np.full(4, np.nan)), "x_star must be finite"),
+        (lambda w: w.cost_of_transport(np.zeros(3)), "x_star must be 4 numbers"),
+        (lambda w: w.mass_matrix([float("nan"), 0.0]), "theta must be finite"),
+        (lambda w: w.step([0.1] * 4, max_time=1e9), "max_time must be <="),
+        (lambda w: w.step([0.1] * 4, max_time=0.0), "max_time must be >"),
+    ],
+)
+def test_bad_states_and_settings_are_refused(call, match) -> None:
+    with pytest.raises(InputDataError, match=match):
+        call(CompassGait())
+
+
+def test_a_string_slope_is_refused() -> None:
+    with pytest.raises(InputDataError, match="slope must be a real number"):
+        CompassGait(slope="0.05")  # type: ignore[arg-type]

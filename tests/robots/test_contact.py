@@ -104,3 +104,12 @@ def test_split_refuses_bad_input(standing: tuple[np.ndarray, np.ndarray]) -> Non
         split_contact_wrench(np.full((1, 6), np.nan), J[None], G)
     with pytest.raises(InputDataError, match="positive"):
         friction_pyramid(0.26, 0.14, 0.0)
+
+
+def test_non_numbers_are_refused() -> None:
+    with pytest.raises(InputDataError, match="foot length must be a real number"):
+        friction_pyramid("0.2", 0.14, 0.7)  # type: ignore[arg-type]
+    with pytest.raises(InputDataError, match="batch x 6"):
+        split_contact_wrench(1.0, 2.0, 3.0)  # type: ignore[arg-type]
+    with pytest.raises(InputDataError, match="tau_base"):
+        split_contact_wrench("x", np.zeros((1, 1, 6, 6)), friction_pyramid(0.26, 0.14, 0.7))  # type: ignore[arg-type]
