@@ -19,8 +19,9 @@ incumbent that has collected most of the net wins loses a comparison; it never
 happens before about 80 trials, and once a run has collapsed its nearly random
 new comparisons rarely undo it. It explains the reference's lower late means
 in the 2-D study (e.g. ``n1_b1`` at trial 150: 0.890 shipped against about 0.97
-for an exact solver). Diagnosis and validation (the rule agrees with the
-reference code on 280 of 280 replayed cases): this project's issue 3 notes.
+for an exact solver). ``tests/experiments/test_reference_numerics.py`` checks
+the underflow constant against scipy's ``norm.cdf`` and the rule on hand-made
+histories.
 
 :func:`collapsed` evaluates the rule per run; :func:`apply_reference_numerics`
 replaces the Laplace state of the collapsed runs of a model by the state at

@@ -1,6 +1,7 @@
 """``prefopt gait ...``: evaluate one exoskeleton gait from the command line.
 
-The lead mounts this sub-application with ``app.add_typer(gait_app, name="gait")``.
+``prefopt.cli`` mounts this sub-application as ``prefopt gait``
+(``app.add_typer(gait_app, name="gait")``): ``evaluate`` and ``lattice``.
 """
 
 from __future__ import annotations
