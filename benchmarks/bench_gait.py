@@ -31,7 +31,12 @@ from prefopt.robots import (
     whole_body_ik,
 )
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
-from prefopt.robots.impact import contact_jacobian, point_jacobian, rigid_heel_strike
+from prefopt.robots.impact import (
+    contact_jacobian,
+    heel_strike,
+    point_jacobian,
+    rigid_heel_strike,
+)
 from prefopt.robots.kinematics import pelvis_rotation
 
 TARGET_MS = 5.0
@@ -86,8 +91,12 @@ def main() -> None:
     # the two new physics pieces on their own: the heel strike and the split
     model, work = exo.model, exo.model.createData()
     J_sole = contact_jacobian(model, work, gait.q[-1], [exo.sole_frames[1]])
+    J_both = contact_jacobian(model, work, gait.q[-1], exo.sole_frames[::-1])
+    rows["heel strike, joints free (used)"] = _median_ms(
+        lambda: heel_strike(model, work, gait.q[-1], gait.v[-1], J_both), args.repeats
+    )
     J_hs = point_jacobian(J_sole, np.zeros(3))  # the landing sole's centre
-    rows["heel strike (impulseDynamics, rigid)"] = _median_ms(
+    rows["heel strike, joints rigid"] = _median_ms(
         lambda: rigid_heel_strike(model, work, gait.q[-1], gait.v[-1], J_hs), args.repeats
     )
     ds = gait.in_double_support

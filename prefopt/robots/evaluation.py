@@ -11,13 +11,21 @@ balance itself moves the load (the trailing foot carries about ``m g`` when
 double support starts and nothing when it ends); the split's load shares,
 moving linearly the same way, only choose among the exact splits. The joint
 torques are :math:`\tau_j = \tau_{6:} - \sum_i J_{i,j}^\top \lambda_i`. The
-heel strike at the end of the step is the plastic impulse of
-:func:`prefopt.robots.impact.rigid_heel_strike`: the body, its joints held
-rigid over the impact, pivots about the landing sole's centre (a point
-contact, bilateral: the test suite checks that its normal impulse pushes),
-and the trailing foot lifts off, as in the compass-gait collision of Kuo
-(2002) and Donelan, Kram & Kuo (2002); the loss follows from the centre of
-mass's velocity and the leg's angle.
+heel strike at the end of the step is the plastic impact map of walking-robot
+models (Hurmuzlu & Marghitu 1994, Int J Robot Res 13:82; Westervelt et al.,
+*Feedback Control of Dynamic Bipedal Robot Locomotion*, 2007), computed by
+:func:`prefopt.robots.impact.heel_strike` (``pin.impulseDynamics``): the
+landing sole's flat contact (6 rows) is imposed with the joints free, and the
+trailing sole, which stays down for the next double support, keeps its
+contact (6 rows). The loss is set by the landing foot's velocity, which the
+generator derives from the body's descent along the leading leg, weighted by
+the inertia the whole body presents at that foot; with a vaulting centre of
+mass it grows as the fourth power of the step length at a fixed step
+frequency, as in the compass-gait collision of Kuo (2002) and Donelan, Kram &
+Kuo (2002). ``impact="rigid"`` instead holds the joints rigid over the impact
+(:func:`prefopt.robots.impact.rigid_heel_strike`, the body pivoting about the
+landing sole's centre): an upper bound that also stops the body's sideways
+and rolling motion.
 
 **Energy of a step** (trapezoidal rule over the knots; joint power
 :math:`P_j = \tau_j \dot q_j`):
@@ -80,7 +88,7 @@ from prefopt.exceptions import InputDataError, ModelFittingError
 from prefopt.robots.contact import friction_pyramid, split_contact_wrench
 from prefopt.robots.gait import GRAVITY, Gait, GaitGenerator
 from prefopt.robots.gait_parameters import GaitParameters
-from prefopt.robots.impact import HeelStrike, point_jacobian, rigid_heel_strike
+from prefopt.robots.impact import HeelStrike, heel_strike, point_jacobian, rigid_heel_strike
 from prefopt.robots.margins import gait_margins
 from prefopt.robots.model import ExoskeletonModel
 from prefopt.validation import check_numbers
@@ -257,6 +265,9 @@ class GaitEvaluator:
         negative_efficiency: Efficiency ``eta-`` of negative work, positive.
         regeneration: Fraction ``r`` of negative work recovered, in
             ``[0, 1 / eta-]``.
+        impact: ``"free"`` (the joints free over the heel strike, the impact
+            map of walking-robot models) or ``"rigid"`` (the joints held
+            rigid, the body pivoting about the landing sole's centre).
     """
 
     def __init__(
@@ -274,6 +285,7 @@ class GaitEvaluator:
         positive_efficiency: float = 1.0,
         negative_efficiency: float = 1.0,
         regeneration: float = 0.0,
+        impact: str = "free",
     ) -> None:
         finite = dict(min_clearance=min_clearance, min_foot_gap=min_foot_gap, com_height=com_height)
         check_numbers(
@@ -299,6 +311,9 @@ class GaitEvaluator:
                 f"Expected regeneration in [0, 1 / negative_efficiency] = "
                 f"[0, {1 / negative_efficiency:.4g}], got {regeneration}."
             )
+        if impact not in ("free", "rigid"):
+            raise InputDataError(f"Expected impact 'free' or 'rigid', got {impact!r}.")
+        self.impact = impact
         self.exo = exo
         self.generator = GaitGenerator(
             exo,
@@ -376,13 +391,11 @@ class GaitEvaluator:
             - (Jt[:, 0, 6:] @ wrench[..., None])[..., 0]
             - (Jt[:, 1, 6:] @ trailing[..., None])[..., 0] * ds[:, None]
         )  # K x 12
-        # heel strike at the end of the step: the body, its joints held rigid,
-        # pivots about the landing foot (the trailing foot lifts off)
+        # heel strike at the end of the step (the landing sole is index 1)
         impact: HeelStrike | None = None
         if not broken and np.isfinite(gait.v[-1]).all():
-            landing = point_jacobian(J[-1, 1], self._landing_point)
             try:
-                impact = rigid_heel_strike(model, data, gait.q[-1], gait.v[-1], landing)
+                impact = self._heel_strike(gait.q[-1], gait.v[-1], J[-1])
             except ModelFittingError:  # singular contacts: a NaN COT flags it
                 impact = None
         f_z = wrench[:, 2] + trailing[:, 2]
@@ -430,6 +443,14 @@ class GaitEvaluator:
             impact=impact,
             energy=energy,
         )
+
+    def _heel_strike(self, q: np.ndarray, v: np.ndarray, soles: np.ndarray) -> HeelStrike:
+        """The impact at ``q, v`` given the ``2 x 6 x nv`` (stance, landing) sole Jacobians."""
+        model, data = self.exo.model, self.data
+        if self.impact == "rigid":
+            landing = point_jacobian(soles[1], self._landing_point)
+            return rigid_heel_strike(model, data, q, v, landing)
+        return heel_strike(model, data, q, v, np.concatenate([soles[1], soles[0]]))
 
     def _energy(
         self, gait: Gait, tau: np.ndarray, impact: HeelStrike | None

@@ -338,9 +338,10 @@ class GaitGenerator:
         the stance arc and the leading foot at ``L`` (``d = L - x_T`` ahead),
         a leg that stops shortening just before contact carries the foot down
         at :math:`v_{td} = L\dot x z / (d^2 + z^2)` (its vertical part). A
-        pre-emptive push-off of share ``p`` leaves :math:`(1 - p)` of it. It
-        shapes the swing foot's descent only: the collision loss comes from
-        the body's motion (:func:`~prefopt.robots.impact.rigid_heel_strike`).
+        pre-emptive push-off of share ``p`` leaves :math:`(1 - p)` of it. With
+        the joints free over the heel strike
+        (:func:`~prefopt.robots.impact.heel_strike`) the collision loss is set
+        by this speed and the inertia the body presents at the landing foot.
         """
         if self.touchdown_velocity is not None:
             return self.touchdown_velocity

@@ -18,10 +18,11 @@ impulse in ``data.impulse_c``). The kinetic energy lost,
 
 is the loss of a plastic impact (Kuo, Donelan & Ruina 2005); a walking gait
 must resupply it with positive actuator work in every step.
-:func:`heel_strike` is the impact with the joints free (the compass gait's
-map); :func:`rigid_heel_strike`, the one the gait evaluation uses, holds the
-joints rigid over the impact so that the collision redirects the centre of
-mass's velocity as in the compass-gait models of walking.
+:func:`heel_strike` is the impact with the joints free: the impact map of the
+compass gait and of walking-robot models, and the one the gait evaluation uses.
+:func:`rigid_heel_strike` holds the joints rigid over the impact, so that the
+collision also stops the body's sideways and rolling motion (the evaluation's
+``impact="rigid"``).
 """
 
 from __future__ import annotations

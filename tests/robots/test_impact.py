@@ -80,29 +80,68 @@ def test_compass_collision_grows_as_step_length_to_the_fourth() -> None:
     assert 3.0 <= slope <= 5.0
 
 
-def test_exoskeleton_heel_strike_redirects_the_rigid_body(
+def test_exoskeleton_heel_strike_is_a_valid_plastic_contact(
     exo: ExoskeletonModel, nominal: GaitEvaluation
 ) -> None:
     impact = nominal.impact
     assert impact is not None
-    # the rigid body's landing point comes to rest; the joints keep their speeds
+    # both soles at rest after the impact: the landing one and the trailing one
     np.testing.assert_allclose(impact.contact_velocity, 0.0, atol=1e-9)
-    np.testing.assert_allclose(impact.v_plus[6:], impact.v_minus[6:], atol=1e-9)
-    assert impact.impulse.shape == (3,)
-    # the (bilateral) impulse pushes the landing foot up: a valid contact
-    assert impact.impulse[2] > 0
+    assert impact.impulse.shape == (12,)  # (force, moment) of landing, trailing
+    landing, trailing = impact.impulse[:6], impact.impulse[6:]
+    # unilateral: the landing impulse pushes the foot up, its centre of pressure
+    # lies on the sole, and the trailing foot is not pulled down
+    assert landing[2] > 0
+    spec = exo.spec
+    assert abs(landing[4] / landing[2]) < spec.foot_length / 2
+    assert abs(landing[3] / landing[2]) < spec.foot_width / 2
+    assert trailing[2] > -1e-6
     assert nominal.energy["collision_energy"] == impact.energy_loss > 0
-    # two paths: the whole body's kinetic-energy drop equals the rigid body's
+    # two paths: the kinetic-energy drop equals the loss of the velocity jump
     model, data = exo.model, exo.model.createData()
     q = nominal.gait.q[-1]
     before = kinetic_energy(model, data, q, impact.v_minus)
     after = kinetic_energy(model, data, q, impact.v_plus)
     assert impact.energy_loss == pytest.approx(before - after, rel=1e-9)
-    # the centre of mass's velocity is redirected
-    pin.centerOfMass(model, data, q, impact.v_minus)
-    v_minus = data.vcom[0].copy()
-    pin.centerOfMass(model, data, q, impact.v_plus)
-    assert np.linalg.norm(data.vcom[0] - v_minus) > 1e-3
+    # the landing foot arrives descending, as the generator says
+    swing = exo.sole_frames[1]
+    J = contact_jacobian(model, data, q, [swing], pin.LOCAL_WORLD_ALIGNED)
+    assert (J @ impact.v_minus)[2] == pytest.approx(-nominal.gait.touchdown_velocity, rel=0.05)
+
+
+@pytest.mark.parametrize("push_off", [0.0, 0.5])
+def test_exoskeleton_collision_grows_as_step_length_to_the_fourth(
+    exo: ExoskeletonModel, push_off: float
+) -> None:
+    # Donelan, Kram & Kuo 2002 (J Exp Biol 205:3717): at a fixed step frequency
+    # the collision loss grows as the fourth power of step length; fitted over
+    # the study box's step lengths at its shortest, nominal and longest steps
+    evaluator = GaitEvaluator(exo, push_off=push_off)
+    lengths = np.linspace(0.08, 0.18, 6)
+    for duration in (0.85, 1.0, 1.15):
+        energy = [
+            evaluator.evaluate(
+                GaitParameters.outside_study_box(step_length=L, step_duration=duration)
+            ).energy["collision_energy"]
+            for L in lengths
+        ]
+        slope = np.polyfit(np.log(lengths), np.log(energy), 1)[0]
+        assert 3.0 <= slope <= 5.0, (duration, slope)
+
+
+def test_rigid_impact_option_stops_the_body_as_one(
+    exo: ExoskeletonModel, nominal: GaitEvaluation
+) -> None:
+    rigid = GaitEvaluator(exo, impact="rigid").evaluate(GaitParameters.nominal())
+    impact = rigid.impact
+    assert impact is not None and impact.impulse.shape == (3,)
+    # the rigid body's landing point comes to rest; the joints keep their speeds
+    np.testing.assert_allclose(impact.contact_velocity, 0.0, atol=1e-9)
+    np.testing.assert_allclose(impact.v_plus[6:], impact.v_minus[6:], atol=1e-9)
+    assert impact.impulse[2] > 0
+    assert rigid.energy["collision_energy"] == impact.energy_loss > 0
+    with pytest.raises(InputDataError, match="impact"):
+        GaitEvaluator(exo, impact="elastic")
 
 
 def test_rigid_impact_never_adds_energy(exo: ExoskeletonModel, nominal: GaitEvaluation) -> None:
