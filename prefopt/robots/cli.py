@@ -1,7 +1,8 @@
 """``prefopt gait ...``: evaluate one exoskeleton gait from the command line.
 
 ``prefopt.cli`` mounts this sub-application as ``prefopt gait``
-(``app.add_typer(gait_app, name="gait")``): ``evaluate`` and ``lattice``.
+(``app.add_typer(gait_app, name="gait")``): ``evaluate`` and ``lattice``
+(``--where`` for the default cache path of the lattice).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from prefopt.exceptions import PrefoptError
+from prefopt.exceptions import InputDataError, PrefoptError
 
 __all__ = ["gait_app"]
 
@@ -126,15 +127,108 @@ def _finite(values: dict[str, float]) -> dict[str, float | str]:
 
 @gait_app.command("lattice")
 def lattice(
-    out: str = typer.Option(..., help="Parquet file to write."),
+    out: str = typer.Option(
+        None, help="Parquet file to write (default: the lattice cache, see --where)."
+    ),
     workers: int = typer.Option(None, help="Local worker processes (default: all cores)."),
     scheduler: str = typer.Option(None, help="Address of a running Dask scheduler."),
     levels: str = typer.Option(
         None, help="A coarse sub-lattice: 6 comma-separated counts, e.g. 3,3,2,2,2,2."
     ),
     block_size: int = typer.Option(1000, help="Gaits per task."),
+    where: bool = typer.Option(
+        False,
+        "--where",
+        help="Print the default cache path of the lattice and whether it is there; run nothing.",
+    ),
 ) -> None:
-    """Evaluate every gait of the 162,000-gait grid (metrics, margins) into one Parquet file."""
-    from prefopt.robots.lattice import lattice_main
+    """Evaluate every gait of the 162,000-gait grid (metrics, margins) into one Parquet file.
 
-    raise typer.Exit(lattice_main(out, workers, scheduler, levels, block_size))
+    Without --out the file goes to the lattice cache ($PREFOPT_CACHE_DIR, else
+    the user cache folder), named by the key of the physics, where the
+    simulated subject's optimum() finds it.
+    """
+    raise typer.Exit(lattice_main(out, workers, scheduler, levels, block_size, where))
+
+
+def _parse_levels(levels: str | None) -> list[int] | None:
+    from prefopt.robots.lattice import lattice_indices
+
+    if levels is None:
+        return None
+    try:
+        counts = [int(v) for v in levels.split(",")]
+    except ValueError as err:
+        raise InputDataError(f"--levels must be 6 integers, got {levels!r}") from err
+    lattice_indices(counts)  # checked before anything starts
+    return counts
+
+
+def lattice_main(
+    out: str | None,
+    workers: int | None,
+    scheduler: str | None,
+    levels: str | None,
+    block_size: int,
+    where: bool = False,
+) -> int:
+    """``prefopt gait lattice``: run, print the path and throughput; return the exit code.
+
+    Without ``out`` the lattice of the default exoskeleton goes to the default
+    cache; ``where`` prints that path and whether a valid lattice is there,
+    and runs nothing.
+
+    Returns:
+        0 when written (or with ``where``), 2 on bad options (nothing is started).
+    """
+    import warnings
+
+    from rich.markup import escape
+    from rich.progress import Progress
+
+    from prefopt.robots.lattice import PHYSICS_REVISION, run_lattice
+    from prefopt.robots.lattice_cache import LatticeCacheWarning, LatticePhysics, cached_lattice
+
+    console = Console()
+    try:
+        counts = _parse_levels(levels)
+        if where:
+            if out is not None:
+                raise InputDataError("--where prints the default cache path; drop --out")
+            physics = LatticePhysics.from_evaluator()
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", LatticeCacheWarning)
+                path, table = cached_lattice(physics, counts)
+            if table is not None:
+                state = f"exists ({len(table)} gaits, physics revision {PHYSICS_REVISION})"
+            elif path.is_file():
+                state = "exists but is not used: " + "; ".join(str(w.message) for w in caught)
+            else:
+                flag = "" if levels is None else f" --levels {levels}"
+                state = f"does not exist (write it: prefopt gait lattice{flag})"
+            console.print(str(path), soft_wrap=True, markup=False)
+            console.print(state, soft_wrap=True, markup=False)
+            return 0
+        if workers is not None and scheduler is not None:
+            raise InputDataError("give --workers or --scheduler, not both")
+        with Progress(console=console) as bar:
+            job = bar.add_task("gait blocks", total=None)
+            report = run_lattice(
+                out,
+                levels=counts,
+                block_size=block_size,
+                workers=workers,
+                scheduler=scheduler,
+                progress=lambda done, total: bar.update(job, completed=done, total=total),
+            )
+    except (InputDataError, OSError) as err:
+        console.print(f"[red]error:[/red] {escape(str(err))}", soft_wrap=True)
+        return 2
+    console.print(
+        f"wrote {report.path}: {report.gaits} gaits in {report.blocks} blocks, "
+        f"{report.elapsed:.1f} s on {report.workers} workers "
+        f"({report.gaits_per_second_per_worker:.0f} gaits/s per worker)",
+        soft_wrap=True,
+        markup=False,
+    )
+    return 0

@@ -10,17 +10,22 @@ gait: the grid indices (``<parameter>_index``), the parameters in physical
 units, every metric that :meth:`GaitEvaluation.metrics
 <prefopt.robots.evaluation.GaitEvaluation.metrics>` returns, every margin
 (``margin_<name>``) and ``feasible``. The client gathers the blocks and writes
-one file, sorted by ``gait``, through a temporary name (atomic).
+one file, sorted by ``gait``, through a temporary name (atomic), with the key
+of its physics in the Parquet metadata (:mod:`prefopt.robots.lattice_cache`);
+without a file name it goes to the default cache, where
+:meth:`ExoskeletonUtility.optimum <prefopt.robots.user.ExoskeletonUtility.optimum>`
+finds it.
 
 ``levels`` evaluates a coarse sub-lattice instead (``levels[d]`` evenly spread
 values of parameter ``d``, as the simulated subject's surrogate uses), for
 quick looks and tests. :func:`lattice_optimum` gives a subject's exact
-optimum over the gaits of such a file.
+optimum over the gaits of such a file (refused if the file is the lattice of
+other physics than the subject's evaluator).
 """
 
 from __future__ import annotations
 
-import functools
+import json
 import os
 import time
 import uuid
@@ -43,6 +48,14 @@ from prefopt.robots.gait_parameters import (
     grid_values,
     indices_to_normalized,
 )
+from prefopt.robots.lattice_cache import (
+    PHYSICS_REVISION,
+    LatticePhysics,
+    cached_lattice,
+    default_lattice_path,
+    read_lattice,
+    write_lattice,
+)
 
 if TYPE_CHECKING:
     from prefopt.robots.evaluation import GaitEvaluator
@@ -50,11 +63,14 @@ if TYPE_CHECKING:
 
 __all__ = [
     "INDEX_COLUMNS",
+    "PHYSICS_REVISION",
     "LatticeReport",
+    "cached_optimum",
     "evaluate_block",
     "lattice_indices",
     "lattice_optimum",
     "run_lattice",
+    "table_optimum",
 ]
 
 #: Grid-index columns of a lattice file, in parameter order.
@@ -88,20 +104,26 @@ def lattice_indices(levels: Sequence[int] | None = None) -> np.ndarray:
     return np.stack([m.reshape(-1) for m in mesh], axis=-1)  # n x 6
 
 
-@functools.cache
-def _evaluator() -> GaitEvaluator:
-    """One evaluator of the default exoskeleton per process (reused by every block)."""
-    from prefopt.robots.evaluation import GaitEvaluator
-    from prefopt.robots.model import build_exoskeleton
-
-    return GaitEvaluator(build_exoskeleton())
+#: One evaluator per physics and process, reused by every block (keyed by configuration).
+_EVALUATORS: dict[str, GaitEvaluator] = {}
 
 
-def evaluate_block(indices: np.ndarray) -> pd.DataFrame:
+def _evaluator(physics: LatticePhysics | None = None) -> GaitEvaluator:
+    """The evaluator of ``physics`` (the default exoskeleton's if None) in this process."""
+    physics = LatticePhysics.from_evaluator() if physics is None else physics
+    name = json.dumps(physics.config, sort_keys=True)
+    if name not in _EVALUATORS:
+        _EVALUATORS[name] = physics.build()
+    return _EVALUATORS[name]
+
+
+def evaluate_block(indices: np.ndarray, physics: LatticePhysics | None = None) -> pd.DataFrame:
     """Evaluate the gaits of a block of grid indices (a Dask task).
 
     Args:
         indices: ``k x 6`` integer grid indices.
+        physics: The evaluator to use (rebuilt once per process); None: the
+            default exoskeleton's.
 
     Returns:
         One row per gait: ``gait``, the index and parameter columns, the
@@ -116,7 +138,7 @@ def evaluate_block(indices: np.ndarray) -> pd.DataFrame:
         raise InputDataError(f"Expected integer grid indices `k x 6`, got {tuple(k.shape)}.")
     indices_to_normalized(k)  # checks that they are on the grid
     values = grid_values(k)  # k x 6
-    evaluator = _evaluator()
+    evaluator = _evaluator(physics)
     rows = []
     for idx, x in zip(k.tolist(), values, strict=True):
         result = evaluator.evaluate(GaitParameters.from_tensor(x))
@@ -156,16 +178,19 @@ class LatticeReport:
         return self.gaits / self.compute if self.compute > 0 else float("nan")
 
 
-def _timed_block(indices: np.ndarray) -> tuple[pd.DataFrame, float]:
+def _timed_block(
+    indices: np.ndarray, physics: LatticePhysics | None = None
+) -> tuple[pd.DataFrame, float]:
     start = time.perf_counter()
-    frame = evaluate_block(indices)
+    frame = evaluate_block(indices, physics)
     return frame, time.perf_counter() - start
 
 
 def run_lattice(
-    out: str | Path,
+    out: str | Path | None = None,
     *,
     levels: Sequence[int] | None = None,
+    evaluator: GaitEvaluator | None = None,
     block_size: int = 1000,
     workers: int | None = None,
     scheduler: str | None = None,
@@ -174,9 +199,15 @@ def run_lattice(
 ) -> LatticeReport:
     """Evaluate every gait of the lattice on a Dask cluster into one Parquet file.
 
+    The same physics and levels give the same file: the rows do not depend on
+    the blocks or the workers, and the metadata holds no time or host.
+
     Args:
-        out: The Parquet file to write (folders are created).
+        out: The Parquet file to write (folders are created); None: the
+            default cache (:func:`~prefopt.robots.lattice_cache.default_lattice_path`).
         levels: A coarse sub-lattice (see :func:`lattice_indices`); None: the whole grid.
+        evaluator: Whose physics to evaluate (rebuilt on every worker from its
+            settings); None: the default exoskeleton's.
         block_size: Gaits per task.
         workers: Local worker processes (default: the machine's cores).
         scheduler: Address of an existing scheduler.
@@ -188,16 +219,25 @@ def run_lattice(
 
     Raises:
         InputDataError: On bad ``levels``, ``block_size < 1`` or ``workers < 1``.
+        LatticeFileError: If ``evaluator`` cannot be rebuilt from its settings.
+        ImportError: Without ``distributed`` (the ``sweep`` extra).
     """
-    from distributed import Client, LocalCluster, as_completed
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError as err:
+        raise ImportError(
+            "the gait lattice runs on dask.distributed: pip install prefopt-hf[sweep]"
+        ) from err
 
     if isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1:
         raise InputDataError(f"block_size must be an integer >= 1, got {block_size!r}")
     if workers is not None and workers < 1:
         raise InputDataError(f"workers must be >= 1, got {workers}")
     indices = lattice_indices(levels)
+    physics = LatticePhysics.from_evaluator(evaluator)
+    _evaluator(physics)  # fails here, not on every worker, if it cannot be rebuilt
     blocks = [indices[i : i + block_size] for i in range(0, len(indices), block_size)]
-    out = Path(out)
+    out = default_lattice_path(physics, levels) if out is None else Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with ExitStack() as stack:
@@ -216,6 +256,7 @@ def run_lattice(
         futures = client.map(
             _timed_block,
             blocks,
+            physics=physics,
             key=[f"prefopt-lattice-{i}-{token}" for i in range(len(blocks))],
             pure=False,
             retries=2,  # a block lost with its worker is computed again elsewhere
@@ -230,9 +271,7 @@ def run_lattice(
                 progress(done, len(blocks))
         num_workers = len(client.scheduler_info()["workers"])
     table = pd.concat(frames, ignore_index=True).sort_values("gait", ignore_index=True)
-    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex}.tmp")
-    table.to_parquet(tmp, index=False)
-    os.replace(tmp, out)
+    write_lattice(table, out, physics, levels)
     return LatticeReport(
         out, len(table), len(blocks), time.perf_counter() - start, compute, num_workers
     )
@@ -294,12 +333,9 @@ def lattice_optimum(
 ) -> tuple[Tensor, float, str]:
     """A subject's exact optimum over the gaits of a lattice file.
 
-    The subject's own utility scores the gaits from the file's metrics and
-    margins (nothing is re-simulated); with the whole grid in the file this is
-    the exact global optimum on the study grid. All rows are first scored at
-    once by the utility's formula, then the ``top_k`` best are scored one by
-    one by the subject itself; if the two disagree there (the utility has
-    changed), every row is scored by the subject.
+    The file must be the lattice of the subject's physics (its evaluator: the
+    stored key is checked, :func:`~prefopt.robots.lattice_cache.read_lattice`);
+    then :func:`table_optimum`.
 
     Args:
         utility: The simulated subject.
@@ -309,24 +345,65 @@ def lattice_optimum(
 
     Returns:
         ``(x_star, u_star, source)``: the ``6`` normalized grid point, its
-        utility and a description of the file used (complete grid or not).
+        utility and a description of the file used (``"lattice <path> (exact
+        best of ...)"``: the whole grid or how many of its gaits).
 
     Raises:
-        InputDataError: If the file is missing, lacks the lattice columns or
-            repeats a gait.
+        InputDataError: If the file is missing or lacks the lattice columns.
+        LatticeFileError: If it is the lattice of other physics (key), or its
+            gaits or columns are not those its metadata names.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputDataError(f"no lattice file at {str(path)!r} (write one: prefopt gait lattice)")
-    table = pd.read_parquet(path)
+    table = read_lattice(path, LatticePhysics.from_evaluator(utility.evaluator))
+    x_star, u_star = table_optimum(utility, table, exhaustive=exhaustive, top_k=top_k)
+    return x_star, u_star, _source(path, len(table))
+
+
+def _source(path: Path, rows: int) -> str:
+    whole = "the whole grid" if rows == NUM_GAITS else f"{rows} of {NUM_GAITS} gaits"
+    return f"lattice {path} (exact best of {whole})"
+
+
+def table_optimum(
+    utility: ExoskeletonUtility,
+    table: pd.DataFrame,
+    *,
+    exhaustive: bool = False,
+    top_k: int = 64,
+) -> tuple[Tensor, float]:
+    """A subject's best gait among the rows of a lattice table.
+
+    The subject's own utility scores the gaits from the table's metrics and
+    margins (nothing is re-simulated): the table holds physics only, and the
+    subject's preference and weights apply to it, so one table serves every
+    subject of the same physics. With the whole grid this is the exact global
+    optimum on the study grid. All rows are first scored at once by the
+    utility's vectorized formula (:meth:`ExoskeletonUtility.physics_terms`),
+    then the ``top_k`` best are scored one by one by the subject itself; if the
+    two disagree there (the utility has changed), every row is scored by the
+    subject.
+
+    Args:
+        utility: The simulated subject.
+        table: ``n`` rows of a lattice file (one per gait).
+        exhaustive: Score every row by the subject (no vectorized screening).
+        top_k: Rows re-scored by the subject after the screening.
+
+    Returns:
+        ``(x_star, u_star)``: the ``6`` normalized grid point and its utility.
+
+    Raises:
+        InputDataError: If the table lacks the lattice columns, repeats a gait
+            or lacks what the subject's utility reads.
+    """
     needed = {"gait", *INDEX_COLUMNS, "cost_of_transport", "margin_zmp", "feasible"}
     if not needed <= set(table.columns) or table.empty:
         raise InputDataError(
-            f"{str(path)!r} is not a gait lattice: expected the columns {sorted(needed)}, "
+            f"not a gait lattice: expected the columns {sorted(needed)}, "
             f"got {list(table.columns)} ({len(table)} rows)"
         )
     if table["gait"].duplicated().any():
-        raise InputDataError(f"{str(path)!r} repeats gaits; expected each grid gait once")
+        raise InputDataError("the lattice repeats gaits; expected each grid gait once")
     skip = {"gait", "feasible", *INDEX_COLUMNS, *GAIT_PARAMETER_NAMES}
     metrics = [c for c in table.columns if c not in skip and not c.startswith("margin_")]
     rows = np.arange(len(table))
@@ -347,56 +424,38 @@ def lattice_optimum(
         ]
     )
     if screened is not None and not np.allclose(exact, screened[rows], rtol=1e-9, atol=1e-9):
-        return lattice_optimum(utility, path, exhaustive=True)
+        return table_optimum(utility, table, exhaustive=True)
     best = int(rows[int(np.argmax(exact))])
-    whole = "the whole grid" if len(table) == NUM_GAITS else f"{len(table)} of {NUM_GAITS} gaits"
-    source = f"lattice {path} ({whole})"
     x_star = indices_to_normalized(torch.as_tensor(keys[best]))
-    return x_star, float(exact.max()), source
+    return x_star, float(exact.max())
 
 
-def lattice_main(
-    out: str,
-    workers: int | None,
-    scheduler: str | None,
-    levels: str | None,
-    block_size: int,
-) -> int:
-    """``prefopt gait lattice``: run, print the throughput; return the exit code.
+def cached_optimum(
+    utility: ExoskeletonUtility,
+    *,
+    levels: Sequence[int] | None = None,
+    compute: bool = False,
+    workers: int | None = None,
+) -> tuple[Tensor, float, str] | None:
+    """A subject's exact optimum from the default lattice cache of its physics.
+
+    Args:
+        utility: The simulated subject (its evaluator's physics names the file).
+        levels: The sub-lattice (None: the whole grid).
+        compute: Evaluate and cache the lattice when it is missing or stale
+            (:func:`run_lattice` on ``workers`` local processes).
+        workers: Local worker processes for ``compute``.
 
     Returns:
-        0 when written, 2 on bad options (nothing is started).
+        ``(x_star, u_star, source)`` as :func:`lattice_optimum`, or None when
+        there is no valid cached lattice and ``compute`` is False.
     """
-    from rich.console import Console
-    from rich.progress import Progress
-
-    console = Console()
-    try:
-        if workers is not None and scheduler is not None:
-            raise InputDataError("give --workers or --scheduler, not both")
-        counts = None
-        if levels is not None:
-            try:
-                counts = [int(v) for v in levels.split(",")]
-            except ValueError as err:
-                raise InputDataError(f"--levels must be 6 integers, got {levels!r}") from err
-        lattice_indices(counts)  # checked before anything starts
-        with Progress(console=console) as bar:
-            job = bar.add_task("gait blocks", total=None)
-            report = run_lattice(
-                out,
-                levels=counts,
-                block_size=block_size,
-                workers=workers,
-                scheduler=scheduler,
-                progress=lambda done, total: bar.update(job, completed=done, total=total),
-            )
-    except (InputDataError, OSError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        return 2
-    console.print(
-        f"wrote {report.path}: {report.gaits} gaits in {report.blocks} blocks, "
-        f"{report.elapsed:.1f} s on {report.workers} workers "
-        f"({report.gaits_per_second_per_worker:.0f} gaits/s per worker)"
-    )
-    return 0
+    physics = LatticePhysics.from_evaluator(utility.evaluator)
+    path, table = cached_lattice(physics, levels)
+    if table is None:
+        if not compute:
+            return None
+        run_lattice(path, levels=levels, evaluator=utility.evaluator, workers=workers)
+        table = read_lattice(path, physics)
+    x_star, u_star = table_optimum(utility, table)
+    return x_star, u_star, _source(path, len(table))

@@ -37,23 +37,32 @@ the physics part from stored metrics, so a table of evaluated gaits gives the
 same utilities without re-running Pinocchio.
 
 **Optimum** (:meth:`ExoskeletonUtility.optimum`): a :class:`SubjectOptimum`
-whose ``source`` says how it was found. The hill-climb (``"hill_climb"``)
-evaluates the physics on a coarse sub-lattice of the grid, interpolates it
-multilinearly (a cheap surrogate; the preference term is exact and separable),
-evaluates the surrogate's ``top_k`` grid points exactly and climbs over grid
-neighbours (``+-1`` index per parameter). It returns a local optimum of the
-exact utility, not necessarily the best of the 162,000 grid points; an optimum
-taken from an exhaustive evaluation of the grid says so in its ``source``:
-given a file of ``prefopt gait lattice`` (every gait of the grid evaluated
-once), ``optimum(lattice_file=...)`` is the exact global optimum (``source``
-starts with ``"lattice"``); :attr:`ExoskeletonUtility.optimum_source` repeats
-the source of the last optimum found.
+whose ``source`` says how it was found. The exact one is the best of the
+162,000 gaits of the study grid, scored by the subject from a lattice file
+(:mod:`prefopt.robots.lattice`: every gait's physics evaluated once; the
+subject's preference terms are applied to it, so one file serves every seeded
+subject of the same wearer, device and evaluator). ``prefopt gait lattice``
+writes it to the default cache (:mod:`prefopt.robots.lattice_cache`, named
+by a key of the physics); by default (``method="auto"``) the subject uses it
+when it is there (``source`` ``"lattice <path> (exact best of the whole
+grid)"``) and otherwise falls back to the hill-climb, with a one-time
+:class:`~prefopt.robots.lattice_cache.LatticeCacheWarning` saying how to get
+the exact one; ``method="exact"`` computes and caches the lattice when it is
+missing, ``method="hill_climb"`` always climbs, and ``lattice_file=`` reads a
+given file. The hill-climb (``source == "hill_climb"``) evaluates the physics
+on a coarse sub-lattice of the grid, interpolates it multilinearly (a cheap
+surrogate; the preference term is exact and separable), evaluates the
+surrogate's ``top_k`` grid points exactly and climbs over grid neighbours
+(``+-1`` index per parameter): a local optimum of the exact utility, not
+necessarily the best grid point. :attr:`ExoskeletonUtility.optimum_source`
+repeats the source of the last optimum found.
 """
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping
+import warnings
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +80,12 @@ from prefopt.robots.gait_parameters import (
 )
 from prefopt.robots.model import build_exoskeleton
 
-__all__ = ["MARGIN_SCALES", "ExoskeletonUtility", "SubjectOptimum"]
+__all__ = ["MARGIN_SCALES", "OPTIMUM_METHODS", "ExoskeletonUtility", "SubjectOptimum"]
+
+#: The ways :meth:`ExoskeletonUtility.optimum` finds the optimum.
+OPTIMUM_METHODS = ("auto", "exact", "hill_climb")
+#: Cache paths already warned about (the missing-lattice warning is shown once per path).
+_WARNED: set[str] = set()
 
 #: Scale of each feasibility margin (evaluation.MARGIN_NAMES) in the infeasibility penalty.
 MARGIN_SCALES = {
@@ -94,8 +108,9 @@ class SubjectOptimum(tuple):  # a tuple with attributes (no __slots__)
         x: ``6`` normalized grid point.
         utility: Its utility.
         source: How it was found: ``"hill_climb"`` (a local optimum of the
-            exact utility, see the module docstring) or the name of an
-            exhaustive search (e.g. ``"lattice"``: the exact best grid point).
+            exact utility, see the module docstring) or ``"lattice <path>
+            (exact best of ...)"``: the exact best gait of that lattice file
+            (of the whole grid, or how many of its gaits).
     """
 
     x: Tensor
@@ -268,37 +283,115 @@ class ExoskeletonUtility:
     def optimum(
         self,
         *,
+        method: str = "auto",
         coarse_levels: tuple[int, ...] = (3, 3, 2, 2, 2, 2),
         top_k: int = 20,
         lattice_file: str | Path | None = None,
+        workers: int | None = None,
+        lattice_levels: Sequence[int] | None = None,
     ) -> SubjectOptimum:
-        """The subject's best gait: the surrogate hill-climb, or a lattice file's best.
+        """The subject's best gait: exact from a lattice, or the surrogate hill-climb.
 
-        See the module docstring: the hill-climb's result is a local optimum of
-        the exact utility on the study grid and says so
-        (``source == "hill_climb"``); a lattice file gives the exact best of its
-        gaits. :attr:`optimum_source` repeats the source.
+        See the module docstring. :attr:`optimum_source` repeats the source.
 
         Args:
+            method: ``"auto"``: the exact optimum if the default lattice cache
+                of this subject's physics is there, else the hill-climb (with a
+                one-time :class:`~prefopt.robots.lattice_cache.LatticeCacheWarning`);
+                ``"exact"``: the exact optimum, evaluating and caching the
+                lattice first if it is missing (Dask, ``workers`` local
+                processes); ``"hill_climb"``: the hill-climb.
             coarse_levels: Lattice points per parameter for the surrogate.
             top_k: Surrogate-best grid points evaluated exactly.
-            lattice_file: A file of ``prefopt gait lattice``: the exact optimum over
-                its gaits (of the whole grid: the global optimum), instead of
-                the surrogate and the hill climb.
+            lattice_file: A file of ``prefopt gait lattice`` for this subject's
+                physics: the exact optimum over its gaits, instead of the cache.
+            workers: Local worker processes when ``"exact"`` evaluates the
+                lattice (default: the machine's cores).
+            lattice_levels: The sub-lattice of the cache (see
+                :func:`~prefopt.robots.lattice.lattice_indices`); None: the
+                whole grid (the exact global optimum).
 
         Returns:
             A :class:`SubjectOptimum`; it unpacks as ``(x_star, u_star)``: ``6``
             normalized grid point and its utility.
-        """
-        if lattice_file is not None:
-            from prefopt.robots.lattice import lattice_optimum
 
-            x_lattice, u_lattice, self.optimum_source = lattice_optimum(self, lattice_file)
-            return SubjectOptimum(x_lattice, u_lattice, self.optimum_source)
+        Raises:
+            InputDataError: On an unknown ``method``, bad ``coarse_levels`` or
+                ``lattice_levels``, or ``lattice_file`` with ``"hill_climb"``.
+            LatticeFileError: If ``lattice_file`` (or, with ``"exact"``, the
+                lattice computed) is not the lattice of this subject's physics.
+        """
+        from prefopt.robots import lattice
+
+        if method not in OPTIMUM_METHODS:
+            raise InputDataError(f"method must be one of {OPTIMUM_METHODS}, got {method!r}")
         if len(coarse_levels) != 6 or min(coarse_levels) < 1:
             raise InputDataError(
                 f"Expected 6 positive coarse_levels, got {tuple(coarse_levels)}."
             )
+        if lattice_levels is not None:
+            lattice_levels = tuple(lattice_levels)
+            lattice.lattice_indices(lattice_levels)  # checks them
+        found: tuple[Tensor, float, str] | None = None
+        reason: str | None = None
+        if lattice_file is not None:
+            if method == "hill_climb":
+                raise InputDataError(
+                    "lattice_file gives the exact optimum; drop it or method='hill_climb'"
+                )
+            found = lattice.lattice_optimum(self, lattice_file)
+        elif method == "exact":
+            found = lattice.cached_optimum(
+                self, levels=lattice_levels, compute=True, workers=workers
+            )
+        elif method == "auto":
+            try:
+                found = lattice.cached_optimum(self, levels=lattice_levels)
+            except InputDataError as err:  # physics that cannot be keyed: climb
+                reason = str(err)
+            if found is None:
+                self._warn_hill_climb(lattice_levels, reason)
+        if found is not None:
+            x_star, u_star, self.optimum_source = found
+            return SubjectOptimum(x_star, u_star, self.optimum_source)
+        best_key, best_u = self._hill_climb(coarse_levels, top_k)
+        x_star = indices_to_normalized(torch.tensor(best_key))
+        self.optimum_source = "hill_climb"
+        return SubjectOptimum(x_star, best_u, "hill_climb")
+
+    def _warn_hill_climb(self, levels: tuple[int, ...] | None, reason: str | None) -> None:
+        """Warn once per cache path that the optimum is the hill-climb, and how to get the exact."""
+        from prefopt.robots.lattice_cache import (
+            LatticeCacheWarning,
+            LatticePhysics,
+            default_lattice_path,
+        )
+
+        if reason is not None:
+            where, how = reason, "optimum(method='exact')"
+        else:
+            physics = LatticePhysics.from_evaluator(self.evaluator)
+            path = default_lattice_path(physics, levels)
+            where = f"no usable gait lattice is cached for this subject's physics at {path}"
+            if physics.config == LatticePhysics.from_evaluator().config:
+                flag = "" if levels is None else " --levels " + ",".join(map(str, levels))
+                how = f"`prefopt gait lattice{flag}` (or optimum(method='exact'))"
+            else:  # the command evaluates the default exoskeleton
+                how = "optimum(method='exact') (the subject's evaluator is not the default)"
+        if where in _WARNED:
+            return
+        _WARNED.add(where)
+        warnings.warn(
+            f"{where}; the optimum is the hill-climb's local optimum (source 'hill_climb'), "
+            f"not necessarily the best gait of the grid. Compute the exact one once with {how}.",
+            LatticeCacheWarning,
+            stacklevel=3,
+        )
+
+    def _hill_climb(
+        self, coarse_levels: tuple[int, ...], top_k: int
+    ) -> tuple[tuple[int, ...], float]:
+        """Grid index and utility of the surrogate hill-climb's local optimum."""
         nodes = [
             np.unique(np.round(np.linspace(0, n - 1, min(c, n))).astype(int))
             for n, c in zip(GAIT_GRID_SIZES, coarse_levels, strict=True)
@@ -342,9 +435,7 @@ class ExoskeletonUtility:
                 u = self._exact(tuple(moved))
                 if u > best_u + 1e-12:
                     best_key, best_u, improved = tuple(moved), u, True
-        x_star = indices_to_normalized(torch.tensor(best_key))
-        self.optimum_source = "hill_climb"
-        return SubjectOptimum(x_star, best_u, "hill_climb")
+        return best_key, best_u
 
     def _exact(self, key: tuple[int, ...]) -> float:
         x = indices_to_normalized(torch.tensor(key))

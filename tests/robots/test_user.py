@@ -13,6 +13,13 @@ from prefopt.robots.user import ExoskeletonUtility
 SMALL = (2, 2, 1, 1, 1, 1)
 
 
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    """An empty lattice cache: ``optimum()`` is the hill-climb, never the user's cache."""
+    monkeypatch.setenv("PREFOPT_CACHE_DIR", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
 @pytest.fixture(scope="module")
 def subject(evaluator: GaitEvaluator) -> ExoskeletonUtility:
     return ExoskeletonUtility(seed=0, evaluator=evaluator)
@@ -101,7 +108,9 @@ def test_optimum_says_which_it_is(subject: ExoskeletonUtility) -> None:
 
     best = subject.optimum(coarse_levels=SMALL, top_k=3)
     assert isinstance(best, SubjectOptimum)
-    assert best.source == "hill_climb"
+    assert best.source == "hill_climb"  # no lattice cached: the hill-climb, by default
+    forced = subject.optimum(method="hill_climb", coarse_levels=SMALL, top_k=3)
+    assert forced.source == "hill_climb" and forced.utility == best.utility
     x_star, u_star = best
     assert x_star is best.x and u_star == best.utility
     again = pickle.loads(pickle.dumps(best))

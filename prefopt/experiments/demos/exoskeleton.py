@@ -8,10 +8,11 @@ grid step per parameter, line points snapped to the grid), ``n = 1``,
 :class:`~prefopt.robots.ExoskeletonUtility`.
 
 Normalization of the utility: :math:`(u - u_0) / (u^* - u_0)`, with
-:math:`u^*` the subject's optimum (:meth:`ExoskeletonUtility.optimum`: by
-default a local optimum of the exact utility found from a coarse surrogate,
-``"hill_climb"``; with a ``prefopt gait lattice`` file the exact best of its
-gaits; the summary and the plots name the source) and :math:`u_0`
+:math:`u^*` the subject's optimum (:meth:`ExoskeletonUtility.optimum`: the
+exact best gait of the grid when ``prefopt gait lattice`` has cached it, or of
+a given lattice file; otherwise a local optimum of the exact utility found from
+a coarse surrogate, ``"hill_climb"``; the summary and the plots name the
+source) and :math:`u_0`
 the mean utility of :data:`NUM_REFERENCE_GAITS` uniformly random grid gaits
 (chance level, as "normalized scores" in RL: 0 = a random gait, 1 = the
 optimum). The utility's minimum is not used: a few infeasible gaits are so
@@ -233,7 +234,7 @@ def run_exoskeleton_demo(
     subject = ExoskeletonUtility(seed)
     optimum = subject.optimum(lattice_file=lattice_file)
     x_star, u_star = optimum
-    star_label = f"optimum ({optimum.source})"
+    star_label = f"optimum ({_short_source(optimum.source)})"
     reference = snap_normalized(
         torch.rand(NUM_REFERENCE_GAITS, 6, generator=gen, dtype=torch.float64)
     )
@@ -312,6 +313,7 @@ def run_exoskeleton_demo(
         x_star=x_star,
         u_star=u_star,
         star_label=star_label,
+        source=optimum.source,
         normalize=normalize,
         u_0=u_0,
         history=history,
@@ -323,6 +325,14 @@ def run_exoskeleton_demo(
     )
     (out / "summary.txt").write_text(summary + "\n")
     return summary
+
+
+def _short_source(source: str) -> str:
+    """An optimum's source for labels: a lattice file's path left out (the summary names it)."""
+    head, sep, rest = source.rpartition(" (")
+    if head.startswith("lattice ") and sep:
+        return f"lattice: {rest.removesuffix(')')}"
+    return source
 
 
 def _gait(x: Tensor) -> Any:
@@ -372,6 +382,7 @@ def _summary(**kw: Any) -> str:
         "",
         f"  true utility: recommended {u_rec:.4f}, {kw['star_label']} {u_star:.4f} "
         f"(normalized {n_rec:.3f})",
+        f"  optimum: {kw['source']}",
         f"  normalized utility: 0 = mean of {NUM_REFERENCE_GAITS} random gaits "
         f"({kw['u_0']:.4f}), 1 = optimum",
         f"  best executed gait: utility {float(h.values.max()):.4f} "
