@@ -12,7 +12,7 @@ Python ``hash()``) of
 
 * :data:`PHYSICS_REVISION`, which every change of the evaluator's numbers must
   bump (a new impact model, a new margin, a changed COT term);
-* the evaluator's configuration (:meth:`LatticePhysics.config`): its class,
+* the evaluator's configuration (:attr:`LatticePhysics.config`): its class,
   every constructor setting and every plain setting of it and of its
   :class:`~prefopt.robots.gait.GaitGenerator`;
 * the :class:`~prefopt.robots.model.ExoskeletonSpec` and the SHA-256 of the
@@ -34,6 +34,7 @@ temporary name and renamed (atomic), and the same key gives the same content.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import hashlib
 import inspect
@@ -96,11 +97,22 @@ class LatticeCacheWarning(PrefoptWarning):
 
 
 def _canonical(value: Any) -> Any:
-    """``value`` as JSON-able plain data: sorted dicts, lists, finite floats or their repr."""
+    """``value`` as JSON-able plain data: sorted dicts, lists, finite floats or their repr.
+
+    Enums become their values and dataclasses their type name and fields, so a
+    setting of either kind keys too; anything else is refused (never keyed by
+    an address or a ``hash()``).
+    """
     if isinstance(value, dict):
         return {str(k): _canonical(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
     if isinstance(value, list | tuple):
         return [_canonical(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return _canonical(value.value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        kind = type(value)
+        fields = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+        return _canonical({"type": f"{kind.__module__}.{kind.__qualname__}", **fields})
     if hasattr(value, "tolist"):  # numpy arrays and scalars, torch tensors
         return _canonical(value.tolist())
     if isinstance(value, float) and not math.isfinite(value):
@@ -129,7 +141,8 @@ class LatticePhysics:
         evaluator_class: The evaluator's class (pickled by reference).
         spec: Wearer and device (:class:`~prefopt.robots.model.ExoskeletonSpec`).
         settings: The evaluator's constructor settings, ``(name, value)`` pairs.
-        config: The canonical configuration of the key (:meth:`config`).
+        config: The canonical configuration the key hashes (class, every
+            setting, spec, URDF hash; see the module docstring).
     """
 
     evaluator_class: type

@@ -185,3 +185,18 @@ def test_spec_fields_all_enter_the_key(physics):
     changed = replace(spec, friction=0.6)
     ev = GaitEvaluator(build_exoskeleton(changed))
     assert lc.lattice_key(lc.LatticePhysics.from_evaluator(ev)) != lc.lattice_key(physics)
+
+
+def test_settings_are_keyed_by_value_never_by_identity():
+    import enum
+
+    class Model(enum.Enum):
+        RIGID = "rigid"
+
+    spec = ExoskeletonSpec()
+    keyed = lc._canonical({"b": Model.RIGID, "a": spec, "c": (1.0, float("inf"))})
+    assert list(keyed) == ["a", "b", "c"]
+    assert keyed["b"] == "rigid" and keyed["c"] == [1.0, "inf"]
+    assert keyed["a"]["type"].endswith("ExoskeletonSpec") and keyed["a"]["body_mass"] == 70.0
+    with pytest.raises(InputDataError, match="cannot key a setting of type object"):
+        lc._canonical({"x": object()})
