@@ -17,6 +17,12 @@ def _restore_torch_rng():
     torch.random.set_rng_state(state)
 
 
+@pytest.fixture(autouse=True)
+def _private_lattice_cache(tmp_path_factory, monkeypatch):
+    """No test reads or writes the user's gait-lattice cache."""
+    monkeypatch.setenv("PREFOPT_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "cache"))
+
+
 @pytest.fixture
 def tkwargs():
     return {"dtype": torch.float64, "device": torch.device("cpu")}

@@ -66,6 +66,7 @@ from prefopt.robots.impact import (
     rigid_heel_strike,
 )
 from prefopt.robots.kinematics import IKTarget, leg_ik, whole_body_ik
+from prefopt.robots.lattice_cache import LatticeCacheWarning, LatticeFileError
 from prefopt.robots.model import (
     ExoskeletonModel,
     ExoskeletonSpec,
@@ -105,6 +106,8 @@ __all__ = [
     "GaitParameters",
     "HeelStrike",
     "IKTarget",
+    "LatticeCacheWarning",
+    "LatticeFileError",
     "SubjectOptimum",
     "available_torque",
     "build_exoskeleton",

@@ -79,7 +79,7 @@ __all__ = [
 #: Revision of the gait physics (generator, dynamics, impact, COT, margins).
 #: Bump it with every change of the numbers the evaluator returns: it is part of
 #: every lattice key, so the cached lattices of the old physics are no longer used.
-PHYSICS_REVISION = 1
+PHYSICS_REVISION = 2
 
 #: Schema-metadata entry of a lattice file.
 METADATA_KEY = b"prefopt.lattice"
