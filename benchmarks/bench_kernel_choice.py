@@ -5,7 +5,8 @@ Run by hand:
 (``--seeds 5 --sizes 60 200`` by default).
 
 Both models are ``PreferenceGP`` (the same Laplace solver and the same probit link,
-BoTorch's :math:`\Phi((f_w - f_l) / \sqrt 2)`), fitted with
+BoTorch's :math:`\Phi((f_w - f_l) / \sqrt 2)`, evaluated exactly: ``ProbitLikelihood()``,
+not the default's clamp, so that only the kernels differ), fitted with
 ``fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model.likelihood, model))``;
 only the kernel's priors, constraints and initial values differ:
 
@@ -36,7 +37,12 @@ import torch
 from botorch.fit import fit_gpytorch_mll
 from botorch.test_functions.synthetic import Branin, Hartmann
 
-from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP, prefopt_kernel
+from prefopt.models import (
+    LaplaceMarginalLogLikelihood,
+    PreferenceGP,
+    ProbitLikelihood,
+    prefopt_kernel,
+)
 
 DT = torch.float64
 
@@ -111,7 +117,7 @@ def main() -> None:
                     X, comps, Xt = problem(name, n, sigma, seed)
                     for kernel in rows:
                         covar = None if kernel == "default" else prefopt_kernel(X.shape[-1])
-                        model = PreferenceGP(X, comps, covar_module=covar)
+                        model = PreferenceGP(X, comps, ProbitLikelihood(), covar_module=covar)
                         seconds, trouble = fit(model)
                         acc, logp = evaluate(model.eval(), name, Xt)
                         scale = float(model.covar_module.outputscale.detach())

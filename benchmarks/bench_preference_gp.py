@@ -7,8 +7,10 @@ or negated Hartmann-6 (``d = 6``), comparison noise ``N(0, 0.1^2)`` on each
 utility, float64, one thread. Both models get deep copies of the same kernel
 (BoTorch's ``PairwiseGP`` default: ``ScaleKernel(RBFKernel(ard))`` with
 Gamma(2.4, 2.7) lengthscale and SmoothedBox(0.01, 100) outputscale priors and
-BoTorch's constraints) and the same probit link (``PreferenceGP`` uses
-``ProbitLikelihood(noise=1)``, i.e. BoTorch's link Phi(delta / sqrt 2), and ``nugget=0``).
+BoTorch's constraints) and the same probit link (``PreferenceGP``'s default, BoTorch's
+link Phi(delta / sqrt 2) with its clamp at |z| <= 3, the same model as ``PairwiseGP``'s;
+``--likelihood exact``: ``ProbitLikelihood(noise=1)``, the link without the clamp), and
+``nugget=0``.
 
 Measured per size: construction (incl. the first MAP), ``fit_gpytorch_mll``,
 posterior mean + variance at 1,000 test points, analytic EUBO on a
@@ -173,6 +175,7 @@ def timed(
 
 
 KERNEL = "prefopt"  # set by --kernel
+LIKELIHOOD = "pairwise"  # set by --likelihood
 
 
 def shared_kernel(d: int, batch_shape: torch.Size = NO_BATCH) -> ScaleKernel:
@@ -269,7 +272,7 @@ def build_prefopt(X: Tensor, comps: Tensor, kernel: ScaleKernel) -> PreferenceGP
     model = PreferenceGP(
         X,
         comps,
-        likelihood=ProbitLikelihood(noise=1.0),
+        likelihood=ProbitLikelihood(noise=1.0) if LIKELIHOOD == "exact" else None,
         covar_module=copy.deepcopy(kernel),
         nugget=0.0,
     )
@@ -610,6 +613,12 @@ def main(argv: list[str] | None = None) -> None:
         default="prefopt",
         help="the kernel and priors both models share (see shared_kernel)",
     )
+    ap.add_argument(
+        "--likelihood",
+        choices=["pairwise", "exact"],
+        default="pairwise",
+        help="PreferenceGP's link: the default (PairwiseGP's clamped probit) or the exact probit",
+    )
     ap.add_argument("--skip-botorch-above", type=int, default=None, help="no PairwiseGP for n > N")
     ap.add_argument(
         "--skip-botorch-fit-above",
@@ -643,8 +652,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=str, default=None, help="write the markdown table here")
     args = ap.parse_args(argv)
-    global KERNEL
+    global KERNEL, LIKELIHOOD
     KERNEL = args.kernel
+    LIKELIHOOD = args.likelihood
     TIMING.repeats = max(1, args.repeats)
     TIMING.repeat_budget = args.repeat_budget
 
@@ -652,7 +662,7 @@ def main(argv: list[str] | None = None) -> None:
         f"prefopt PreferenceGP vs BoTorch PairwiseGP — python {platform.python_version()}, "
         f"torch {torch.__version__}, gpytorch {gpytorch.__version__}, botorch {botorch.__version__}, "
         f"threads {torch.get_num_threads()}, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, "
-        f"seed {args.seed}, {platform.processor() or platform.machine()}"
+        f"seed {args.seed}, likelihood {args.likelihood}, {platform.processor() or platform.machine()}"
     )
     print(header, flush=True)
     rows: list[tuple[int, int, Result, Result | None]] = []

@@ -6,10 +6,13 @@ r"""Utility models with posteriors, as BoTorch models.
 - :class:`LaplaceMarginalLogLikelihood`: for ``fit_gpytorch_mll``.
 - Bayesian linear utilities (DPS credit assignment): :class:`BayesianLinearRegressionUtility`,
   :class:`BayesianLogisticUtility`, :class:`GPRegressionCreditUtility` and their kernels.
-- Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood`.
+- Likelihoods: :class:`ProbitLikelihood`, :class:`LogisticLikelihood` (exact links);
+  the default is BoTorch ``PairwiseGP``'s clamped probit
+  (:class:`~prefopt.models.botorch_likelihoods.PairwiseProbit`).
 - Kernels: :func:`default_covar_module` (BoTorch ``PairwiseGP``'s, the default),
-  :func:`prefopt_kernel` (the recommended option), :class:`KroneckerDeltaKernel`
-  (the lengthscale-0 kernel of the DPS presets).
+  :func:`prefopt_kernel` (the recommended option, with the exact
+  ``ProbitLikelihood()``), :class:`KroneckerDeltaKernel` (the lengthscale-0 kernel
+  of the DPS presets).
 - :mod:`prefopt.models.laplace`: the pure batched Laplace kernels.
 - :mod:`prefopt.models.rbf_gram`: the fused pair Gram / cross-covariance of the
   default ``ScaleKernel(RBFKernel)`` with analytic hyperparameter gradients.

@@ -13,21 +13,29 @@ logit one clamps the difference to :math:`|z| \le 8` in its probability only.
 and :class:`PairwiseLogit`, which reproduce those clamps, so that
 ``PreferenceGP(X, comps, likelihood=PairwiseProbitLikelihood())`` is exactly
 ``PairwiseGP``'s model: the same mode, posterior and evidence (and so the same
-fitted hyperparameters).
+fitted hyperparameters). ``PairwiseProbit()`` is also ``PreferenceGP``'s default
+(``likelihood=None``), as ``PairwiseProbitLikelihood()`` is ``PairwiseGP``'s.
 prefopt's own ``ProbitLikelihood`` / ``LogisticLikelihood`` evaluate the link
 exactly, without a clamp.
 
 The clamped probit's gradient is :math:`r(\bar z)` with :math:`\bar z` the clamped
 difference and :math:`r` the inverse Mills ratio; the mode solves that gradient's
 root, which is the maximum of the log-likelihood extended linearly beyond the
-clamp (:meth:`PairwiseProbit.link_terms`). The evidence reads the clamped
-log-likelihood :math:`\log\Phi(\bar z)` (``log_p``), as BoTorch's MLL.
+clamp (:meth:`PairwiseProbit.link_terms`); Newton iterates with that extension's
+curvature (0 beyond the clamp, :meth:`PairwiseProbit.mode_terms`), the posterior
+uses BoTorch's Hessian (the curvature of :math:`\log\Phi` at :math:`\bar z`). The
+evidence reads the clamped log-likelihood :math:`\log\Phi(\bar z)` (``log_p``)
+and is differentiated as ``PairwiseGP``'s (two Newton steps in the utilities
+from the detached mode), :meth:`PairwiseProbit.saturation` telling
+:func:`~prefopt.models.laplace.evidence_gradient` where that differs from the
+Laplace evidence of the extended link.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import torch
 from torch import Tensor
 
 from prefopt.exceptions import UnsupportedError
@@ -42,9 +50,9 @@ _LOGIT_LIM = 8.0  # BoTorch's PairwiseLogitLikelihood._logit_lim
 class PairwiseProbit(ProbitLikelihood):
     r"""BoTorch's ``PairwiseProbitLikelihood``: probit, noise 1, :math:`|z|` clamped to 3.
 
-    ``clamp_limit`` marks a likelihood whose evidence is BoTorch's formula with the
-    clamped ``log_p`` (:class:`~prefopt.models.mll.LaplaceMarginalLogLikelihood`
-    evaluates it that way where the clamp is active at the mode).
+    ``PreferenceGP``'s default likelihood. ``clamp_limit`` is the clamp;
+    :meth:`saturation` marks the rows beyond it, where the evidence follows
+    ``PairwiseGP``'s formula with the clamped :meth:`log_p`.
     """
 
     name = "pairwise_probit"
@@ -53,6 +61,9 @@ class PairwiseProbit(ProbitLikelihood):
     def __init__(self) -> None:
         """Create the likelihood (noise 1, as BoTorch's)."""
         super().__init__(noise=1.0)
+
+    def _clamped(self, z: Tensor) -> Tensor:
+        return z.clamp(-self.clamp_limit, self.clamp_limit)
 
     def link_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         r"""Terms at the clamped :math:`\bar z`; the log extended linearly beyond it.
@@ -66,19 +77,33 @@ class PairwiseProbit(ProbitLikelihood):
             :math:`r(\pm 3)` (so that its gradient is BoTorch's), and the curvature
             :math:`c` of :math:`\log\Phi` at :math:`\bar z` (BoTorch's Hessian).
         """
-        zc = z.clamp(-self.clamp_limit, self.clamp_limit)
+        zc = self._clamped(z)
         log_cdf, mills, curv = super().link_terms(zc)
         return log_cdf + mills * (z - zc), mills, curv
 
+    def mode_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        r""":meth:`link_terms` with the curvature of :math:`G`: 0 beyond the clamp."""
+        log_g, mills, curv = self.link_terms(z)
+        return log_g, mills, curv * (z.abs() <= self.clamp_limit).to(curv)
+
     def curvature_terms(self, z: Tensor) -> tuple[Tensor, Tensor]:
-        zc = z.clamp(-self.clamp_limit, self.clamp_limit)
-        curv, d_curv = super().curvature_terms(zc)
+        curv, d_curv = super().curvature_terms(self._clamped(z))
         return curv, d_curv * (z.abs() < self.clamp_limit).to(z)
+
+    def evidence_log_link(self, z: Tensor) -> Tensor:
+        r""":math:`\log\Phi(\bar z)`, BoTorch's clamped log-likelihood (`batch_shape x m`)."""
+        return ProbitLikelihood.link_terms(self, self._clamped(z))[0]
+
+    def saturation(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        r"""Rows beyond the clamp and BoTorch's curvature :math:`c(\pm 3)` on them."""
+        flat = z.abs() > self.clamp_limit
+        curv = super().link_terms(self._clamped(z))[2]
+        return flat, torch.where(flat, curv, torch.zeros_like(curv))
 
     def log_p(self, utility: Tensor, D: Tensor) -> Tensor:
         r"""BoTorch's ``log_p``: :math:`\log\Phi(\bar z)` (`batch x m`)."""
         z, _ = self._pairwise_z(utility, D)
-        return ProbitLikelihood.link_terms(self, z.clamp(-self.clamp_limit, self.clamp_limit))[0]
+        return self.evidence_log_link(z)
 
 
 class PairwiseLogit(LogisticLikelihood):
@@ -95,20 +120,29 @@ class PairwiseLogit(LogisticLikelihood):
         """Create the likelihood (noise 1, as BoTorch's)."""
         super().__init__(noise=1.0)
 
+    def evidence_log_link(self, z: Tensor) -> Tensor:
+        r""":math:`\log\sigma(\bar z)`, BoTorch's clamped log-likelihood (`batch_shape x m`)."""
+        return LogisticLikelihood.link_terms(self, z.clamp(-self.clamp_limit, self.clamp_limit))[0]
+
+    def saturation(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """Rows beyond the clamp of ``log_p``; the curvature is exact (no excess)."""
+        return z.abs() > self.clamp_limit, torch.zeros_like(z)
+
     def log_p(self, utility: Tensor, D: Tensor) -> Tensor:
         r"""BoTorch's ``log_p``: :math:`\log\sigma(\bar z)` (`batch x m`)."""
         z, _ = self._pairwise_z(utility, D)
-        return self.link_terms(z.clamp(-self.clamp_limit, self.clamp_limit))[0]
+        return self.evidence_log_link(z)
 
 
 def as_comparison_likelihood(likelihood: Any) -> ComparisonLikelihood:
     """The prefopt likelihood of the same meaning as ``likelihood``.
 
     Args:
-        likelihood: ``None`` (BoTorch's link, evaluated exactly:
-            ``ProbitLikelihood(noise=1)``), a prefopt
+        likelihood: ``None`` (``PairwiseGP``'s default, BoTorch's clamped probit:
+            :class:`PairwiseProbit`), a prefopt
             :class:`~prefopt.models.likelihoods.ComparisonLikelihood` (returned as
-            is), or a BoTorch ``PairwiseProbitLikelihood`` /
+            is, e.g. ``ProbitLikelihood(noise=1)`` for the same link evaluated
+            exactly), or a BoTorch ``PairwiseProbitLikelihood`` /
             ``PairwiseLogitLikelihood``.
 
     Returns:
@@ -119,7 +153,7 @@ def as_comparison_likelihood(likelihood: Any) -> ComparisonLikelihood:
             BoTorch's ``PairwiseLikelihood`` (its link is not known in closed form).
     """
     if likelihood is None:
-        return ProbitLikelihood(noise=1.0)
+        return PairwiseProbit()
     if isinstance(likelihood, ComparisonLikelihood):
         return likelihood
     from botorch.models.likelihoods.pairwise import (

@@ -98,8 +98,15 @@ def prefopt_kernel(dim: int | None, batch_shape: torch.Size = torch.Size()) -> S
     initial value, is reached in about half the evidence evaluations
     (``benchmarks/bench_preference_gp.py``).
 
+    prefopt's recommended option is this kernel with the exact probit link
+    (``ProbitLikelihood()``: no clamp, so the gradient of the evidence is its
+    derivative and nearly noise-free comparisons are not truncated at
+    :math:`|z| = 3`), rather than the default's BoTorch clamp.
+
     Example:
-        >>> model = PreferenceGP(X, comps, covar_module=prefopt_kernel(X.shape[-1]))
+        >>> model = PreferenceGP(
+        ...     X, comps, ProbitLikelihood(), covar_module=prefopt_kernel(X.shape[-1])
+        ... )
 
     Args:
         dim: Input dimension (one lengthscale per dimension), or ``None`` for one.

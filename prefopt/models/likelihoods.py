@@ -86,6 +86,37 @@ class ComparisonLikelihood(PairwiseLikelihoodMethods, Module):
         """
         raise NotImplementedError
 
+    def mode_terms(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        r"""The terms the Newton solve of the mode iterates with (`batch_shape x m` each).
+
+        As :meth:`link_terms`, whose curvature is the derivative of its slope for
+        an exact link. A link whose posterior curvature is not that derivative
+        (:class:`~prefopt.models.botorch_likelihoods.PairwiseProbit`) gives the
+        derivative here, so that Newton converges quadratically to the same mode.
+        """
+        return self.link_terms(z)
+
+    def evidence_log_link(self, z: Tensor) -> Tensor:
+        r"""The log-likelihood the Laplace evidence reads at the mode (`batch_shape x m`).
+
+        :math:`\log g(z)` (:meth:`link_terms`) unless a subclass clamps it.
+        """
+        return self.link_terms(z)[0]
+
+    def saturation(self, z: Tensor) -> tuple[Tensor, Tensor] | None:
+        r"""Where the evidence of a clamped link departs from the Laplace evidence.
+
+        ``None`` for an exact link. A clamped link
+        (:mod:`prefopt.models.botorch_likelihoods`) returns ``(flat, excess)``,
+        each `batch_shape x m`: the rows where :meth:`evidence_log_link` is flat
+        while the slope of the mode's equation is not, and the posterior
+        curvature in excess of the derivative of that slope
+        (:meth:`link_terms` minus :meth:`mode_terms` curvature). The evidence
+        and its gradient then follow ``PairwiseGP``'s computation
+        (:func:`~prefopt.models.laplace.evidence_gradient`).
+        """
+        return None
+
     def curvature_derivative(self, z: Tensor) -> Tensor:
         r"""Derivative of the curvature :math:`-\frac{d^2}{dz^2} \log g(z)` (evidence gradients)."""
         return self.curvature_terms(z)[1]

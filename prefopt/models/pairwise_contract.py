@@ -302,7 +302,6 @@ class PairwiseGPContract(Module):
             return utility
         return utility[..., self.consolidated_indices]
 
-
     # ------------------------------------- what BoTorch's Laplace MLL reads
     @property
     def consolidated_datapoints(self) -> Tensor | None:
@@ -349,9 +348,13 @@ class PairwiseGPContract(Module):
 
     @property
     def likelihood_hess(self) -> Tensor | None:
-        r"""`batch_shape x n x n` Hessian of the negative log likelihood at :attr:`utility`.
+        r"""`batch_shape x n x n` Hessian of the negative log likelihood at the mode.
 
-        ``PairwiseGP``'s ``likelihood_hess``, read by BoTorch's
+        :math:`D^\top \Lambda D / s^2` with the Laplace state's curvature. In
+        training mode, with a clamp binding at the mode, it is taken where
+        ``PairwiseGP`` takes it, after the first of its two Newton steps
+        (:func:`~prefopt.models.laplace.pairwise_gp_state`), so that its gradient is
+        ``PairwiseGP``'s. ``PairwiseGP``'s ``likelihood_hess``, read by BoTorch's
         ``PairwiseLaplaceMarginalLogLikelihood``; that MLL's formula knows neither
         comparison weights nor kinds of other noise, so both are refused here.
 
@@ -373,4 +376,10 @@ class PairwiseGPContract(Module):
                 "or kinds: got weights other than 1 or kinds of another noise; use "
                 "prefopt.models.LaplaceMarginalLogLikelihood(model.likelihood, model)"
             )
-        return likelihood.negative_log_hessian_sum(utility=self.utility, D=self.D)
+        # the curvature of the Laplace state: at the mode in eval mode; in training
+        # mode at PairwiseGP's first Newton step (differentiable, as PairwiseGP's)
+        state = self.laplace_state(differentiable=self.training)
+        D = cast(Tensor, self.D)
+        scale = likelihood.scale(torch.zeros((), dtype=torch.long)).to(D)
+        lam = (state.sqrt_lam * state.sqrt_lam / (scale * scale)).to(D)  # batch x m
+        return D.transpose(-1, -2) @ (lam.unsqueeze(-1) * D)

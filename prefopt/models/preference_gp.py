@@ -14,14 +14,15 @@ arguments in the same order, ``PreferenceGP(None, None)`` for a prior-only model
 ``set_train_data``, ``construct_inputs`` from a ``RankingDataset``, the
 ``utility``, ``datapoints`` and ``comparisons`` attributes, consolidation of
 near-duplicate datapoints, ``state_dict`` layout and, by default, exactly
-``PairwiseGP``'s model (kernel, priors, initial values, probit link). Code written
-against ``PairwiseGP`` runs unchanged. Differences: torch Newton on any device
-instead of scipy on CPU, comparisons stored by index instead of a dense
-``m x n`` matrix, a batched solve instead of a loop, per-comparison weights
-(0 = padding) and kinds (preference / coactive, with their own noise), warm
-starts in ``condition_on_observations`` and during hyperparameter fitting, and a
-lazy mode (computed on first use and cached while the hyperparameters are
-unchanged).
+``PairwiseGP``'s model (kernel, priors, initial values, probit link with its clamp
+at :math:`|z| \le 3`): the same mode, posterior, evidence, evidence gradient and
+fitted hyperparameters. Code written against ``PairwiseGP`` runs unchanged.
+Differences: torch Newton on any device instead of scipy on CPU, comparisons
+stored by index instead of a dense ``m x n`` matrix, a batched solve instead of
+a loop, per-comparison weights (0 = padding) and kinds (preference / coactive,
+with their own noise), warm starts in ``condition_on_observations`` and during
+hyperparameter fitting, and a lazy mode (computed on first use and cached while
+the hyperparameters are unchanged).
 
 .. [Chu2005preference] W. Chu and Z. Ghahramani. Preference learning with
    Gaussian processes. ICML 2005.
@@ -73,6 +74,7 @@ from prefopt.validation import (
 
 __all__ = ["PreferenceGP", "default_covar_module"]
 
+
 def _to(module: Any, like: Tensor) -> Any:
     """``module.to(like)`` unless its floating tensors already match (cheap check)."""
     for t in (*module.parameters(), *module.buffers()):
@@ -107,10 +109,7 @@ def _frozen_zero_mean(like: Tensor | None = None) -> ConstantMean:
     """
     mean = ConstantMean.__new__(ConstantMean)
     mean.__dict__.update(
-        {
-            k: v.copy() if isinstance(v, dict | set) else v
-            for k, v in _ZERO_MEAN.__dict__.items()
-        }
+        {k: v.copy() if isinstance(v, dict | set) else v for k, v in _ZERO_MEAN.__dict__.items()}
     )
     dtype, device = (torch.float64, None) if like is None else (like.dtype, like.device)
     mean._buffers["raw_constant"] = torch.zeros((), dtype=dtype, device=device)
@@ -205,10 +204,14 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
                 :class:`~prefopt.models.likelihoods.ComparisonLikelihood`, or BoTorch's
                 ``PairwiseProbitLikelihood`` / ``PairwiseLogitLikelihood`` (read with
                 their meaning, clamps included, :mod:`prefopt.models.botorch_likelihoods`).
-                Default: BoTorch's probit link with unit noise,
-                :math:`\Phi((f_w - f_l) / \sqrt 2)`, evaluated exactly
-                (``ProbitLikelihood(noise=1)``; pass ``PairwiseProbitLikelihood()``
-                for ``PairwiseGP``'s clamped numerics).
+                Default: ``PairwiseGP``'s, BoTorch's probit link with unit noise,
+                :math:`\Phi((f_w - f_l) / \sqrt 2)`, with its clamp of the
+                standardized difference to :math:`|z| \le 3`
+                (:class:`~prefopt.models.botorch_likelihoods.PairwiseProbit`): the
+                mode, posterior, evidence and its gradient are ``PairwiseGP``'s.
+                ``ProbitLikelihood(noise=1)`` is the same link evaluated exactly (no
+                clamp; prefopt's recommended option with
+                :func:`~prefopt.models.kernels.prefopt_kernel`).
             covar_module: Kernel of the latent utility (default
                 :func:`~prefopt.models.kernels.default_covar_module`, exactly
                 ``PairwiseGP``'s; prefopt's recommended option is
@@ -704,7 +707,9 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
         """Laplace log evidence (`batch_shape`), differentiable in the hyperparameters.
 
         Newton is warm-started from the last mode; the gradient is analytic
-        (:func:`~prefopt.models.laplace.laplace_evidence`).
+        (:func:`~prefopt.models.laplace.laplace_evidence`). With the default
+        (clamped) likelihood this is ``PairwiseGP``'s evidence and gradient, also
+        where the clamp binds (:func:`~prefopt.models.laplace.evidence_gradient`).
         """
         X, _, weights, _ = self._require_data("the evidence")
         key = self._key()
@@ -731,50 +736,7 @@ class PreferenceGP(PairwiseGPContract, Model, GP, FantasizeMixin):
             fused = laplace.laplace_evidence(M, self.likelihood, weights, **options)
         value, state = fused
         self._state, self._cache_key, self._warm_beta = state, key, state.beta
-        limit = getattr(self.likelihood, "clamp_limit", None)
-        if limit is not None and bool((state.z.detach().abs() > limit).any()):
-            return self._clamped_evidence()
         return value
-
-    def _clamped_evidence(self) -> Tensor:
-        r"""``PairwiseGP``'s Laplace evidence, clamped ``log_p`` included (`batch_shape`).
-
-        For :class:`~prefopt.models.botorch_likelihoods.PairwiseProbit` /
-        ``PairwiseLogit`` where a comparison's difference at the mode exceeds the
-        clamp: BoTorch's formula (Chu and Ghahramani 2005, eq. 12, with
-        :math:`\log g(\bar z)` and BoTorch's Hessian), differentiated as
-        ``PairwiseGP`` does, through two Newton steps in the utilities from the
-        (detached) mode, so that fitting finds ``PairwiseGP``'s hyperparameters.
-        """
-        from linear_operator.utils.cholesky import psd_safe_cholesky
-
-        X, _, weights, _ = self._require_data("the evidence")
-        state = self.laplace_state()
-        Xt = self._transform(X)
-        K = self.prior_covariance(Xt, Xt)
-        with torch.no_grad():
-            x = (state.beta.unsqueeze(-1) * self._observations().cross(K)).sum(-2)  # batch x n
-        D = cast(Tensor, self.D).to(x)
-        likelihood: Any = self.likelihood
-        w = weights.to(x)
-        L = psd_safe_cholesky(K)
-        eye = torch.eye(K.shape[-1], dtype=K.dtype, device=K.device)
-
-        def derivatives(u: Tensor) -> tuple[Tensor, Tensor]:
-            z, scale = likelihood._pairwise_z(u, D)
-            _, d1, curv = likelihood.link_terms(z)
-            grad = -((w * d1 / scale).unsqueeze(-2) @ D).squeeze(-2)  # batch x n
-            hess = D.transpose(-1, -2) @ ((w * curv / (scale * scale)).unsqueeze(-1) * D)
-            return grad, hess
-
-        for _ in range(2):
-            grad, H = derivatives(x)
-            g = torch.cholesky_solve(x.unsqueeze(-1), L) + grad.unsqueeze(-1)
-            x = x - torch.linalg.solve(eye + K @ H, K @ g).squeeze(-1)
-        log_lik = (w * likelihood.log_p(x, D)).sum(-1)
-        quad = 0.5 * (x.unsqueeze(-2) @ torch.cholesky_solve(x.unsqueeze(-1), L))
-        neg_log_post = quad.reshape(x.shape[:-1]) - log_lik
-        return -neg_log_post.clamp(min=0) - 0.5 * torch.logdet(eye + K @ H)
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> PreferenceGP:
         self = super()._apply(fn, *args, **kwargs)

@@ -36,7 +36,7 @@ def _hyper(model: torch.nn.Module) -> torch.Tensor:
 
 def test_botorch_objects_become_the_clamped_likelihoods() -> None:
     X, comps = _problem(0)
-    assert type(PreferenceGP(X, comps).likelihood) is ProbitLikelihood  # exact link
+    assert type(PreferenceGP(X, comps).likelihood) is PairwiseProbit  # PairwiseGP's default
     probit = PreferenceGP(X, comps, likelihood=PairwiseProbitLikelihood())
     logit = PreferenceGP(X, comps, likelihood=PairwiseLogitLikelihood())
     assert type(probit.likelihood) is PairwiseProbit

@@ -69,13 +69,19 @@ def test_batched_fit_equals_separate_fits():
     X = torch.stack([d[0] for d in data])
     comps = torch.stack([d[1] for d in data])
     from prefopt.models import default_covar_module
+    from prefopt.models.likelihoods import ProbitLikelihood
 
-    batched = PreferenceGP(X, comps, covar_module=default_covar_module(2, torch.Size([3])))
+    # the exact probit: its gradient is the evidence's, so L-BFGS-B reaches the optimum
+    # of each member (BoTorch's clamped default differentiates PairwiseGP's way, which
+    # is not the derivative of its value where the clamp binds)
+    batched = PreferenceGP(
+        X, comps, ProbitLikelihood(), covar_module=default_covar_module(2, torch.Size([3]))
+    )
     fit_gpytorch_mll(
         LaplaceMarginalLogLikelihood(batched), optimizer_kwargs={"options": {"maxiter": 200}}
     )
     for b in range(3):
-        single = PreferenceGP(X[b], comps[b])
+        single = PreferenceGP(X[b], comps[b], ProbitLikelihood())
         fit_gpytorch_mll(
             LaplaceMarginalLogLikelihood(single), optimizer_kwargs={"options": {"maxiter": 200}}
         )

@@ -71,7 +71,9 @@ def test_manual_adam_loops_of_both_mlls_take_the_same_steps() -> None:
 )
 def test_manual_loop_stays_at_the_fit_optimum(mll_class: type) -> None:
     X, comps = _problem()
-    model = PreferenceGP(X, comps)
+    # the exact probit: a fit's optimum is a stationary point of its evidence (BoTorch's
+    # clamped default's gradient is not its value's derivative where the clamp binds)
+    model = PreferenceGP(X, comps, ProbitLikelihood())
     tight = {"options": {"ftol": 1e-15, "gtol": 1e-9}}
     fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model.likelihood, model), optimizer_kwargs=tight)
     start = _params(model)

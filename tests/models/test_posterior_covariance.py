@@ -5,6 +5,7 @@ import torch
 from gpytorch.kernels import MaternKernel, ScaleKernel
 
 from prefopt.models import PreferenceGP, laplace, prefopt_kernel
+from prefopt.models.likelihoods import ProbitLikelihood
 from prefopt.models.posterior_covariance import LaplacePosteriorCovariance, column_squares
 from prefopt.models.rbf_gram import fused_pair_cross, fused_posterior_root
 
@@ -128,7 +129,11 @@ def test_other_kernels_take_the_generic_path_with_the_same_answer():
 
 
 def _saturated_model(batch=()):
-    """Clear winners under a large outputscale: most comparisons are flat at the mode."""
+    """Clear winners under a large outputscale: most comparisons are flat at the mode.
+
+    The exact probit, whose curvature vanishes for clear winners (BoTorch's clamped
+    default keeps it at its value at the clamp).
+    """
     g = torch.Generator().manual_seed(3)
     n, m = 160, 80
     X = torch.rand(*batch, n, 1, dtype=torch.float64, generator=g)
@@ -142,7 +147,9 @@ def _saturated_model(batch=()):
     kernel.base_kernel.lengthscale = 0.3
     weights = torch.ones(*batch, m, dtype=torch.float64)
     weights[..., -10:] = 0.0  # padding rows are flat too
-    model = PreferenceGP(X, comps, covar_module=kernel, weights=weights).eval()
+    model = PreferenceGP(
+        X, comps, ProbitLikelihood(noise=1.0), covar_module=kernel, weights=weights
+    ).eval()
     return model, g
 
 
@@ -267,7 +274,11 @@ def test_batched_padding_row_kept_for_another_member_gives_a_finite_exact_mean()
     weights[:, -10:] = 0.0
     weights[0, curved[0]] = 0.0  # padding in member 0 only
     padded = PreferenceGP(
-        model.datapoints, model.comparisons, covar_module=model.covar_module, weights=weights
+        model.datapoints,
+        model.comparisons,
+        ProbitLikelihood(noise=1.0),
+        covar_module=model.covar_module,
+        weights=weights,
     ).eval()
     state = padded.laplace_state()
     assert laplace.curved_rows(state, 400) is not None  # rows are left out

@@ -7,6 +7,7 @@ import torch
 
 from prefopt.exceptions import ModelFittingError
 from prefopt.models import PreferenceGP, laplace, prefopt_kernel, triangular
+from prefopt.models.likelihoods import ProbitLikelihood
 
 
 @contextlib.contextmanager
@@ -162,7 +163,10 @@ def test_a_new_mode_starts_without_the_inverse():
 
 
 def _saturated_model(n=1400, m=700):
-    """Clear winners under a large outputscale, and padding: flat rows at the mode."""
+    """Clear winners under a large outputscale, and padding: flat rows at the mode.
+
+    The exact probit, whose curvature vanishes for clear winners.
+    """
     g = torch.Generator().manual_seed(3)
     X = torch.rand(n, 1, dtype=torch.float64, generator=g)
     first = torch.arange(0, n, 2)
@@ -176,7 +180,9 @@ def _saturated_model(n=1400, m=700):
     kernel.base_kernel.lengthscale = 0.3
     weights = torch.ones(m, dtype=torch.float64)
     weights[-100:] = 0.0
-    return PreferenceGP(X, comps, covar_module=kernel, weights=weights).eval(), g
+    likelihood = ProbitLikelihood(noise=1.0)
+    model = PreferenceGP(X, comps, likelihood, covar_module=kernel, weights=weights)
+    return model.eval(), g
 
 
 def test_the_inverse_of_the_factor_restricted_to_the_curved_rows():

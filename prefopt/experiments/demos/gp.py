@@ -6,7 +6,12 @@ from pathlib import Path
 
 import torch
 
-from prefopt.models import LaplaceMarginalLogLikelihood, PreferenceGP, prefopt_kernel
+from prefopt.models import (
+    LaplaceMarginalLogLikelihood,
+    PreferenceGP,
+    ProbitLikelihood,
+    prefopt_kernel,
+)
 
 __all__ = ["run_gp_demo"]
 
@@ -35,7 +40,8 @@ def run_gp_demo(out: Path, *, seed: int = 0, num_points: int = 200) -> str:
     comps = torch.where(
         (noisy[pairs[:, 0]] > noisy[pairs[:, 1]]).unsqueeze(-1), pairs, pairs.flip(-1)
     )
-    model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2), nugget=1e-6)
+    # prefopt's recommended option: its kernel with the exact probit link
+    model = PreferenceGP(X, comps, ProbitLikelihood(), covar_module=prefopt_kernel(2), nugget=1e-6)
     fit_gpytorch_mll(LaplaceMarginalLogLikelihood(model))
     axis = torch.linspace(0, 1, 60, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)

@@ -59,6 +59,7 @@ from prefopt.models.laplace.solver import (
     differentiable_state,
     find_mode,
     newton_step,
+    pairwise_gp_state,
     state_at,
 )
 from prefopt.models.laplace.state import (
@@ -104,6 +105,7 @@ __all__ = [
     "laplace_evidence",
     "log_evidence",
     "newton_step",
+    "pairwise_gp_state",
     "posterior_moments",
     "posterior_root",
     "state_at",

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from prefopt.models.laplace.solver import find_mode
-from prefopt.models.laplace.state import LaplaceState, _objective, _psi, chol_inverse
+from prefopt.models.laplace.state import LaplaceState, _mv, _objective, _psi, chol_inverse
 from prefopt.models.likelihoods import ComparisonLikelihood
 
 __all__ = ["evidence_gradient", "evidence_value", "laplace_evidence", "log_evidence"]
@@ -52,8 +52,12 @@ class _Evidence(torch.autograd.Function):
 def evidence_value(
     beta: Tensor, z: Tensor, chol: Tensor, weights: Tensor, likelihood: ComparisonLikelihood
 ) -> Tensor:
-    r""":math:`\Psi(\hat\beta) - \log|L|` at the mode (`batch`), all inputs `batch x m (x m)`."""
-    psi = _psi(beta, z, weights, likelihood.link_terms(z)[0])
+    r""":math:`\Psi(\hat\beta) - \log|L|` at the mode (`batch`), all inputs `batch x m (x m)`.
+
+    :math:`\Psi` reads the likelihood's :meth:`~ComparisonLikelihood.evidence_log_link`
+    (the clamped log-likelihood of a clamped link, as ``PairwiseGP``'s evidence).
+    """
+    psi = _psi(beta, z, weights, likelihood.evidence_log_link(z))
     return psi - chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
@@ -75,9 +79,23 @@ def evidence_gradient(
     construction. :math:`Q` is also stored, unscaled, as ``state.dual_cov`` for
     the next solve's chord steps.
 
+    For a clamped link saturated at the mode (:meth:`~ComparisonLikelihood.saturation`:
+    rows ``flat`` where the evidence's log-likelihood is flat, curvature
+    :math:`\Lambda_e` in excess of the slope's derivative) the gradient is
+    ``PairwiseGP``'s, whose evidence is differentiated through two Newton steps
+    from its detached mode (:func:`~prefopt.models.laplace.pairwise_gp_state`):
+    with :math:`e = \hat\beta` on the flat rows (0 elsewhere) and
+    :math:`R^\top = (I + \Lambda M)^{-1} = I - Q M`, it adds
+    :math:`\mathrm{sym}(c\,\hat\beta^\top)`,
+    :math:`c = -R^\top (e + \Lambda_e M R^\top e)`: the change of the clamped
+    log-likelihood and of the prior term along the second step (the
+    :math:`\log|B|` term is differentiated along the first, as above).
+
     Args:
         beta, chol, s, z, weights: The mode (`batch x m`, ``chol`` `batch x m x m`).
         grad: `batch` incoming gradient of the evidence.
+        state: The mode's state (its ``dual_cov`` is filled in); its ``gram``
+            (:math:`M`) is needed where a clamped link saturates.
 
     Returns:
         `batch x m x m`.
@@ -100,6 +118,18 @@ def evidence_gradient(
     m = Q.shape[-1]
     U = torch.stack([a, nu], -1).reshape(-1, m, 2)
     V = torch.stack([g * a, -g * nu], -1).reshape(-1, m, 2)
+    saturation = likelihood.saturation(z)
+    if saturation is not None and bool((saturation[0] & active).any()):
+        if state is None or state.gram is None:
+            raise ValueError("the gradient of a saturated clamped link needs the state's gram")
+        M = state.gram
+        e = torch.where(saturation[0] & active, beta, 0.0)
+        t = e - _mv(Q, _mv(M, e))  # R^T e
+        u = e + weights * saturation[1] * _mv(M, t)
+        c = -(u - _mv(Q, _mv(M, u)))  # batch x m
+        # sym(c beta^T) scaled by grad: two more rank-1 terms
+        U = torch.cat([U, torch.stack([c, beta], -1).reshape(-1, m, 2)], -1)
+        V = torch.cat([V, torch.stack([g * beta, g * c], -1).reshape(-1, m, 2)], -1)
     G = (Q * -g.unsqueeze(-1)).reshape(-1, m, m).baddbmm_(U, V.mT)
     return G.reshape(Q.shape)
 

@@ -25,7 +25,7 @@ from prefopt.models.laplace.state import (
 from prefopt.models.laplace.warm_start import _bordered, _chord_steps, _not_lower, _ray_start
 from prefopt.models.likelihoods import ComparisonLikelihood
 
-__all__ = ["differentiable_state", "find_mode", "newton_step", "state_at"]
+__all__ = ["differentiable_state", "find_mode", "newton_step", "pairwise_gp_state", "state_at"]
 
 
 def _flat(gain: Tensor, psi: Tensor) -> bool:
@@ -43,7 +43,7 @@ def newton_step(
     Args:
         M: `batch x m x m` Gram matrix :math:`\tilde A K \tilde A^\top`.
         beta: `batch x m` current dual variable.
-        likelihood: Supplies :meth:`~ComparisonLikelihood.link_terms`.
+        likelihood: Supplies :meth:`~ComparisonLikelihood.mode_terms`.
         weights: `batch x m` observation weights.
 
     Returns:
@@ -52,7 +52,7 @@ def newton_step(
         Cholesky factor of :math:`B` at the input.
     """
     z = (M @ beta.unsqueeze(-1)).squeeze(-1)  # batch x m
-    _, g1, g2 = likelihood.link_terms(z)
+    _, g1, g2 = likelihood.mode_terms(z)
     lam = weights * g2
     sqrt_lam = _safe_sqrt(lam)
     L = _cholesky_B(M, sqrt_lam)
@@ -171,17 +171,19 @@ def find_mode(
                     not bordered  # (its leading block need not be this M's)
                     and beta is start
                     and torch.equal(beta, previous.beta)
-                    and torch.equal((weights * g2).sqrt(), previous.sqrt_lam)
+                    and torch.equal(
+                        (weights * likelihood.link_terms(z)[2]).sqrt(), previous.sqrt_lam
+                    )
                     and torch.equal(M, previous.gram)
                 )
                 solved = previous if same else None
             else:
                 # the hyperparameters jumped (chord steps stalled): rescale the start
                 beta, z = _ray_start(beta, z, likelihood, weights)
-                log_g, g1, g2 = likelihood.link_terms(z)
+                log_g, g1, g2 = likelihood.mode_terms(z)
         else:
             z = _mv(M, beta)  # batch x m
-            log_g, g1, g2 = likelihood.link_terms(z)
+            log_g, g1, g2 = likelihood.mode_terms(z)
         exact = True  # z (and the link terms) are exactly those of M beta
         psi = _psi(beta, z, weights, log_g)  # batch
         for num_iter in range(1, (max_iter if m else 0) + 1):  # noqa: B007
@@ -203,13 +205,13 @@ def find_mode(
             d_z = _mv(M, d_beta)  # M is linear: z(t) = z + t d_z
             # the full step first (almost always accepted): its link terms are reused
             new_z = z + d_z
-            terms = likelihood.link_terms(new_z)
+            terms = likelihood.mode_terms(new_z)
             new_psi = _psi(new_beta, new_z, weights, terms[0])
             if not _not_lower(new_psi, psi):
                 new_beta, new_z, new_psi = _backtrack(
                     beta, z, psi, d_beta, d_z, likelihood, weights
                 )
-                terms = likelihood.link_terms(new_z)
+                terms = likelihood.mode_terms(new_z)
             gain = new_psi - psi
             beta, z, psi, exact = new_beta, new_z, new_psi, False
             log_g, g1, g2 = terms
@@ -242,7 +244,8 @@ def find_mode(
             )
         if not exact:  # z + t d_z accumulates rounding: the exact z at the returned beta
             z = _mv(M, beta)
-            g2 = likelihood.link_terms(z)[2]
+        if not exact or likelihood.saturation(z) is not None:
+            g2 = likelihood.link_terms(z)[2]  # the posterior's curvature
         if solved is not None:  # converged before any step: the previous factor
             sqrt_lam, L = solved.sqrt_lam, solved.chol
         else:
@@ -279,9 +282,72 @@ def differentiable_state(
 
     By the implicit function theorem one Newton step from the exact (detached)
     mode has the derivative of the mode with respect to the hyperparameters.
+    For a clamped link saturated at the mode (:meth:`~ComparisonLikelihood.saturation`)
+    the derivatives are those of ``PairwiseGP``'s two Newton steps
+    (:func:`pairwise_gp_state`).
     """
+    saturation = likelihood.saturation(state.z)
+    if saturation is not None and bool(saturation[0].any()):
+        return pairwise_gp_state(M, state, likelihood, weights)
     beta, _, _ = newton_step(M, state.beta.detach(), likelihood, weights)
     z = (M @ beta.unsqueeze(-1)).squeeze(-1)
     sqrt_lam = _safe_sqrt(weights * likelihood.link_terms(z)[2])
     L = _cholesky_B(M, sqrt_lam)
     return LaplaceState(beta, z, sqrt_lam, L, state.num_iter, state.converged, state.gram)
+
+
+def pairwise_gp_state(
+    M: Tensor, state: LaplaceState, likelihood: ComparisonLikelihood, weights: Tensor
+) -> LaplaceState:
+    r"""The mode with the hyperparameter-derivatives of ``PairwiseGP``'s Newton steps.
+
+    ``PairwiseGP`` re-attaches its (detached) mode :math:`\hat f` to the
+    hyperparameters with two Newton steps in the utilities, each with BoTorch's
+    Hessian :math:`\tilde H = \tilde A^\top \Lambda \tilde A` (the posterior
+    curvature), and reads its likelihood Hessian after the first. Where a clamp
+    binds, :math:`\tilde H` is not the derivative of the gradient (which is flat
+    there), and these derivatives are not the implicit function theorem's. To
+    first order, with :math:`dM` the change of :math:`M`, :math:`S = \Lambda^{1/2}`,
+    :math:`R^\top = (I + \Lambda M)^{-1} = I - S B^{-1} S M` and
+    :math:`\Lambda_e` the curvature in excess of that derivative
+    (:meth:`~ComparisonLikelihood.saturation`), the steps are
+    :math:`\hat f_j = K \tilde A^\top \beta_j` with
+
+    .. math::
+        \beta_1 = \hat\beta - S B^{-1} S\, dM \hat\beta, \qquad
+        dz_1 = (I + M\Lambda)^{-1} dM \hat\beta, \qquad
+        \beta_2 = \beta_1 + R^\top \Lambda_e\, dz_1,
+
+    computed here with :math:`dM = M - M_{\text{detached}}` (0 in value): an
+    `m`-space version, without :math:`K^{-1}`.
+
+    Args:
+        M: `batch x m x m` Gram matrix (with its graph).
+        state: The detached mode (:func:`find_mode`).
+        likelihood: The (clamped) link.
+        weights: `batch x m` observation weights.
+
+    Returns:
+        A :class:`LaplaceState` with ``beta`` :math:`\beta_2` (the utilities
+        :math:`\hat f_2`) and ``z``, ``sqrt_lam``, ``chol`` at the first step
+        (:math:`z_1`: BoTorch's likelihood Hessian); values those of ``state``.
+    """
+    beta, s, L = state.beta.detach(), state.sqrt_lam.detach(), state.chol.detach()
+    M0 = M.detach()
+    w = weights.to(M)
+
+    def bsb(v: Tensor) -> Tensor:  # S B^-1 S v
+        return s * chol_solve((s * v).unsqueeze(-1), L).squeeze(-1)
+
+    dM_beta = _mv(M - M0, beta)  # 0, with the derivative dM beta
+    step = bsb(dM_beta)
+    beta1 = beta - step
+    dz1 = dM_beta - _mv(M0, step)  # (I + M Lam)^-1 dM beta
+    saturation = likelihood.saturation(state.z)
+    excess = torch.zeros_like(w) if saturation is None else w * saturation[1].to(M)
+    v = excess * dz1
+    beta2 = beta1 + v - bsb(_mv(M0, v))
+    z1 = state.z.detach() + dz1
+    sqrt_lam = _safe_sqrt(w * likelihood.link_terms(z1)[2])
+    chol = _cholesky_B(M, sqrt_lam)
+    return LaplaceState(beta2, z1, sqrt_lam, chol, state.num_iter, state.converged, state.gram)

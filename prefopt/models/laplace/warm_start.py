@@ -71,7 +71,7 @@ def _chord_steps(
 
     def residual(b: Tensor) -> tuple[Tensor, Tensor, Tensor, tuple[Tensor, Tensor, Tensor]]:
         z = _mv(M, b)
-        terms = likelihood.link_terms(z)
+        terms = likelihood.mode_terms(z)
         F = weights * terms[1] - b
         return F, _max_abs(F) / (1.0 + _max_abs(b)), z, terms
 
