@@ -188,50 +188,16 @@ class AnswerGP(PreferenceGP):
         return u @ Kc if Kc.dim() == 2 else (Kc @ u.unsqueeze(-1)).squeeze(-1)
 
     # ------------------------------------------------------------------- mode
-    def laplace_state(self, differentiable: bool = False) -> laplace.LaplaceState:
-        """The Laplace mode of every row, cached while hyperparameters are unchanged.
-
-        Args:
-            differentiable: Re-attach the mode to the hyperparameters' graph
-                (kernel and likelihood) with one Newton step.
-        """
-        if not differentiable:
-            key = self._key()
-            self._drop_stale_fixed(key)
-            if self._cache_valid(key):
-                assert self._state is not None
-                return self._state
-        return self._mode(differentiable)[0]
-
-    def _mode(self, differentiable: bool) -> tuple[laplace.LaplaceState, Tensor, RowLink]:
-        """``(state, M, link)``: the (re-attached) mode, the Gram matrix and the rows' link."""
-        key = self._key()
-        self._drop_stale_fixed(key)
-        valid = self._cache_valid(key)
-        _, M, _ = self._gram()
-        link = self._link()
-        if not valid:
-            with torch.no_grad():
-                self._state = laplace.find_mode(
-                    M.detach(),
-                    link,
-                    self._data[2],
-                    init=self._warm_beta,
-                    tol=self.newton_tol,
-                    max_iter=self.max_newton_iter,
-                    previous=self._state if self._state is not None else self._warm_state,
-                )
-            self._warm_beta = self._state.beta
-            self._cache_key = key
-        assert self._state is not None
-        if differentiable:
-            return laplace.differentiable_state(M, self._state, link, self._data[2]), M, link
-        return self._state, M, link
+    def mode_link(self) -> RowLink:
+        """The rows' link (strict, tied, graded, label): what the Newton solve iterates with."""
+        return self._link()
 
     def log_marginal_likelihood(self) -> Tensor:
         """Laplace log evidence (`batch_shape`), differentiable in every hyperparameter."""
-        state, M, link = self._mode(torch.is_grad_enabled())
-        return laplace.log_evidence(M, state, link, self._data[2])
+        state, M = self.laplace_state_and_gram(torch.is_grad_enabled())
+        if M is None:  # a cached mode: the Gram matrix of the evidence
+            M = self._gram()[1]
+        return laplace.log_evidence(M, state, self.mode_link(), self._data[2])
 
     def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> AnswerGP:
         self = super()._apply(fn, *args, **kwargs)  # type: ignore[assignment]

@@ -91,7 +91,7 @@ def test_preference_gp_evidence_gradient_is_the_same_with_the_fused_gram(monkeyp
     model = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
     value = model.log_marginal_likelihood()
     grads = torch.autograd.grad(value, list(model.parameters()))
-    import prefopt.models.preference_gp as module
+    import prefopt.models.preference_gp_laplace as module
 
     monkeypatch.setattr(module, "fused_pair_gram", lambda *args: None)
     slow = PreferenceGP(X, comps, covar_module=prefopt_kernel(2))
