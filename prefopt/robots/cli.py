@@ -187,7 +187,12 @@ def lattice_main(
     from rich.progress import Progress
 
     from prefopt.robots.lattice import PHYSICS_REVISION, run_lattice
-    from prefopt.robots.lattice_cache import LatticeCacheWarning, LatticePhysics, cached_lattice
+    from prefopt.robots.lattice_cache import (
+        LatticeCacheWarning,
+        LatticePhysics,
+        cached_lattice,
+        folder_problem,
+    )
 
     console = Console()
     try:
@@ -203,6 +208,11 @@ def lattice_main(
                 state = f"exists ({len(table)} gaits, physics revision {PHYSICS_REVISION})"
             elif path.is_file():
                 state = "exists but is not used: " + "; ".join(str(w.message) for w in caught)
+            elif (problem := folder_problem(path.parent)) is not None:
+                state = (
+                    f"does not exist, and the cache folder cannot hold it ({problem}): "
+                    "set PREFOPT_CACHE_DIR to a writable folder"
+                )
             else:
                 flag = "" if levels is None else f" --levels {levels}"
                 state = f"does not exist (write it: prefopt gait lattice{flag})"
@@ -222,7 +232,7 @@ def lattice_main(
                 progress=lambda done, total: bar.update(job, completed=done, total=total),
             )
     except (InputDataError, OSError) as err:
-        console.print(f"[red]error:[/red] {escape(str(err))}", soft_wrap=True)
+        Console(stderr=True).print(f"[red]error:[/red] {escape(str(err))}", soft_wrap=True)
         return 2
     console.print(
         f"wrote {report.path}: {report.gaits} gaits in {report.blocks} blocks, "

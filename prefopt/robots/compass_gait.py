@@ -234,7 +234,7 @@ class CompassGait:
         """
         import pinocchio as pin
 
-        from prefopt.robots.model import _inertia_xml  # the shared URDF writer
+        from prefopt.robots.model import inertia_xml  # the shared URDF writer
 
         m, mh, l, a, b = self.m_leg, self.m_hip, self.leg_length, self.a, self.b
         tiny = np.zeros((3, 3))  # point masses
@@ -244,7 +244,7 @@ class CompassGait:
         swing = pin.Inertia(m, np.array([0.0, 0.0, -b]), tiny)
 
         def link(name: str, inertia: pin.Inertia | None) -> str:
-            body = "" if inertia is None else _inertia_xml(inertia)
+            body = "" if inertia is None else inertia_xml(inertia)
             return f'<link name="{name}">{body}</link>'
 
         def joint(name: str, kind: str, parent: str, child: str, xyz: str, axis: str) -> str:

@@ -311,7 +311,7 @@ class GaitEvaluator:
                 f"Expected regeneration in [0, 1 / negative_efficiency] = "
                 f"[0, {1 / negative_efficiency:.4g}], got {regeneration}."
             )
-        if impact not in ("free", "rigid"):
+        if not isinstance(impact, str) or impact not in ("free", "rigid"):
             raise InputDataError(f"Expected impact 'free' or 'rigid', got {impact!r}.")
         self.impact = impact
         self.exo = exo

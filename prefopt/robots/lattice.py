@@ -53,6 +53,7 @@ from prefopt.robots.lattice_cache import (
     LatticePhysics,
     cached_lattice,
     default_lattice_path,
+    ensure_folder,
     read_lattice,
     write_lattice,
 )
@@ -66,6 +67,7 @@ __all__ = [
     "PHYSICS_REVISION",
     "LatticeReport",
     "cached_optimum",
+    "check_levels",
     "evaluate_block",
     "lattice_indices",
     "lattice_optimum",
@@ -91,17 +93,28 @@ def lattice_indices(levels: Sequence[int] | None = None) -> np.ndarray:
     if levels is None:
         axes = [np.arange(n) for n in GAIT_GRID_SIZES]
     else:
-        levels = tuple(levels)
-        if len(levels) != 6 or any(
-            isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 1 for c in levels
-        ):
-            raise InputDataError(f"Expected 6 integer levels >= 1, got {levels}.")
+        levels = check_levels(levels)
         axes = [
             np.unique(np.round(np.linspace(0, n - 1, min(int(c), n))).astype(int))
             for n, c in zip(GAIT_GRID_SIZES, levels, strict=True)
         ]
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=-1)  # n x 6
+
+
+def check_levels(levels: object, name: str = "levels") -> tuple[int, ...]:
+    """``levels`` as 6 integer counts >= 1 (values per parameter of a sub-lattice).
+
+    Raises:
+        InputDataError: If ``levels`` is not a sequence of 6 integers >= 1.
+    """
+    ordered = isinstance(levels, Sequence | np.ndarray) and not isinstance(levels, str | bytes)
+    counts: tuple[Any, ...] = tuple(levels) if ordered else ()  # type: ignore[arg-type]
+    if len(counts) != 6 or any(
+        isinstance(c, bool) or not isinstance(c, int | np.integer) or c < 1 for c in counts
+    ):
+        raise InputDataError(f"Expected 6 integer {name} >= 1, got {levels!r}.")
+    return tuple(int(c) for c in counts)
 
 
 #: One evaluator per physics and process, reused by every block (keyed by configuration).
@@ -218,7 +231,8 @@ def run_lattice(
         The :class:`LatticeReport`.
 
     Raises:
-        InputDataError: On bad ``levels``, ``block_size < 1`` or ``workers < 1``.
+        InputDataError: On bad ``levels``, ``block_size < 1`` or ``workers < 1``,
+            or a folder of ``out`` that cannot be written.
         LatticeFileError: If ``evaluator`` cannot be rebuilt from its settings.
         ImportError: Without ``distributed`` (the ``sweep`` extra).
     """
@@ -238,7 +252,7 @@ def run_lattice(
     _evaluator(physics)  # fails here, not on every worker, if it cannot be rebuilt
     blocks = [indices[i : i + block_size] for i in range(0, len(indices), block_size)]
     out = default_lattice_path(physics, levels) if out is None else Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    ensure_folder(out.parent)  # before any worker starts
     start = time.perf_counter()
     with ExitStack() as stack:
         if client is None and scheduler is not None:
@@ -297,23 +311,14 @@ class _LatticeGait:
 def _exact_utility(
     utility: ExoskeletonUtility, key: tuple[int, ...], row: dict[str, object], metrics: list[str]
 ) -> float:
-    """The subject's own utility of one lattice row (its caches are left as they were)."""
-    cache, physics = utility._cache, utility._physics_cache
-    injected, known = key not in cache, key in physics
-    if injected:
-        cache[key] = _LatticeGait(row, metrics)  # type: ignore[assignment]
+    """The subject's own utility of one lattice row (nothing simulated, no cache touched)."""
     try:
-        return utility._exact(key)
+        return utility.utility_of(key, _LatticeGait(row, metrics))
     except (KeyError, AttributeError) as err:  # the file predates the utility's terms
         raise InputDataError(
             f"the lattice file lacks what the subject's utility reads ({err!r}); "
             "write it again with prefopt gait lattice"
         ) from err
-    finally:
-        if injected:
-            cache.pop(key, None)
-            if not known:
-                physics.pop(key, None)
 
 
 def _screen(utility: ExoskeletonUtility, table: pd.DataFrame) -> np.ndarray:

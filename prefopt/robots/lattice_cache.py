@@ -71,6 +71,8 @@ __all__ = [
     "cache_dir",
     "cached_lattice",
     "default_lattice_path",
+    "ensure_folder",
+    "folder_problem",
     "lattice_key",
     "read_lattice",
     "write_lattice",
@@ -248,10 +250,10 @@ def lattice_key(physics: LatticePhysics, levels: Sequence[int] | None = None) ->
 
 
 def cache_dir() -> Path:
-    """``$PREFOPT_CACHE_DIR`` if set, else the user cache folder of prefopt."""
+    """``$PREFOPT_CACHE_DIR`` (made absolute) if set, else the user cache folder of prefopt."""
     env = os.environ.get("PREFOPT_CACHE_DIR")
     if env:
-        return Path(env).expanduser()
+        return Path(env).expanduser().absolute()
     try:
         import platformdirs
     except ImportError:
@@ -280,7 +282,7 @@ def write_lattice(
     import pyarrow.parquet as pq
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    ensure_folder(path.parent)
     document = key_document(physics, levels)
     meta = {
         "key": _digest(document),
@@ -297,9 +299,61 @@ def write_lattice(
     try:
         pq.write_table(arrow, tmp)
         os.replace(tmp, path)
+    except OSError as err:
+        raise InputDataError(f"cannot write the lattice file {str(path)!r}: {err}") from err
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+def folder_problem(folder: str | Path) -> str | None:
+    """Why ``folder`` cannot hold lattice files, or None if it can (nothing is created).
+
+    Checks the folder or, if it does not exist yet, its nearest existing parent:
+    it must be a folder that this process may write to.
+    """
+    folder = Path(folder)
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{str(existing)!r} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{str(existing)!r} is not writable"
+    return None
+
+
+def ensure_folder(folder: str | Path) -> Path:
+    """Create ``folder`` (and its parents) for lattice files.
+
+    Raises:
+        InputDataError: If it cannot be created or written to, naming
+            ``PREFOPT_CACHE_DIR`` when it is the cache folder.
+    """
+    folder = Path(folder)
+    problem = folder_problem(folder)
+    if problem is None:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            problem = f"it cannot be created ({err.strerror or err})"
+    if problem is not None:
+        hint = (
+            "; set PREFOPT_CACHE_DIR to a writable folder"
+            if folder == cache_dir()
+            else ""
+        )
+        raise InputDataError(f"cannot write lattice files to {str(folder)!r}: {problem}{hint}")
+    return folder
+
+
+def _arrow_error() -> type[Exception]:
+    """pyarrow's base exception (``ValueError`` without pyarrow: reading then fails anyway)."""
+    try:
+        from pyarrow.lib import ArrowException
+    except ImportError:
+        return ValueError
+    return ArrowException
 
 
 def _stored_metadata(path: Path) -> dict[str, Any] | None:
@@ -337,7 +391,14 @@ def read_lattice(path: str | Path, physics: LatticePhysics) -> pd.DataFrame:
     path = Path(path)
     if not path.is_file():
         raise InputDataError(f"no lattice file at {str(path)!r} (write one: prefopt gait lattice)")
-    table = pd.read_parquet(path)
+    try:
+        table = pd.read_parquet(path)
+        meta = _stored_metadata(path)
+    except (OSError, ValueError, _arrow_error()) as err:  # corrupt, truncated, unreadable
+        raise LatticeFileError(
+            f"{str(path)!r} cannot be read as a Parquet lattice ({type(err).__name__}: {err}); "
+            f"{_HINT}"
+        ) from err
     needed = {"gait", *INDEX_COLUMNS, *GAIT_PARAMETER_NAMES, *_PHYSICS_COLUMNS}
     needed |= {f"margin_{name}" for name in MARGIN_NAMES}
     if not {"gait", *INDEX_COLUMNS, "cost_of_transport"} <= set(table.columns) or table.empty:
@@ -345,7 +406,6 @@ def read_lattice(path: str | Path, physics: LatticePhysics) -> pd.DataFrame:
             f"{str(path)!r} is not a gait lattice: expected the columns {sorted(needed)}, "
             f"got {list(table.columns)} ({len(table)} rows)"
         )
-    meta = _stored_metadata(path)
     if meta is None or not isinstance(meta.get("key"), str):
         raise LatticeFileError(f"{str(path)!r} stores no lattice key; {_HINT}")
     levels = meta.get("levels")
@@ -382,16 +442,16 @@ def cached_lattice(
     A stale, foreign or unreadable file at that path is ignored with a
     :class:`LatticeCacheWarning` (never used silently).
     """
-    try:
-        from pyarrow.lib import ArrowException
-    except ImportError:  # then reading fails with an ImportError
-        ArrowException = ValueError
     path = default_lattice_path(physics, levels)
-    if not path.is_file():
+    try:
+        present = path.is_file()
+    except OSError:  # an unreadable cache folder holds nothing usable
+        present = False
+    if not present:
         return path, None
     try:
         return path, read_lattice(path, physics)
-    except (ValueError, OSError, ImportError, ArrowException) as err:  # InputDataError included
+    except (ValueError, OSError, ImportError) as err:  # InputDataError included
         warnings.warn(
             f"ignoring the cached gait lattice {path}: {err}", LatticeCacheWarning, stacklevel=2
         )

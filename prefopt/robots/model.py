@@ -38,6 +38,7 @@ __all__ = [
     "ExoskeletonSpec",
     "build_exoskeleton",
     "exoskeleton_urdf",
+    "inertia_xml",
 ]
 
 #: Joint names per leg, in kinematic order (prefix ``left_``/``right_``).
@@ -161,7 +162,8 @@ class ExoskeletonSpec:
         return _dyadic(0.191 * self.height)
 
 
-def _inertia_xml(inertia: pin.Inertia) -> str:
+def inertia_xml(inertia: pin.Inertia) -> str:
+    """The URDF ``<inertial>`` element of a Pinocchio inertia (mass, CoM, tensor)."""
     c = inertia.lever
     i = inertia.inertia
     return (
@@ -254,7 +256,7 @@ def exoskeleton_urdf(spec: ExoskeletonSpec | None = None) -> str:
     spec = ExoskeletonSpec() if spec is None else spec
     links = _leg_links(spec)
     parts = ['<?xml version="1.0"?>', '<robot name="prefopt_exoskeleton">']
-    parts.append(f'<link name="pelvis">{_inertia_xml(_pelvis_inertia(spec))}</link>')
+    parts.append(f'<link name="pelvis">{inertia_xml(_pelvis_inertia(spec))}</link>')
     chain = [
         ("hip_yaw", "pelvis", "hip_yaw_link", None),
         ("hip_roll", "hip_yaw_link", "hip_roll_link", 0.0),
@@ -268,7 +270,7 @@ def exoskeleton_urdf(spec: ExoskeletonSpec | None = None) -> str:
             parent_name = parent if parent == "pelvis" else f"{side}_{parent}"
             child_name = f"{side}_{child}"
             parts.append(
-                f'<link name="{child_name}">{_inertia_xml(links[child])}</link>'
+                f'<link name="{child_name}">{inertia_xml(links[child])}</link>'
             )
             offset = (0.0, sign * spec.hip_width / 2, 0.0) if dz is None else (0, 0, dz)
             xyz = " ".join(repr(float(c)) for c in offset)  # exact round trip

@@ -64,6 +64,7 @@ import itertools
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -246,13 +247,31 @@ class ExoskeletonUtility:
             )
         return np.where(np.isfinite(value), value, -1e3)
 
+    def utility_of(self, key: Sequence[int], evaluation: GaitEvaluation | Any) -> float:
+        """The utility of the grid point ``key`` given its evaluated physics.
+
+        Nothing is simulated or cached: this scores stored physics (a lattice
+        row, say) exactly as :meth:`__call__` scores a fresh evaluation.
+
+        Args:
+            key: ``6`` grid indices.
+            evaluation: Anything with ``cot``, ``margins`` and
+                ``metrics()["collision_energy"]``, e.g. a
+                :class:`~prefopt.robots.evaluation.GaitEvaluation`.
+
+        Returns:
+            The preference plus the physics term (:meth:`physics_term`).
+        """
+        x = indices_to_normalized(torch.tensor(tuple(key)))
+        return float(self.preference(x)) + self._physics_of(evaluation)
+
+    def _physics_of(self, ev: GaitEvaluation | Any) -> float:
+        return self.physics_term(ev.cot, ev.metrics()["collision_energy"], ev.margins)
+
     def _physics(self, key: tuple[int, ...]) -> float:
         if key not in self._physics_cache:
             params = GaitParameters.from_tensor(grid_values(torch.tensor([key]))[0])
-            ev = self.evaluate(params)
-            self._physics_cache[key] = self.physics_term(
-                ev.cot, ev.metrics()["collision_energy"], ev.margins
-            )
+            self._physics_cache[key] = self._physics_of(self.evaluate(params))
         return self._physics_cache[key]
 
     def preference(self, x: Tensor) -> Tensor:
@@ -316,22 +335,25 @@ class ExoskeletonUtility:
             normalized grid point and its utility.
 
         Raises:
-            InputDataError: On an unknown ``method``, bad ``coarse_levels`` or
-                ``lattice_levels``, or ``lattice_file`` with ``"hill_climb"``.
+            InputDataError: On an unknown ``method``, bad ``coarse_levels``,
+                ``top_k``, ``lattice_levels`` or ``lattice_file``, or
+                ``lattice_file`` with ``"hill_climb"``.
             LatticeFileError: If ``lattice_file`` (or, with ``"exact"``, the
                 lattice computed) is not the lattice of this subject's physics.
         """
         from prefopt.robots import lattice
 
-        if method not in OPTIMUM_METHODS:
+        if not isinstance(method, str) or method not in OPTIMUM_METHODS:
             raise InputDataError(f"method must be one of {OPTIMUM_METHODS}, got {method!r}")
-        if len(coarse_levels) != 6 or min(coarse_levels) < 1:
-            raise InputDataError(
-                f"Expected 6 positive coarse_levels, got {tuple(coarse_levels)}."
-            )
+        coarse_levels = lattice.check_levels(coarse_levels, "coarse_levels")
+        if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:
+            raise InputDataError(f"Expected an integer top_k >= 1, got {top_k!r}.")
         if lattice_levels is not None:
-            lattice_levels = tuple(lattice_levels)
-            lattice.lattice_indices(lattice_levels)  # checks them
+            lattice_levels = lattice.check_levels(lattice_levels)
+        if lattice_file is not None and not isinstance(lattice_file, str | Path):
+            raise InputDataError(
+                f"Expected lattice_file as a path (str or Path), got {type(lattice_file).__name__}."
+            )
         found: tuple[Tensor, float, str] | None = None
         reason: str | None = None
         if lattice_file is not None:

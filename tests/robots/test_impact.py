@@ -140,8 +140,9 @@ def test_rigid_impact_option_stops_the_body_as_one(
     np.testing.assert_allclose(impact.v_plus[6:], impact.v_minus[6:], atol=1e-9)
     assert impact.impulse[2] > 0
     assert rigid.energy["collision_energy"] == impact.energy_loss > 0
-    with pytest.raises(InputDataError, match="impact"):
-        GaitEvaluator(exo, impact="elastic")
+    for bad in ("elastic", "Rigid", None, 1, np.array(["free", "rigid"])):
+        with pytest.raises(InputDataError, match="impact"):
+            GaitEvaluator(exo, impact=bad)
 
 
 def test_rigid_impact_never_adds_energy(exo: ExoskeletonModel, nominal: GaitEvaluation) -> None:

@@ -263,6 +263,19 @@ def test_bad_optimum_methods():
         subject.optimum(method="hill_climb", lattice_file="x.parquet")
     with pytest.raises(InputDataError, match="6 integer levels"):
         subject.optimum(lattice_levels=(2, 2))
+    with pytest.raises(InputDataError, match="6 integer levels"):
+        subject.optimum(lattice_levels=3)
+    for method in (None, 3, np.array(["auto", "exact"])):
+        with pytest.raises(InputDataError, match="method must be one of"):
+            subject.optimum(method=method)
+    for top_k in (0, -1, 2.5):
+        with pytest.raises(InputDataError, match="top_k"):
+            subject.optimum(method="hill_climb", top_k=top_k)
+    for levels in (3, (2.5, 2, 2, 2, 2, 2), "222222"):
+        with pytest.raises(InputDataError, match="6 integer coarse_levels"):
+            subject.optimum(method="hill_climb", coarse_levels=levels)
+    with pytest.raises(InputDataError, match="lattice_file as a path"):
+        subject.optimum(lattice_file=3)
 
 
 def test_gait_lattice_writes_the_default_cache_and_where_says_so(client, cache):
@@ -283,3 +296,18 @@ def test_gait_lattice_writes_the_default_cache_and_where_says_so(client, cache):
     assert stale.exit_code == 0 and "exists but is not used" in stale.output
     bad = runner.invoke(app, [*where, "--out", "x.parquet"])
     assert bad.exit_code == 2 and "drop --out" in bad.output
+
+
+def test_gait_lattice_with_an_unusable_cache_folder_exits_2_with_a_message(tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("PREFOPT_CACHE_DIR", str(blocker))
+    runner = CliRunner()
+    where = runner.invoke(app, ["gait", "lattice", "--where", "--levels", "2,1,1,1,1,1"])
+    assert where.exit_code == 0, where.output
+    assert "cannot hold it" in where.output and "PREFOPT_CACHE_DIR" in where.output
+    run = runner.invoke(app, ["gait", "lattice", "--levels", "2,1,1,1,1,1", "--workers", "1"])
+    assert run.exit_code == 2 and isinstance(run.exception, SystemExit)  # no traceback
+    assert "is not a folder; set PREFOPT_CACHE_DIR" in run.output
+    with pytest.raises(InputDataError, match="PREFOPT_CACHE_DIR"):  # before any cluster starts
+        ExoskeletonUtility(seed=0).optimum(method="exact", lattice_levels=TINY, workers=1)

@@ -200,3 +200,31 @@ def test_settings_are_keyed_by_value_never_by_identity():
     assert keyed["a"]["type"].endswith("ExoskeletonSpec") and keyed["a"]["body_mass"] == 70.0
     with pytest.raises(InputDataError, match="cannot key a setting of type object"):
         lc._canonical({"x": object()})
+
+
+def test_a_corrupt_lattice_file_read_explicitly_is_a_lattice_file_error(physics, tmp_path):
+    path = tmp_path / "corrupt.parquet"
+    path.write_bytes(b"PAR1 truncated PAR1")
+    with pytest.raises(lc.LatticeFileError, match="cannot be read as a Parquet lattice"):
+        lc.read_lattice(path, physics)
+
+
+def test_an_unusable_cache_folder_is_refused_before_writing(physics, table, tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("PREFOPT_CACHE_DIR", str(blocker))
+    path = lc.default_lattice_path(physics, TINY)
+    assert "is not a folder" in lc.folder_problem(path.parent)
+    assert lc.cached_lattice(physics, TINY) == (path, None)  # nothing there, no error
+    with pytest.raises(InputDataError, match="is not a folder; set PREFOPT_CACHE_DIR"):
+        lc.write_lattice(table, path, physics, TINY)
+    with pytest.raises(InputDataError, match="cannot write lattice files"):
+        lc.ensure_folder(blocker / "deeper")
+    assert lc.folder_problem(tmp_path / "new" / "folder") is None  # creatable
+    assert not (tmp_path / "new").exists()  # and not created by the check
+
+
+def test_a_relative_cache_dir_is_made_absolute(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PREFOPT_CACHE_DIR", "rel/cache")
+    assert lc.cache_dir() == tmp_path / "rel" / "cache"
