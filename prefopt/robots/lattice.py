@@ -69,6 +69,7 @@ __all__ = [
     "cached_optimum",
     "check_levels",
     "evaluate_block",
+    "lattice_axes",
     "lattice_indices",
     "lattice_optimum",
     "run_lattice",
@@ -90,14 +91,7 @@ def lattice_indices(levels: Sequence[int] | None = None) -> np.ndarray:
     Raises:
         InputDataError: If ``levels`` is not 6 integers >= 1.
     """
-    if levels is None:
-        axes = [np.arange(n) for n in GAIT_GRID_SIZES]
-    else:
-        levels = check_levels(levels)
-        axes = [
-            np.unique(np.round(np.linspace(0, n - 1, min(int(c), n))).astype(int))
-            for n, c in zip(GAIT_GRID_SIZES, levels, strict=True)
-        ]
+    axes = [np.arange(n) for n in GAIT_GRID_SIZES] if levels is None else lattice_axes(levels)
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=-1)  # n x 6
 
@@ -115,6 +109,18 @@ def check_levels(levels: object, name: str = "levels") -> tuple[int, ...]:
     ):
         raise InputDataError(f"Expected 6 integer {name} >= 1, got {levels!r}.")
     return tuple(int(c) for c in counts)
+
+
+def lattice_axes(levels: Sequence[int]) -> list[np.ndarray]:
+    """Grid indices of each parameter in a sub-lattice: ``levels[d]`` evenly spread, ends included.
+
+    Raises:
+        InputDataError: If ``levels`` is not 6 integers >= 1.
+    """
+    return [
+        np.unique(np.round(np.linspace(0, n - 1, min(c, n))).astype(int))
+        for n, c in zip(GAIT_GRID_SIZES, check_levels(levels), strict=True)
+    ]
 
 
 #: One evaluator per physics and process, reused by every block (keyed by configuration).

@@ -33,8 +33,9 @@ All weights (``w_cot`` in ``[0.5, 1.5]``, ``w_c`` in ``[0.05, 0.25]``,
 ``w_zmp`` in ``[0.1, 0.5]``, ``w_tau`` in ``[0.1, 0.5]``) are drawn from the
 subject's seed. Infeasible gaits are penalized, never raised. Higher is
 better; values are ``O(1)``. :meth:`ExoskeletonUtility.physics_term` computes
-the physics part from stored metrics, so a table of evaluated gaits gives the
-same utilities without re-running Pinocchio.
+the physics part from stored metrics (:meth:`ExoskeletonUtility.utility_of` the
+whole utility of one stored gait), so a table of evaluated gaits gives the same
+utilities without re-running Pinocchio.
 
 **Optimum** (:meth:`ExoskeletonUtility.optimum`): a :class:`SubjectOptimum`
 whose ``source`` says how it was found. The exact one is the best of the
@@ -414,10 +415,9 @@ class ExoskeletonUtility:
         self, coarse_levels: tuple[int, ...], top_k: int
     ) -> tuple[tuple[int, ...], float]:
         """Grid index and utility of the surrogate hill-climb's local optimum."""
-        nodes = [
-            np.unique(np.round(np.linspace(0, n - 1, min(c, n))).astype(int))
-            for n, c in zip(GAIT_GRID_SIZES, coarse_levels, strict=True)
-        ]
+        from prefopt.robots.lattice import lattice_axes
+
+        nodes = lattice_axes(coarse_levels)
         lattice = np.array(
             [
                 self._physics(key)

@@ -84,3 +84,12 @@ def test_mounts_as_a_sub_command() -> None:
     result = runner.invoke(app, ["gait", "evaluate", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.output)["feasible"] is True
+
+
+def test_command_defaults_are_the_nominal_gait() -> None:
+    from dataclasses import asdict
+
+    from prefopt.robots import GaitParameters
+    from prefopt.robots.cli import _NOMINAL
+
+    assert asdict(GaitParameters.nominal()) == _NOMINAL
