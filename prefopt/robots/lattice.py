@@ -251,8 +251,10 @@ def run_lattice(
 
     if isinstance(block_size, bool) or not isinstance(block_size, int) or block_size < 1:
         raise InputDataError(f"block_size must be an integer >= 1, got {block_size!r}")
-    if workers is not None and workers < 1:
-        raise InputDataError(f"workers must be >= 1, got {workers}")
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
+        raise InputDataError(f"workers must be an integer >= 1, got {workers!r}")
     indices = lattice_indices(levels)
     physics = LatticePhysics.from_evaluator(evaluator)
     _evaluator(physics)  # fails here, not on every worker, if it cannot be rebuilt

@@ -276,6 +276,9 @@ def test_bad_optimum_methods():
             subject.optimum(method="hill_climb", coarse_levels=levels)
     with pytest.raises(InputDataError, match="lattice_file as a path"):
         subject.optimum(lattice_file=3)
+    for workers in (0, "2", 1.5):
+        with pytest.raises(InputDataError, match="workers must be an integer"):
+            subject.optimum(method="exact", lattice_levels=TINY, workers=workers)
 
 
 def test_gait_lattice_writes_the_default_cache_and_where_says_so(client, cache):
