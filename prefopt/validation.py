@@ -29,7 +29,9 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import time
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -40,6 +42,7 @@ from prefopt.exceptions import InputDataError, InputDataWarning
 
 __all__ = [
     "MAX_SEED",
+    "all_finite",
     "as_finite_tensor",
     "as_generator",
     "as_index_tensor",
@@ -78,6 +81,19 @@ def _describe(value: object) -> str:
     if isinstance(value, str | bytes):
         return f"the string {value!r}"
     return f"{type(value).__name__} {value!r}"[:200]
+
+
+def all_finite(t: Tensor) -> bool:
+    """Whether every entry of ``t`` is finite (no NaN, no infinity).
+
+    A floating tensor is checked through its sum, one reduction and no mask: a
+    NaN or an infinity makes the sum non-finite, so a finite sum proves every
+    entry finite. Only a non-finite sum (a bad entry, or an overflow of finite
+    entries) is settled entry by entry with ``torch.isfinite``.
+    """
+    if t.is_floating_point() and math.isfinite(t.detach().sum().item()):
+        return True
+    return bool(torch.isfinite(t).all())
 
 
 def as_tensor(value: object, name: str, *, dtype: torch.dtype = torch.float64) -> Tensor:
@@ -153,7 +169,7 @@ def validate_points(X: object, name: str = "datapoints", *, min_points: int = 1)
             f"{name} must have at least {min_points} point(s) of dimension >= 1, "
             f"got shape {tuple(X.shape)}"
         )
-    if not torch.isfinite(X).all():
+    if not all_finite(X):
         raise InputDataError(
             f"{name} contains NaN or inf values ({int((~torch.isfinite(X)).sum())} of "
             f"{X.numel()} entries, shape {tuple(X.shape)})"
@@ -180,6 +196,37 @@ def as_index_tensor(value: object, name: str) -> Tensor:
     return value.long()
 
 
+def _broadcast(shapes: tuple[Any, ...]) -> torch.Size | None:
+    """The broadcast of tuples of non-negative ints, ``None`` if they do not broadcast.
+
+    Plain Python (the shapes are short), as ``torch.broadcast_shapes`` does it:
+    aligned from the right, a size of 1 stretches to the other size.
+    """
+    out = tuple(shapes[0])
+    for shape in shapes[1:]:
+        if shape == out or not shape:
+            continue
+        if not out:
+            out = tuple(shape)
+            continue
+        longer, shorter = (out, shape) if len(out) >= len(shape) else (shape, out)
+        merged, offset = list(longer), len(longer) - len(shorter)
+        for i, n in enumerate(shorter):
+            have = merged[offset + i]
+            if n == have or n == 1:
+                continue
+            if have != 1:
+                return None
+            merged[offset + i] = n
+        out = tuple(merged)
+    return torch.Size(out)
+
+
+def _plain_shape(shape: object) -> bool:
+    """Whether ``shape`` is a tuple (a ``torch.Size``) of non-negative Python ints."""
+    return isinstance(shape, tuple) and all(type(n) is int and n >= 0 for n in shape)
+
+
 def broadcast_batch(**shapes: torch.Size | tuple[int, ...]) -> torch.Size:
     """The broadcast of named batch shapes, or an error naming every shape.
 
@@ -190,11 +237,23 @@ def broadcast_batch(**shapes: torch.Size | tuple[int, ...]) -> torch.Size:
     Raises:
         InputDataError: If the shapes do not broadcast.
     """
-    try:
-        return torch.broadcast_shapes(*shapes.values())
-    except RuntimeError:
-        got = ", ".join(f"{k} {tuple(v)}" for k, v in shapes.items())
-        raise InputDataError(f"batch shapes must broadcast, got {got}") from None
+    values = tuple(shapes.values())
+    plain = bool(values)
+    for v in values:
+        plain = plain and _plain_shape(v)
+    if plain:
+        out = _broadcast(values)
+    else:  # anything else (ints, symbolic sizes): torch decides
+        try:
+            out = torch.broadcast_shapes(*values)
+        except RuntimeError:
+            out = None
+    if out is None:
+        got = ", ".join(
+            f"{k} {tuple(v) if isinstance(v, tuple | list) else v!r}" for k, v in shapes.items()
+        )
+        raise InputDataError(f"batch shapes must broadcast, got {got}")
+    return out
 
 
 def check_number(
@@ -409,35 +468,31 @@ def check_strategy_call(
             raise InputDataError("buffer_mask was given without a buffer")
         if isinstance(buffer, Tensor):  # (the buffer itself: the strategy's own check)
             check_mask(buffer_mask, buffer.shape[:-1], "buffer_mask")
-    data = getattr(model, "datapoints", None)
-    dim = (
-        candidates.shape[-1] if isinstance(candidates, Tensor) else getattr(data, "shape", [0])[-1]
-    )
-    if (
-        model is not None
-        and isinstance(buffer, Tensor)
-        and buffer.dim() >= 2
-        and buffer.shape[-1] == dim
-    ):
-        # (a buffer of another dimension: the strategy's own check says so)
-        lead = getattr(candidates, "shape", (0, 0))[:-2]
-        batch = broadcast_batch(model=model.batch_shape, candidates=lead)
-        if (
-            len(buffer.shape[:-2]) > len(batch)
-            or broadcast_batch(buffer=buffer.shape[:-2], model=batch) != batch
-        ):
-            raise InputDataError(
-                f"buffer must be `batch x b' x d` with a batch shape that broadcasts to "
-                f"{tuple(batch)} (the model's and the candidates'), got shape "
-                f"{tuple(buffer.shape)}"
-            )
-    if candidate_mask is not None and isinstance(candidates, Tensor):
+    cand_shape = candidates.shape if isinstance(candidates, Tensor) else None
+    batch: torch.Size | None = None  # the model's and the candidates' batch, once
+    if model is not None and isinstance(buffer, Tensor) and buffer.dim() >= 2:
+        data = getattr(model, "datapoints", None)
+        dim = cand_shape[-1] if cand_shape is not None else getattr(data, "shape", [0])[-1]
+        if buffer.shape[-1] == dim:  # (another dimension: the strategy's own check says so)
+            lead = (0, 0)[:-2] if cand_shape is None else cand_shape[:-2]
+            batch = broadcast_batch(model=model.batch_shape, candidates=lead)
+            if (
+                len(buffer.shape[:-2]) > len(batch)
+                or broadcast_batch(buffer=buffer.shape[:-2], model=batch) != batch
+            ):
+                raise InputDataError(
+                    f"buffer must be `batch x b' x d` with a batch shape that broadcasts to "
+                    f"{tuple(batch)} (the model's and the candidates'), got shape "
+                    f"{tuple(buffer.shape)}"
+                )
+    if candidate_mask is not None and cand_shape is not None:
         lead = getattr(candidate_mask, "shape", (0,))[:-1]
-        check_mask(candidate_mask, (*lead, candidates.shape[-2]), "candidate_mask")
-    if num_samples is not None and isinstance(candidates, Tensor):
-        batch = getattr(model, "batch_shape", torch.Size())
-        lead = broadcast_batch(model=batch, candidates=candidates.shape[:-2])
-        check_sample_memory(num_samples, lead.numel() * candidates.shape[-2])
+        check_mask(candidate_mask, (*lead, cand_shape[-2]), "candidate_mask")
+    if num_samples is not None and cand_shape is not None:
+        if batch is None:
+            model_batch = getattr(model, "batch_shape", torch.Size())
+            batch = broadcast_batch(model=model_batch, candidates=cand_shape[:-2])
+        check_sample_memory(num_samples, batch.numel() * cand_shape[-2])
     return generator
 
 
@@ -458,7 +513,8 @@ def check_sample_memory(num_samples: int, values_per_sample: int) -> None:
             the message gives the estimate and the largest ``n`` that fits.
     """
     per_sample = 24 * max(int(values_per_sample), 1)
-    need, have = int(num_samples) * per_sample, available_memory()
+    need = int(num_samples) * per_sample
+    have = _memory_for(need)
     if need > have:
         raise InputDataError(
             f"{num_samples} joint samples of {values_per_sample} values need about "
@@ -497,6 +553,30 @@ def available_memory() -> int:
         return 2**40  # unknown: do not refuse
 
 
+# the last reading of the available memory: (time.monotonic(), bytes, the function read)
+_last_reading: tuple[float, int, Callable[[], int] | None] = (-math.inf, 0, None)
+_READING_LIFETIME_S = 1.0
+
+
+def _memory_for(need: int) -> int:
+    """The available memory, to compare with a request of ``need`` bytes.
+
+    A reading less than a second old is reused while the request needs at most
+    half of it, so that a loop checking small requests every iteration does not
+    read ``/proc/meminfo`` each time; a request near the limit always gets a
+    fresh reading (as does a replaced :func:`available_memory`).
+    """
+    global _last_reading
+    read = available_memory  # (looked up now: tests replace it)
+    stamp, have, source = _last_reading
+    now = time.monotonic()
+    if source is read and 2 * need <= have and now - stamp < _READING_LIFETIME_S:
+        return have
+    have = read()
+    _last_reading = (now, have, read)
+    return have
+
+
 def loop_bytes_per_run(num_comparisons: int, num_candidates: int) -> int:
     r"""A run's working memory in a batched preference loop, in bytes (an estimate).
 
@@ -518,7 +598,8 @@ def check_batch_memory(runs: int, bytes_per_run: int, what: str) -> None:
         InputDataError: If ``runs * bytes_per_run`` exceeds the available memory;
             the message gives the estimate and the number of runs that fit.
     """
-    need, have = runs * bytes_per_run, available_memory()
+    need = runs * bytes_per_run
+    have = _memory_for(need)
     if need > have:
         fit = max(have // max(bytes_per_run, 1), 0)
         raise InputDataError(
@@ -560,7 +641,7 @@ def as_finite_tensor(value: object, name: str) -> Tensor:
     if t.is_complex():
         raise InputDataError(f"{name} must be real numbers, got {_describe(t)}")
     t = t.to(torch.float64)
-    if not torch.isfinite(t).all():
+    if not all_finite(t):
         raise InputDataError(
             f"{name} must be finite, got {int((~torch.isfinite(t)).sum())} NaN or inf of "
             f"{t.numel()} values (shape {tuple(t.shape)})"
@@ -594,7 +675,7 @@ def check_finite_parameters(module: torch.nn.Module) -> None:
         InputDataError: Naming the first parameter with NaN or infinite entries.
     """
     for name, p in module.named_parameters():
-        if not bool(torch.isfinite(p.detach()).all()):
+        if not all_finite(p):
             raise InputDataError(
                 f"the model's parameter {name} (shape {tuple(p.shape)}) has NaN or inf "
                 "entries; set finite hyperparameters (or refit) before asking for a query"

@@ -38,7 +38,7 @@ from prefopt.acquisition.base import Query, QueryStrategy, check_candidates
 from prefopt.exceptions import InputDataError
 from prefopt.models.sampling import CandidatePrior, joint_samples
 from prefopt.random import GeneratorLike
-from prefopt.validation import check_strategy_call
+from prefopt.validation import all_finite, check_strategy_call
 
 __all__ = ["CoSpar", "DuelingPosteriorSampling", "cospar_pairs", "select_argmax"]
 
@@ -161,7 +161,7 @@ class CoSpar(QueryStrategy):
         if not isinstance(buffer, Tensor) or buffer.dim() < 2 or buffer.shape[-1] != dim:
             shape = tuple(buffer.shape) if isinstance(buffer, Tensor) else type(buffer).__name__
             raise InputDataError(f"buffer must be `batch x b x {dim}`, got {shape}")
-        if not torch.isfinite(buffer).all():
+        if not all_finite(buffer):
             raise InputDataError("buffer must be finite (got NaN or inf)")
 
     @classmethod

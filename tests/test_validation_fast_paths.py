@@ -1,0 +1,116 @@
+"""The validators' fast paths against the plain torch computation of the same check."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+
+import prefopt.validation as validation
+from prefopt.exceptions import InputDataError
+from prefopt.validation import (
+    all_finite,
+    broadcast_batch,
+    check_finite_parameters,
+    check_sample_memory,
+)
+
+D = torch.float64
+SIZES = (0, 1, 2, 3)
+SHAPES = [()] + [s for k in (1, 2, 3) for s in itertools.product(SIZES, repeat=k)]
+
+
+def _torch_broadcast(*shapes):
+    try:
+        return torch.broadcast_shapes(*shapes)
+    except RuntimeError:
+        return None
+
+
+def _ours(**shapes):
+    try:
+        return broadcast_batch(**shapes)
+    except InputDataError:
+        return None
+
+
+@pytest.mark.parametrize("third", [None, (), (1,), (2, 1), torch.Size([3, 1, 1])])
+def test_broadcast_batch_equals_torch_broadcast_shapes(third):
+    for a, b in itertools.product(SHAPES, repeat=2):
+        shapes = {"a": a, "b": torch.Size(b)}
+        if third is not None:
+            shapes["c"] = third
+        ref, got = _torch_broadcast(*shapes.values()), _ours(**shapes)
+        assert got == ref, shapes
+        assert got is None or type(got) is torch.Size
+
+
+def test_broadcast_batch_leaves_other_sizes_to_torch():
+    assert broadcast_batch() == torch.Size([])
+    assert broadcast_batch(a=(2,), b=1) == torch.broadcast_shapes((2,), 1) == (2,)
+    with pytest.raises(InputDataError, match=r"a \(2,\), b 3"):
+        broadcast_batch(a=(2,), b=3)
+    with pytest.raises(InputDataError, match=r"a \(2,\), b \(3,\)"):
+        broadcast_batch(a=(2,), b=torch.Size([3]))
+
+
+def _cases():
+    nan, inf = float("nan"), float("inf")
+    yield torch.zeros(0, dtype=D)
+    yield torch.rand(900, 2, dtype=D)
+    yield torch.tensor([1e308, 1e308], dtype=D)  # finite entries, the sum overflows
+    yield torch.tensor([-1e308, -1e308, 5.0], dtype=D)
+    yield torch.tensor([6e4, 6e4], dtype=torch.float16)  # half precision overflow
+    yield torch.tensor([3e38, 3e38], dtype=torch.float32)
+    for bad in (nan, inf, -inf):
+        for dtype in (D, torch.float32, torch.float16, torch.bfloat16):
+            t = torch.rand(5, 3).to(dtype)
+            t[2, 1] = bad
+            yield t
+    t = torch.tensor([inf, -inf], dtype=D)  # the sum is NaN
+    yield t
+    yield torch.arange(6).view(2, 3)  # integers are finite
+    yield torch.tensor([True, False])
+    yield torch.nn.Parameter(torch.tensor([[0.3, nan]], dtype=D))
+    yield torch.nn.Parameter(torch.tensor([0.3, 2.0], dtype=D))
+
+
+def test_all_finite_equals_isfinite_all():
+    for t in _cases():
+        assert all_finite(t) == bool(torch.isfinite(t).all()), t
+
+
+def test_parameters_made_nan_in_place_are_still_refused():
+    module = torch.nn.Linear(2, 1).double()
+    check_finite_parameters(module)
+    module.weight.data[0, 1] = float("nan")  # (does not bump the version counter)
+    with pytest.raises(InputDataError, match="parameter weight"):
+        check_finite_parameters(module)
+    module.weight.data[0, 1] = 1e308
+    module.weight.data[0, 0] = 1e308  # finite, only their sum overflows
+    check_finite_parameters(module)
+
+
+def test_memory_readings_are_reused_only_for_small_requests(monkeypatch):
+    reads: list[int] = []
+    have = {"bytes": 24 * 1000 * 100}
+
+    def reading() -> int:
+        reads.append(have["bytes"])
+        return have["bytes"]
+
+    monkeypatch.setattr(validation, "available_memory", reading)
+    check_sample_memory(10, 1000)
+    check_sample_memory(10, 1000)
+    check_sample_memory(50, 1000)  # half the reading: still reused
+    assert len(reads) == 1
+    check_sample_memory(51, 1000)  # more than half: read again
+    assert len(reads) == 2
+    have["bytes"] = 24 * 1000 * 40  # the memory shrank: a request near the reading sees so
+    with pytest.raises(InputDataError, match="at most 40 samples"):
+        check_sample_memory(51, 1000)
+    assert len(reads) == 3
+    monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 5)
+    with pytest.raises(InputDataError, match="at most 5 samples"):  # a new source: read
+        check_sample_memory(6, 1000)
