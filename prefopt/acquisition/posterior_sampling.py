@@ -182,8 +182,15 @@ class CoSpar(QueryStrategy):
         buffer_mask: Tensor | None = None,
         generator: GeneratorLike = None,
         candidate_mask: Tensor | None = None,
+        base_samples: Tensor | None = None,
     ) -> Query:
-        """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`)."""
+        """Draw ``n`` joint samples on ``candidates`` and select (see :func:`select_argmax`).
+
+        ``base_samples`` (optional): `n x base_sample_shape` standard normals of
+        the model's posterior on ``candidates``, transformed instead of drawing
+        from ``generator``; for a linear utility they are `n x batch x p`, one
+        weight draw per sample, so draws made ahead of time can be replayed.
+        """
         candidates = check_candidates(candidates, self.model)
         generator = check_strategy_call(
             generator, buffer, buffer_mask, candidate_mask, candidates, self.model,
@@ -191,14 +198,17 @@ class CoSpar(QueryStrategy):
         )
         if buffer is not None:
             self.check_buffer(buffer, candidates.shape[-1])
-        samples = joint_samples(
-            self.model,
-            candidates,
-            self.num_samples,
-            generator=generator,
-            prior=self.prior,
-            candidate_mask=candidate_mask,
-        )  # n x batch x N
+        if base_samples is None:
+            samples = joint_samples(
+                self.model,
+                candidates,
+                self.num_samples,
+                generator=generator,
+                prior=self.prior,
+                candidate_mask=candidate_mask,
+            )  # n x batch x N
+        else:
+            samples = self._from_base_samples(candidates, base_samples)
         return select_argmax(
             samples,
             candidates,
@@ -207,6 +217,26 @@ class CoSpar(QueryStrategy):
             buffer_size=self.buffer_size,
             candidate_mask=candidate_mask,
         )
+
+    def _from_base_samples(self, candidates: Tensor, base_samples: Tensor) -> Tensor:
+        """`n x batch x N` posterior samples on ``candidates`` from given standard normals."""
+        with torch.no_grad():
+            post = self.model.posterior(candidates)
+            shape = torch.Size([self.num_samples]) + post.base_sample_shape
+            if not isinstance(base_samples, Tensor) or base_samples.shape != shape:
+                got = (
+                    tuple(base_samples.shape)
+                    if isinstance(base_samples, Tensor)
+                    else type(base_samples).__name__
+                )
+                raise InputDataError(
+                    f"base_samples must be `n x base_sample_shape` = {tuple(shape)}, got {got}"
+                )
+            if not base_samples.is_floating_point() or not all_finite(base_samples):
+                raise InputDataError("base_samples must be finite floating standard normals")
+            base = base_samples.to(candidates)
+            samples = post.rsample_from_base_samples(torch.Size([self.num_samples]), base)
+        return samples.squeeze(-1)
 
 
 class DuelingPosteriorSampling(CoSpar):

@@ -19,10 +19,11 @@ Methods (:data:`BANDIT_METHODS`):
 
 - ``dps``: Dueling Posterior Sampling [Novoseller2020dps]_: two independent
   weight draws from the credit-assignment posterior, the argmax of each over
-  the action set (the selection of
-  :class:`~prefopt.acquisition.DuelingPosteriorSampling`,
-  :func:`~prefopt.acquisition.select_argmax`), one preference between them,
-  refit on all preferences.
+  the action set, one preference between them, refit on all preferences. The
+  query is the preference loop's
+  :class:`~prefopt.acquisition.DuelingPosteriorSampling` on the credit
+  posterior as a BoTorch model (:class:`PosteriorLinearUtility`), given the
+  iteration's standard normals (all are drawn before the first iteration).
   Credit models (:data:`BANDIT_CREDITS`), with prior :math:`r \sim N(0, v I)`
   (``prior_var`` :math:`v`):
 
@@ -84,7 +85,7 @@ import torch
 from torch import Tensor
 
 from prefopt import random as prandom
-from prefopt.acquisition.posterior_sampling import select_argmax
+from prefopt.acquisition.posterior_sampling import DuelingPosteriorSampling
 from prefopt.data import check_count
 from prefopt.exceptions import InputDataError
 from prefopt.models.likelihoods import (
@@ -93,6 +94,7 @@ from prefopt.models.likelihoods import (
     ProbitLikelihood,
 )
 from prefopt.models.linear import (
+    BayesianLinearUtility,
     LinearPosterior,
     bayesian_linear_regression,
     bayesian_logistic_regression,
@@ -107,6 +109,7 @@ __all__ = [
     "BanditResult",
     "DuelingBandit",
     "DuelingFeedback",
+    "PosteriorLinearUtility",
     "box_actions",
     "fit_bandit_credit",
     "run_dueling_bandit",
@@ -435,6 +438,26 @@ def fit_bandit_credit(
     raise InputDataError(f"unknown credit model {credit!r}; expected one of {BANDIT_CREDITS}")
 
 
+class PosteriorLinearUtility(BayesianLinearUtility):
+    r"""The linear utility :math:`u(x) = x^\top r` over action sets, with a given posterior.
+
+    A BoTorch model for the query strategies of :mod:`prefopt.acquisition`: its
+    weight posterior is the credit posterior of :func:`fit_bandit_credit` (the
+    duels live there, so the model holds no comparisons).
+    """
+
+    def __init__(self, actions: Tensor, posterior: LinearPosterior) -> None:
+        """Wrap the `runs x d` ``posterior`` of utilities on `runs x K x d` ``actions``."""
+        super().__init__(actions)
+        expected = (*actions.shape[:-2], actions.shape[-1])
+        if posterior.mean.shape != expected:
+            raise InputDataError(
+                f"the posterior must be over `runs x d` = {expected} weights, got "
+                f"{tuple(posterior.mean.shape)}"
+            )
+        self._set_posterior(posterior)
+
+
 @dataclass(frozen=True)
 class BanditResult:
     r"""What one method did on a batch of bandit runs.
@@ -574,11 +597,10 @@ def run_dueling_bandit(
                     init=post.mean,
                 )
             means[:, t], trils[:, t] = post.mean, post.scale_tril
-            r = post.mean.unsqueeze(-2) + (
-                post.scale_tril.unsqueeze(-3) @ base[t].unsqueeze(-1)
-            ).squeeze(-1)  # R x 2 weight draws
-            samples = (r @ A.transpose(-1, -2)).movedim(-2, 0)  # 2 x R x K utilities
-            query = select_argmax(samples, A)  # DPS's selection, as in the preference loop
+            # the preference loop's DPS on the credit posterior, with this
+            # iteration's two weight draws (R x 2 x d normals, drawn up front)
+            dps = DuelingPosteriorSampling(PosteriorLinearUtility(A, post))
+            query = dps(A, base_samples=base[t].movedim(-2, 0))
             assert query.candidate_indices is not None
             idx = query.candidate_indices  # R x 2
         elif method == "random":

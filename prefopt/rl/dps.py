@@ -17,7 +17,8 @@ batch equals a single run with the same generator.
 This tabular-MDP DPS is not the preference loop's DPS strategy: a posterior draw
 here is a pair of dynamics and utility that is planned on (value iteration) and
 rolled out, not a utility maximized over a candidate set, so it keeps its own
-sampling and planning.
+planning; the utility draws are those of the credit posterior
+(:meth:`~prefopt.models.linear.LinearPosterior.sample`, one generator per run).
 
 .. [Novoseller2020dps] E. Novoseller, Y. Wei, Y. Sui, Y. Yue, J. Burdick.
    Dueling posterior sampling for preference-based reinforcement learning.
@@ -32,6 +33,7 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError
+from prefopt.models.linear import LinearPosterior
 from prefopt.random import RunGenerators, make_run_generators
 from prefopt.rl.credit import CreditModel, make_credit
 from prefopt.rl.dynamics import add_transition_counts, sample_dirichlet_dynamics
@@ -128,7 +130,7 @@ def run_dps(
     n_u = rollout_uniforms(h)
     for t in range(iterations):
         P_s = sample_dirichlet_dynamics(counts, 2, prior=dirichlet_prior, generator=rng)
-        policy = _sample_policies(posterior.mean, posterior.scale_tril, P_s, h, rng)
+        policy = _sample_policies(posterior, P_s, h, rng)
         values[:, t] = policy_value(policy, r_true, P_true, mu_true)
         u = rng.rand(2 * n_u + 1)  # runs x (2 n_u + 1)
         traj = rollout(policy, envb.transitions, envb.initial, u[:, :-1].reshape(runs, 2, n_u))
@@ -150,13 +152,12 @@ def run_dps(
 
 
 def _sample_policies(
-    mean: Tensor, scale_tril: Tensor, P_s: Tensor, horizon: int, rng: RunGenerators
+    posterior: LinearPosterior, P_s: Tensor, horizon: int, rng: RunGenerators
 ) -> Tensor:
     """Greedy policies of `runs x k` sampled (dynamics, utility) pairs.
 
     Args:
-        mean: `runs x p` posterior mean of the utilities.
-        scale_tril: `runs x p x p` lower root of their covariance.
+        posterior: The `runs x p` credit posterior of the utilities.
         P_s: `runs x k x S x A x S` sampled dynamics.
         horizon: The horizon.
         rng: Per-run generators.
@@ -165,6 +166,5 @@ def _sample_policies(
         `runs x k x h x S` long actions.
     """
     runs, k, S, A, _ = P_s.shape
-    z = rng.randn(k, mean.shape[-1])  # runs x k x p
-    r = mean.unsqueeze(1) + (scale_tril.unsqueeze(1) @ z.unsqueeze(-1)).squeeze(-1)
+    r = posterior.sample(k, generator=rng).movedim(0, 1)  # runs x k x p utility draws
     return value_iteration(r.reshape(runs, k, S, A), P_s, horizon).policy

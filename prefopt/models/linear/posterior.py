@@ -44,6 +44,7 @@ from prefopt.exceptions import (
     NumericsWarning,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
+from prefopt.random import GeneratorLike, randn
 from prefopt.validation import (
     as_tensor,
     broadcast_batch,
@@ -89,7 +90,7 @@ class LinearPosterior:
         """`batch_shape x p x p` posterior covariance ``L L^T``."""
         return self.scale_tril @ self.scale_tril.transpose(-1, -2)
 
-    def sample(self, num_samples: int, *, generator: torch.Generator | None = None) -> Tensor:
+    def sample(self, num_samples: int, *, generator: GeneratorLike = None) -> Tensor:
         r"""Draw weight vectors.
 
         Base normals are drawn on CPU with ``generator`` and moved to the
@@ -97,13 +98,15 @@ class LinearPosterior:
 
         Args:
             num_samples: Number of draws.
-            generator: Random number generator (``None``: a fresh unseeded one).
+            generator: Random number generator (``None``: torch's global one),
+                or one per run of a `runs` batch (:class:`~prefopt.random.RunGenerators`:
+                run ``r`` draws its `num_samples x p` normals from generator ``r``).
 
         Returns:
             `num_samples x batch_shape x p` weight draws.
         """
         shape = torch.Size([num_samples]) + self.mean.shape
-        base = torch.randn(shape, generator=generator, dtype=torch.float64)
+        base = randn(shape, generator, run_dim=1)
         base = base.to(self.mean)  # num_samples x batch_shape x p
         return self.mean + (self.scale_tril @ base.unsqueeze(-1)).squeeze(-1)
 
