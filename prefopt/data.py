@@ -19,6 +19,7 @@ one answer of those types in one call.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -445,14 +446,17 @@ def check_weights_and_kinds(weights: Tensor, kinds: Tensor, shape: torch.Size) -
             f"weights must have shape {tuple(shape)} (one per comparison), got "
             f"{tuple(weights.shape)}"
         )
-    if not torch.isfinite(weights).all() or (weights < 0).any():
-        raise InputDataError("weights must be finite and non-negative")
+    if weights.numel():  # one reduction: a NaN makes both ends NaN, failing ``>= 0``
+        low, high = (float(v) for v in torch.aminmax(weights))
+        if not (low >= 0 and high < math.inf):
+            raise InputDataError("weights must be finite and non-negative")
     if kinds.shape != shape:
         raise InputDataError(
             f"kinds must have shape {tuple(shape)} (one per comparison), got {tuple(kinds.shape)}"
         )
-    if kinds.numel() and (int(kinds.min()) < 0 or int(kinds.max()) >= NUM_KINDS):
-        raise InputDataError(
-            f"kinds must be ComparisonKind values in [0, {NUM_KINDS}), got "
-            f"[{int(kinds.min())}, {int(kinds.max())}]"
-        )
+    if kinds.numel():
+        low_k, high_k = (int(v) for v in torch.aminmax(kinds))
+        if low_k < 0 or high_k >= NUM_KINDS:
+            raise InputDataError(
+                f"kinds must be ComparisonKind values in [0, {NUM_KINDS}), got [{low_k}, {high_k}]"
+            )

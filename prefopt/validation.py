@@ -665,15 +665,40 @@ def check_real(**values: object) -> None:
             raise InputDataError(f"{name} must be a real number, got {_describe(value)}")
 
 
+def _small_finite(t: Tensor) -> bool:
+    """:func:`all_finite` of a tensor, through Python floats when it has few entries."""
+    if t.numel() > 64 or t.is_complex():
+        return all_finite(t)
+    values = t.tolist()
+    for _ in range(t.dim() - 1):  # (nested lists: flatten)
+        values = [x for row in values for x in row]
+    return all(map(math.isfinite, values if isinstance(values, list) else [values]))
+
+
 def check_finite_parameters(module: torch.nn.Module) -> None:
     """Check that every parameter of a model (its raw hyperparameters) is finite.
 
     A NaN lengthscale would otherwise propagate into every covariance, where
-    factorizations fail late or, retried with NaN jitter, never stop.
+    factorizations fail late or, retried with NaN jitter, never stop. The
+    parameters are gathered by a plain walk of the module tree (hyperparameters
+    are few and small, so their values are read as Python floats); only a model
+    with a bad value is walked again by name, for the message.
 
     Raises:
         InputDataError: Naming the first parameter with NaN or infinite entries.
     """
+    stack: list[torch.nn.Module | None] = [module]
+    ok = True
+    while stack and ok:
+        m = stack.pop()
+        if m is None:
+            continue
+        if m._parameters:
+            ok = all(_small_finite(p) for p in m._parameters.values() if p is not None)
+        if m._modules:
+            stack += m._modules.values()
+    if ok:
+        return
     for name, p in module.named_parameters():
         if not all_finite(p):
             raise InputDataError(

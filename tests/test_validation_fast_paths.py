@@ -114,3 +114,39 @@ def test_memory_readings_are_reused_only_for_small_requests(monkeypatch):
     monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 5)
     with pytest.raises(InputDataError, match="at most 5 samples"):  # a new source: read
         check_sample_memory(6, 1000)
+
+
+@pytest.mark.parametrize("shape", [(), (1, 1), (2, 3, 1), (100,), (10, 10)])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), None])
+def test_finite_parameter_check_equals_a_check_per_parameter(shape, bad):
+    outer = torch.nn.Sequential(torch.nn.Linear(2, 2).double(), torch.nn.Sequential())
+    value = torch.full(shape, 0.5, dtype=D)
+    if bad is not None:
+        value.view(-1)[-1] = bad
+    outer[1].register_parameter("deep", torch.nn.Parameter(value))
+    outer.register_module("missing", None)
+    refused = not all(bool(torch.isfinite(p).all()) for p in outer.parameters())
+    if refused:
+        with pytest.raises(InputDataError, match=r"parameter 1\.deep"):
+            check_finite_parameters(outer)
+    else:
+        check_finite_parameters(outer)
+
+
+@pytest.mark.parametrize("dtype", [D, torch.float32, torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), -1e-300, 0.0, 2.0])
+def test_weight_check_equals_isfinite_and_sign(dtype, bad):
+    from prefopt.data import check_weights_and_kinds
+
+    w = torch.ones(2, 7, dtype=dtype)
+    w[1, 3] = bad
+    kinds = torch.zeros(2, 7, dtype=torch.long)
+    refused = not bool(torch.isfinite(w).all()) or bool((w < 0).any())
+    if refused:
+        with pytest.raises(InputDataError, match="finite and non-negative"):
+            check_weights_and_kinds(w, kinds, w.shape)
+    else:
+        check_weights_and_kinds(w, kinds, w.shape)
+    kinds[0, 2] = -1
+    with pytest.raises(InputDataError, match=r"got \[-1, 0\]"):
+        check_weights_and_kinds(torch.ones(2, 7, dtype=D), kinds, w.shape)
