@@ -175,7 +175,7 @@ def validate_comparisons(
             f"{name} must be `batch_shape x m x 2`, got shape {tuple(comparisons.shape)}"
         )
     if comparisons.numel() > 0:
-        lo, hi = int(comparisons.min()), int(comparisons.max())
+        lo, hi = (int(v) for v in torch.aminmax(comparisons))
         if lo < 0 or hi >= num_points:
             raise InputDataError(
                 f"{name} must index points in [0, {num_points}), got indices in [{lo}, {hi}]"
