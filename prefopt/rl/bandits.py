@@ -449,11 +449,17 @@ class PosteriorLinearUtility(BayesianLinearUtility):
     def __init__(self, actions: Tensor, posterior: LinearPosterior) -> None:
         """Wrap the `runs x d` ``posterior`` of utilities on `runs x K x d` ``actions``."""
         super().__init__(actions)
-        expected = (*actions.shape[:-2], actions.shape[-1])
-        if posterior.mean.shape != expected:
+        self.set_weight_posterior(posterior)
+
+    def set_weight_posterior(self, posterior: LinearPosterior) -> None:
+        """Replace the weight posterior (`runs x d`, as the actions' batch and dimension)."""
+        X = self.datapoints
+        expected = (*X.shape[:-2], X.shape[-1])
+        square = (*expected, X.shape[-1])
+        if posterior.mean.shape != expected or posterior.scale_tril.shape != square:
             raise InputDataError(
-                f"the posterior must be over `runs x d` = {expected} weights, got "
-                f"{tuple(posterior.mean.shape)}"
+                f"the posterior must be over `runs x d` = {expected} weights, got mean "
+                f"{tuple(posterior.mean.shape)} and scale_tril {tuple(posterior.scale_tril.shape)}"
             )
         self._set_posterior(posterior)
 
@@ -582,6 +588,9 @@ def run_dueling_bandit(
         torch.zeros(R, d, dtype=D),
         math.sqrt(prior_var) * torch.eye(d, dtype=D).expand(R, d, d),
     )
+    if method == "dps":  # the credit posterior as a model, asked by the loop's DPS
+        utility = PosteriorLinearUtility(A, post)
+        dps = DuelingPosteriorSampling(utility)
     for t in range(T):
         if method == "dps":
             assert means is not None and trils is not None
@@ -599,7 +608,7 @@ def run_dueling_bandit(
             means[:, t], trils[:, t] = post.mean, post.scale_tril
             # the preference loop's DPS on the credit posterior, with this
             # iteration's two weight draws (R x 2 x d normals, drawn up front)
-            dps = DuelingPosteriorSampling(PosteriorLinearUtility(A, post))
+            utility.set_weight_posterior(post)
             query = dps(A, base_samples=base[t].movedim(-2, 0))
             assert query.candidate_indices is not None
             idx = query.candidate_indices  # R x 2
