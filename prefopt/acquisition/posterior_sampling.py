@@ -188,8 +188,9 @@ class CoSpar(QueryStrategy):
 
         ``base_samples`` (optional): `n x base_sample_shape` standard normals of
         the model's posterior on ``candidates``, transformed instead of drawing
-        from ``generator``; for a linear utility they are `n x batch x p`, one
-        weight draw per sample, so draws made ahead of time can be replayed.
+        from ``generator`` (then unused); for a linear utility they are
+        `n x batch x p`, one weight draw per sample, so draws made ahead of time
+        can be replayed.
         """
         candidates = check_candidates(candidates, self.model)
         generator = check_strategy_call(
