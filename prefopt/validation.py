@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from prefopt.exceptions import InputDataError, InputDataWarning
+from prefopt.random import RunGenerators
 
 __all__ = [
     "MAX_SEED",
@@ -362,9 +363,17 @@ def check_kernel_dims(covar_module: Any, dim: int) -> None:
         raise InputDataError(
             f"covar_module must be a gpytorch Kernel, got {_describe(covar_module)}"
         )
-    for module in covar_module.modules():
+    stack: list[Any] = [covar_module]
+    while stack:  # pre-order, as ``modules()``, without its generator and memo set
+        module = stack.pop()
+        if module is None:
+            continue
+        if module._modules:
+            stack += reversed(module._modules.values())
+        if not isinstance(module, Kernel):
+            continue  # (priors and constraints: no ``ard_num_dims`` to look up)
         ard = getattr(module, "ard_num_dims", None)
-        if isinstance(module, Kernel) and ard is not None and ard > 1 and ard != dim:
+        if ard is not None and ard > 1 and ard != dim:
             active = getattr(module, "active_dims", None)
             if active is not None and len(active) == ard:
                 continue  # a kernel on some of the dimensions
@@ -391,8 +400,6 @@ def as_generator(generator: object, name: str = "generator") -> Any:
         InputDataError: On any other type (floats, strings, booleans) or a seed
             outside ``[0, 2^64)``.
     """
-    from prefopt.random import RunGenerators
-
     if generator is None or isinstance(generator, torch.Generator | RunGenerators):
         return generator
     if isinstance(generator, np.integer):

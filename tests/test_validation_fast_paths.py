@@ -150,3 +150,15 @@ def test_weight_check_equals_isfinite_and_sign(dtype, bad):
     kinds[0, 2] = -1
     with pytest.raises(InputDataError, match=r"got \[-1, 0\]"):
         check_weights_and_kinds(torch.ones(2, 7, dtype=D), kinds, w.shape)
+
+
+def test_kernel_dims_name_the_first_bad_kernel_in_module_order():
+    from gpytorch.kernels import AdditiveKernel, MaternKernel, RBFKernel, ScaleKernel
+
+    from prefopt.validation import check_kernel_dims
+
+    kernel = AdditiveKernel(ScaleKernel(MaternKernel(ard_num_dims=5)), RBFKernel(ard_num_dims=4))
+    first = next(m for m in kernel.modules() if getattr(m, "ard_num_dims", None) not in (None, 3))
+    with pytest.raises(InputDataError, match=f"{type(first).__name__} has ard_num_dims=5"):
+        check_kernel_dims(kernel, 3)
+    check_kernel_dims(AdditiveKernel(RBFKernel(ard_num_dims=3), RBFKernel()), 3)
