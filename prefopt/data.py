@@ -449,7 +449,9 @@ def check_weights_and_kinds(weights: Tensor, kinds: Tensor, shape: torch.Size) -
     if weights.numel():  # one reduction: a NaN makes both ends NaN, failing ``>= 0``
         low, high = (float(v) for v in torch.aminmax(weights))
         if not (low >= 0 and high < math.inf):
-            raise InputDataError("weights must be finite and non-negative")
+            raise InputDataError(
+                f"weights must be finite and non-negative, got values in [{low}, {high}]"
+            )
     if kinds.shape != shape:
         raise InputDataError(
             f"kinds must have shape {tuple(shape)} (one per comparison), got {tuple(kinds.shape)}"

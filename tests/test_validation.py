@@ -189,9 +189,9 @@ def test_a_batch_beyond_the_memory_is_refused_before_allocating():
 
 
 def test_samples_beyond_the_memory_are_refused_before_allocating(monkeypatch):
-    import prefopt.validation as validation
+    import prefopt.memory as memory
 
-    monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 50)
+    monkeypatch.setattr(memory, "available_memory", lambda: 24 * 1000 * 50)
     check_sample_memory(50, 1000)  # exactly fits
     with pytest.raises(InputDataError, match=r"51 joint samples of 1000 .*at most 50 samples"):
         check_sample_memory(51, 1000)

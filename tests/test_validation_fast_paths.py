@@ -7,7 +7,7 @@ import itertools
 import pytest
 import torch
 
-import prefopt.validation as validation
+import prefopt.memory as memory
 from prefopt.exceptions import InputDataError
 from prefopt.validation import (
     all_finite,
@@ -92,7 +92,7 @@ def test_parameters_made_nan_in_place_are_still_refused():
     check_finite_parameters(module)
 
 
-def test_memory_readings_are_reused_only_for_small_requests(monkeypatch):
+def test_memory_readings_are_reused_only_for_small_requests_and_grants_add_up(monkeypatch):
     reads: list[int] = []
     have = {"bytes": 24 * 1000 * 100}
 
@@ -100,18 +100,21 @@ def test_memory_readings_are_reused_only_for_small_requests(monkeypatch):
         reads.append(have["bytes"])
         return have["bytes"]
 
-    monkeypatch.setattr(validation, "available_memory", reading)
-    check_sample_memory(10, 1000)
-    check_sample_memory(10, 1000)
-    check_sample_memory(50, 1000)  # half the reading: still reused
+    monkeypatch.setattr(memory, "available_memory", reading)
+    check_sample_memory(10, 1000)  # read: 100 samples' worth
+    check_sample_memory(10, 1000)  # reused, then 90 left of the reading
+    check_sample_memory(10, 1000)  # reused (8 x 10 <= 90), then 80 left
     assert len(reads) == 1
-    check_sample_memory(51, 1000)  # more than half: read again
+    check_sample_memory(10, 1000)  # 8 x 10 <= 80: reused, 70 left
+    check_sample_memory(10, 1000)  # 8 x 10 > 70: the grants used the budget, read
     assert len(reads) == 2
+    check_sample_memory(51, 1000)  # more than an eighth of the reading: read again
+    assert len(reads) == 3
     have["bytes"] = 24 * 1000 * 40  # the memory shrank: a request near the reading sees so
     with pytest.raises(InputDataError, match="at most 40 samples"):
         check_sample_memory(51, 1000)
-    assert len(reads) == 3
-    monkeypatch.setattr(validation, "available_memory", lambda: 24 * 1000 * 5)
+    assert len(reads) == 4
+    monkeypatch.setattr(memory, "available_memory", lambda: 24 * 1000 * 5)
     with pytest.raises(InputDataError, match="at most 5 samples"):  # a new source: read
         check_sample_memory(6, 1000)
 

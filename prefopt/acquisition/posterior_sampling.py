@@ -234,7 +234,11 @@ class CoSpar(QueryStrategy):
                     f"base_samples must be `n x base_sample_shape` = {tuple(shape)}, got {got}"
                 )
             if not base_samples.is_floating_point() or not all_finite(base_samples):
-                raise InputDataError("base_samples must be finite floating standard normals")
+                raise InputDataError(
+                    "base_samples must be finite floating standard normals, got "
+                    f"{base_samples.dtype}"
+                    + ("" if not base_samples.is_floating_point() else " with NaN/inf")
+                )
             base = base_samples.to(candidates)
             samples = post.rsample_from_base_samples(torch.Size([self.num_samples]), base)
         return samples.squeeze(-1)

@@ -227,7 +227,10 @@ class PreferenceGPLaplace:
 
         A hook: :class:`~prefopt.models.answer_gp.AnswerGP` gives its rows' link
         (strict, tied, graded and label rows), so that both models find their
-        mode in :meth:`laplace_state_and_gram`.
+        mode in :meth:`laplace_state_and_gram`. The evidence
+        (:meth:`log_marginal_likelihood`) and the posterior's curvature read
+        ``self.likelihood``: a subclass whose rows have another link overrides
+        those as well, as ``AnswerGP`` does.
         """
         return self.likelihood
 

@@ -78,6 +78,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -87,7 +88,7 @@ from torch import Tensor
 from prefopt import random as prandom
 from prefopt.acquisition.posterior_sampling import DuelingPosteriorSampling
 from prefopt.data import check_count
-from prefopt.exceptions import InputDataError
+from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models.likelihoods import (
     ComparisonLikelihood,
     LogisticLikelihood,
@@ -461,7 +462,23 @@ class PosteriorLinearUtility(BayesianLinearUtility):
                 f"the posterior must be over `runs x d` = {expected} weights, got mean "
                 f"{tuple(posterior.mean.shape)} and scale_tril {tuple(posterior.scale_tril.shape)}"
             )
+        if posterior.mean.dtype != X.dtype or posterior.mean.device != X.device:
+            raise InputDataError(
+                f"the posterior must be {X.dtype} on {X.device} as the actions, got "
+                f"{posterior.mean.dtype} on {posterior.mean.device}"
+            )
         self._set_posterior(posterior)
+
+    def condition_on_observations(self, X: Tensor, Y: Tensor, **kwargs: Any) -> Any:
+        """Refused: the duels live in the credit posterior, not in this model."""
+        raise UnsupportedError(
+            "PosteriorLinearUtility holds a given credit posterior and no comparisons; "
+            "refit the credit (fit_bandit_credit) and call set_weight_posterior instead"
+        )
+
+    def fantasize(self, *args: Any, **kwargs: Any) -> Any:
+        """Refused, as :meth:`condition_on_observations`."""
+        return self.condition_on_observations(None, None)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

@@ -176,3 +176,23 @@ def test_fitted_default_equals_fitted_pairwise_gp(seed, repeats, xtol, tol) -> N
     scale = float(b.mean.abs().max())
     torch.testing.assert_close(a.mean, b.mean, rtol=0, atol=10 * tol * scale)
     torch.testing.assert_close(a.variance, b.variance, rtol=10 * tol, atol=10 * tol * scale)
+
+
+def test_log_evidence_reads_the_clamped_link_like_the_model():
+    # beyond the clamp the evidence is PairwiseGP's (flat log-likelihood), on
+    # both paths: the model's evidence and the functional laplace.log_evidence
+    from prefopt.models import laplace
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.rand(10, 1, dtype=torch.float64, generator=g)
+    comps = torch.tensor([[0, 1]] * 15 + [[2, 3]] * 10 + [[4, 5]] * 5 + [[6, 7]] * 20)
+    model = PreferenceGP(X, comps)
+    model.covar_module.outputscale = 200.0
+    with torch.no_grad():
+        value = model.log_marginal_likelihood()
+        state = model.laplace_state()
+        _, M, _ = model._gram()
+        weights = model._require_data("the evidence")[2]
+        functional = laplace.log_evidence(M, state, model.likelihood, weights)
+    assert state.z.abs().max() > model.likelihood.clamp_limit  # the clamp binds
+    torch.testing.assert_close(functional, value, rtol=1e-12, atol=1e-12)

@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from prefopt.acquisition import DuelingPosteriorSampling
-from prefopt.exceptions import InputDataError
+from prefopt.exceptions import InputDataError, UnsupportedError
 from prefopt.models.linear import LinearPosterior
 from prefopt.random import RunGenerators, make_run_generators
 from prefopt.rl.bandits import (
@@ -117,3 +117,25 @@ def test_rl_dps_utility_draws_are_the_posterior_samples():
     one = post.sample(k, generator=torch.Generator().manual_seed(0))  # one generator: unchanged
     z = torch.randn(k, R, p, generator=torch.Generator().manual_seed(0), dtype=D)
     assert torch.equal(one, post.mean + (post.scale_tril @ z.unsqueeze(-1)).squeeze(-1))
+
+
+def test_the_posterior_model_refuses_conditioning_and_foreign_posteriors():
+    R, K, d = 2, 10, 3
+    actions = DuelingBandit.random(R, num_actions=K, dim=d).actions
+    model = PosteriorLinearUtility(actions, _posterior(R, d, 0))
+    with pytest.raises(UnsupportedError, match="set_weight_posterior"):
+        model.condition_on_observations(actions[:, :2], torch.zeros(R, 1, 2, dtype=D))
+    with pytest.raises(UnsupportedError, match="set_weight_posterior"):
+        model.fantasize(actions[:, :2], None)
+    post32 = _posterior(R, d, 1)
+    post32 = LinearPosterior(post32.mean.float(), post32.scale_tril.float())
+    with pytest.raises(InputDataError, match="torch.float64"):
+        model.set_weight_posterior(post32)
+
+
+def test_one_generator_per_run_needs_a_batch_of_runs():
+    post = _posterior(1, 4, 0)
+    flat = LinearPosterior(post.mean[0], post.scale_tril[0])  # unbatched, p = 4
+    with pytest.raises(InputDataError, match="one generator per run"):
+        flat.sample(2, generator=RunGenerators.from_seeds([1, 2, 3, 4]))
+    assert flat.sample(2, generator=torch.Generator().manual_seed(0)).shape == (2, 4)

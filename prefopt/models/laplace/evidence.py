@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from prefopt.exceptions import UnsupportedError
 from prefopt.models.laplace.solver import find_mode
-from prefopt.models.laplace.state import LaplaceState, _mv, _objective, _psi, chol_inverse
+from prefopt.models.laplace.state import LaplaceState, _mv, _psi, chol_inverse
 from prefopt.models.likelihoods import ComparisonLikelihood
 
 __all__ = ["evidence_gradient", "evidence_value", "laplace_evidence", "log_evidence"]
@@ -18,8 +19,12 @@ def log_evidence(
     r"""Laplace approximation of :math:`\log p(y \mid \theta)` (`batch`).
 
     Pass the state from :func:`differentiable_state` for hyperparameter gradients.
+    :math:`\Psi` reads the likelihood's
+    :meth:`~prefopt.models.likelihoods.ComparisonLikelihood.evidence_log_link`, as
+    :func:`evidence_value` and the models' evidence do.
     """
-    psi, _ = _objective(M, state.beta, likelihood, weights)
+    z = _mv(M, state.beta)
+    psi = _psi(state.beta, z, weights, likelihood.evidence_log_link(z))
     return psi - state.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
@@ -121,7 +126,11 @@ def evidence_gradient(
     saturation = likelihood.saturation(z)
     if saturation is not None and bool((saturation[0] & active).any()):
         if state is None or state.gram is None:
-            raise ValueError("the gradient of a saturated clamped link needs the state's gram")
+            raise UnsupportedError(
+                "The evidence gradient of a clamped link with rows beyond its clamp needs "
+                "the Gram matrix: pass a LaplaceState whose `gram` is set (got "
+                f"{'no state' if state is None else 'state.gram = None'})."
+            )
         M = state.gram
         e = torch.where(saturation[0] & active, beta, 0.0)
         t = e - _mv(Q, _mv(M, e))  # R^T e

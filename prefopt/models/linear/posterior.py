@@ -44,7 +44,7 @@ from prefopt.exceptions import (
     NumericsWarning,
 )
 from prefopt.models.likelihoods import ComparisonLikelihood, LogisticLikelihood
-from prefopt.random import GeneratorLike, randn
+from prefopt.random import GeneratorLike, RunGenerators, randn
 from prefopt.validation import (
     as_tensor,
     broadcast_batch,
@@ -105,6 +105,11 @@ class LinearPosterior:
         Returns:
             `num_samples x batch_shape x p` weight draws.
         """
+        if isinstance(generator, RunGenerators) and self.mean.dim() < 2:
+            raise InputDataError(
+                "one generator per run needs a `runs x p` posterior, got an unbatched "
+                f"mean of shape {tuple(self.mean.shape)}; pass a single torch.Generator"
+            )
         shape = torch.Size([num_samples]) + self.mean.shape
         base = randn(shape, generator, run_dim=1)
         base = base.to(self.mean)  # num_samples x batch_shape x p
