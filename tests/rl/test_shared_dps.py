@@ -129,7 +129,7 @@ def test_the_posterior_model_refuses_conditioning_and_foreign_posteriors():
         model.fantasize(actions[:, :2], None)
     post32 = _posterior(R, d, 1)
     post32 = LinearPosterior(post32.mean.float(), post32.scale_tril.float())
-    with pytest.raises(InputDataError, match="torch.float64"):
+    with pytest.raises(InputDataError, match=r"torch\.float64"):
         model.set_weight_posterior(post32)
 
 
