@@ -367,10 +367,12 @@ def check_kernel_dims(covar_module: Any, dim: int) -> None:
             f"covar_module must be a gpytorch Kernel, got {_describe(covar_module)}"
         )
     stack: list[Any] = [covar_module]
-    while stack:  # pre-order, as ``modules()``, without its generator and memo set
+    seen: set[int] = set()
+    while stack:  # pre-order, as ``modules()``, each module once (shared or cyclic)
         module = stack.pop()
-        if module is None:
+        if module is None or id(module) in seen:
             continue
+        seen.add(id(module))
         if module._modules:
             stack += reversed(module._modules.values())
         if not isinstance(module, Kernel):
@@ -600,11 +602,13 @@ def check_finite_parameters(module: torch.nn.Module) -> None:
         InputDataError: Naming the first parameter with NaN or infinite entries.
     """
     stack: list[torch.nn.Module | None] = [module]
+    seen: set[int] = set()
     ok = True
     while stack and ok:
         m = stack.pop()
-        if m is None:
+        if m is None or id(m) in seen:  # each module once (shared or cyclic)
             continue
+        seen.add(id(m))
         if m._parameters:
             ok = all(_small_finite(p) for p in m._parameters.values() if p is not None)
         if m._modules:

@@ -13,6 +13,7 @@ from prefopt.validation import (
     all_finite,
     broadcast_batch,
     check_finite_parameters,
+    check_kernel_dims,
     check_sample_memory,
 )
 
@@ -165,3 +166,14 @@ def test_kernel_dims_name_the_first_bad_kernel_in_module_order():
     with pytest.raises(InputDataError, match=f"{type(first).__name__} has ard_num_dims=5"):
         check_kernel_dims(kernel, 3)
     check_kernel_dims(AdditiveKernel(RBFKernel(ard_num_dims=3), RBFKernel()), 3)
+
+
+def test_module_walks_visit_shared_and_cyclic_modules_once():
+    from gpytorch.kernels import RBFKernel, ScaleKernel
+
+    kernel = ScaleKernel(RBFKernel(ard_num_dims=2))
+    kernel.base_kernel.add_module("back", kernel)  # a cycle: modules() visits once
+    check_kernel_dims(kernel, 2)
+    check_finite_parameters(kernel)
+    with pytest.raises(InputDataError, match="ard_num_dims=2"):
+        check_kernel_dims(kernel, 3)
