@@ -87,6 +87,39 @@ def contact_jacobian(
     return np.vstack([pin.getFrameJacobian(model, data, f, reference) for f in frames])
 
 
+def _impact_input(
+    model: pin.Model, q: object, v_minus: object, jacobian: object, *, rigid: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked float64 ``q``, ``v_minus`` and contact Jacobian of an impact.
+
+    A free impact takes ``c <= nv`` contact rows of full rank; a rigid one
+    ``0 < c <= 6`` rows whose base block has full rank (the impulse is unique).
+    """
+    q, v_minus = np.asarray(q, dtype=np.float64), np.asarray(v_minus, dtype=np.float64)
+    J = np.asarray(jacobian, dtype=np.float64)
+    if q.shape != (model.nq,) or v_minus.shape != (model.nv,):
+        raise InputDataError(
+            f"Expected q of shape ({model.nq},) and v of shape ({model.nv},), got "
+            f"{q.shape} and {v_minus.shape}."
+        )
+    rows = J.shape[0] if J.ndim == 2 else -1
+    rows_ok = 0 < rows <= 6 if rigid else 0 <= rows <= model.nv
+    if J.ndim != 2 or J.shape[1] != model.nv or not rows_ok:
+        limit = "0 < c <= 6" if rigid else f"c <= {model.nv}"
+        raise InputDataError(
+            f"Expected a contact Jacobian of shape c x {model.nv} with {limit}, got {J.shape}."
+        )
+    if not (np.isfinite(q).all() and np.isfinite(v_minus).all() and np.isfinite(J).all()):
+        raise InputDataError("Expected finite q, v and contact Jacobian, got NaN/inf.")
+    if np.linalg.matrix_rank(J[:, :6] if rigid else J) < J.shape[0]:
+        block = "base block of the " if rigid else ""
+        raise ModelFittingError(
+            f"The {block}{J.shape[0]} x {J.shape[1]} contact Jacobian is rank deficient; "
+            "the impulse is not unique."
+        )
+    return q, v_minus, J
+
+
 def heel_strike(
     model: pin.Model,
     data: pin.Data,
@@ -111,25 +144,7 @@ def heel_strike(
         ModelFittingError: If the contact Jacobian is rank deficient (the
             impulse is then not unique).
     """
-    q, v_minus = np.asarray(q, dtype=np.float64), np.asarray(v_minus, dtype=np.float64)
-    J = np.asarray(jacobian, dtype=np.float64)
-    if q.shape != (model.nq,) or v_minus.shape != (model.nv,):
-        raise InputDataError(
-            f"Expected q of shape ({model.nq},) and v of shape ({model.nv},), got "
-            f"{q.shape} and {v_minus.shape}."
-        )
-    if J.ndim != 2 or J.shape[1] != model.nv or J.shape[0] > model.nv:
-        raise InputDataError(
-            f"Expected a contact Jacobian of shape c x {model.nv} with c <= "
-            f"{model.nv}, got {J.shape}."
-        )
-    if not (np.isfinite(q).all() and np.isfinite(v_minus).all() and np.isfinite(J).all()):
-        raise InputDataError("Expected finite q, v and contact Jacobian, got NaN/inf.")
-    if np.linalg.matrix_rank(J) < J.shape[0]:
-        raise ModelFittingError(
-            f"The {J.shape[0]} x {J.shape[1]} contact Jacobian is rank deficient; "
-            "the impulse is not unique."
-        )
+    q, v_minus, J = _impact_input(model, q, v_minus, jacobian, rigid=False)
     v_plus = np.array(pin.impulseDynamics(model, data, q, v_minus, J, 0.0, 0.0))
     impulse = np.array(data.impulse_c)
     M = np.triu(data.M) + np.triu(data.M, 1).T  # impulseDynamics ran crba
@@ -196,25 +211,7 @@ def rigid_heel_strike(
         ModelFittingError: If the base block of the contact Jacobian is rank
             deficient.
     """
-    q, v_minus = np.asarray(q, dtype=np.float64), np.asarray(v_minus, dtype=np.float64)
-    J = np.asarray(jacobian, dtype=np.float64)
-    if q.shape != (model.nq,) or v_minus.shape != (model.nv,):
-        raise InputDataError(
-            f"Expected q of shape ({model.nq},) and v of shape ({model.nv},), got "
-            f"{q.shape} and {v_minus.shape}."
-        )
-    if J.ndim != 2 or J.shape[1] != model.nv or not 0 < J.shape[0] <= 6:
-        raise InputDataError(
-            f"Expected a contact Jacobian of shape c x {model.nv} with 0 < c <= 6, "
-            f"got {J.shape}."
-        )
-    if not (np.isfinite(q).all() and np.isfinite(v_minus).all() and np.isfinite(J).all()):
-        raise InputDataError("Expected finite q, v and contact Jacobian, got NaN/inf.")
-    if np.linalg.matrix_rank(J[:, :6]) < J.shape[0]:
-        raise ModelFittingError(
-            f"The base block of the {J.shape[0]} x {J.shape[1]} contact Jacobian is "
-            "rank deficient; the impulse is not unique."
-        )
+    q, v_minus, J = _impact_input(model, q, v_minus, jacobian, rigid=True)
     M = pin.crba(model, data, q)
     M = np.triu(M) + np.triu(M, 1).T
     u = np.zeros(model.nv)
